@@ -1,0 +1,77 @@
+"""Image files through OpenImageIO: float arrays in, float arrays out.
+
+Arrays are (height, width, channels), row 0 at the top, linear values unless said otherwise.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import BTFFormatError, BTFValueError
+from .util import atomic_output
+
+_FLOAT_EXT = {".exr", ".hdr", ".tif", ".tiff", ".pfm"}
+
+
+def write_image(path, image, *, dtype: str | None = None, attributes: dict | None = None) -> Path:
+    """Write ``image`` (H, W) or (H, W, C) to ``path``; the format follows the extension.
+
+    ``dtype``: 'half', 'float', 'uint16' or 'uint8'; default: half for EXR, float for other
+    float-capable formats, uint16 for PNG. Integer outputs take values in [0, 1] (clipped).
+    """
+    import OpenImageIO as oiio
+
+    a = np.asarray(image, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.ndim != 3 or a.shape[2] < 1:
+        raise BTFValueError(f"write_image {path}: array of shape {a.shape}; expected (H, W) or (H, W, C)")
+    ext = Path(path).suffix.lower()
+    if dtype is None:
+        dtype = "half" if ext == ".exr" else ("float" if ext in _FLOAT_EXT else "uint16")
+    types = {"half": oiio.HALF, "float": oiio.FLOAT, "uint16": oiio.UINT16, "uint8": oiio.UINT8}
+    if dtype not in types:
+        raise BTFValueError(f"write_image: dtype {dtype!r}; expected one of {', '.join(types)}")
+    if dtype == "uint16":
+        data = np.round(np.clip(a, 0, 1) * 65535).astype(np.uint16)
+    elif dtype == "uint8":
+        data = np.round(np.clip(a, 0, 1) * 255).astype(np.uint8)
+    else:
+        data = a
+    h, w, c = a.shape
+    with atomic_output(path) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise BTFValueError(f"{path}: OpenImageIO cannot write this file type ({oiio.geterror()})")
+        spec = oiio.ImageSpec(w, h, c, types[dtype])
+        if c == 3:
+            spec.channelnames = ("R", "G", "B")
+        for k, v in (attributes or {}).items():
+            spec.attribute(k, v)
+        if not out.open(str(tmp), spec) or not out.write_image(data) or not out.close():
+            raise BTFValueError(f"{path}: writing failed ({out.geterror()})")
+    return Path(path)
+
+
+def read_image(path) -> tuple[np.ndarray, dict]:
+    """Read an image as float32 (H, W, C) in [0, 1] for integer files, plus its attributes."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise BTFFormatError(f"OpenImageIO cannot read it ({oiio.geterror()})", path)
+    try:
+        spec = inp.spec()
+        data = inp.read_image(format=oiio.FLOAT)
+        if data is None:
+            raise BTFFormatError(f"reading pixels failed ({inp.geterror()})", path)
+        attrs = {a.name: a.value for a in spec.extra_attribs}
+        attrs["oiio:format"] = str(spec.format)
+    finally:
+        inp.close()
+    a = np.asarray(data, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    return a, attrs
