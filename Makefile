@@ -5,10 +5,14 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: setup demo test bench lock clean
 
-$(STAMP): requirements.lock pyproject.toml
+PIP    := $(VENV)/bin/python -m pip install --quiet --disable-pip-version-check
+
+$(STAMP): requirements.lock requirements-oracle.lock tools/btf-extractor.lock pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes -r requirements.lock
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(PIP) --require-hashes -r requirements.lock
+	$(PIP) --require-hashes -r requirements-oracle.lock
+	$(PIP) --require-hashes --no-deps --no-build-isolation --no-binary btf-extractor -r tools/btf-extractor.lock
+	$(PIP) --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -26,7 +30,8 @@ bench: $(STAMP)
 lock:
 	$(PYTHON) -m venv build/lockenv
 	build/lockenv/bin/pip install --quiet pip-tools==7.4.1
-	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe -o requirements.lock requirements.in
+	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements.lock requirements.in
+	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements-oracle.lock requirements-oracle.in
 
 clean:
 	rm -rf $(VENV) build

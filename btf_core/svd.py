@@ -170,9 +170,11 @@ def streamed_svd(
     are bitwise reproducible; across block sizes they agree to rounding error only, because the
     accumulations are summed in a different order.
 
-    Singular values come from the eigenvalues of a Gram matrix, so components with
-    ``S[i] / S[0]`` below roughly ``sqrt(eps(dtype))`` are not resolved accurately; with the
-    default float32 this is about 3e-4, below what a float32 file stores anyway.
+    Accuracy: the streamed products are rounded to ``dtype``, which perturbs the singular
+    values by at most about ``eps(dtype) * S[0]`` (in practice far less: the rounding errors
+    average out). The Gram matrix and its eigendecomposition are float64, which would limit
+    only components with ``S[i] / S[0]`` below about 1e-8. ``block`` values are converted to
+    ``dtype`` before use.
 
     Examples
     --------
