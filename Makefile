@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(VENV)/bin/btf demo -o build/demo
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q tests
+	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run_all.py

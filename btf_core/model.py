@@ -257,11 +257,7 @@ class CompressedBTF:
         return out
 
     def decode_values(self, texels, lights, views) -> np.ndarray:
-        """Linear values (m, C) for arrays of texel, light and view indices (broadcast together).
-
-        >>> btf.decode_values([0, 5], [1, 1], [0, 2]).shape  # doctest: +SKIP
-        (2, 3)
-        """
+        """Linear values (m, C) for arrays of texel, light and view indices (broadcast together)."""
         texels, lights, views = np.broadcast_arrays(np.asarray(texels), np.asarray(lights), np.asarray(views))
         raw = self.decode_raw(texels, self.row(lights, views))
         return self._finish(raw, lights)
