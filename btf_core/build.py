@@ -8,6 +8,9 @@ colour model has been applied, so the cost in memory is the output plus one bloc
 
 from __future__ import annotations
 
+import time
+from dataclasses import replace
+
 import numpy as np
 
 from . import colour
@@ -22,7 +25,7 @@ def build_compressed(source, width: int, height: int, lights: Sampling, views: S
                      dynamic_range: int = 0, ppmm: float = 0.0, block_size: int = 1024,
                      power_iters: int = 2, oversample: int = 10, seed: int = 0,
                      dtype=np.float16, progress=None, cancel=None, header: BonnHeader | None = None,
-                     ) -> CompressedBTF:
+                     stats: dict | None = None) -> CompressedBTF:
     """Compress ``source`` into a :class:`CompressedBTF`.
 
     Parameters
@@ -35,6 +38,8 @@ def build_compressed(source, width: int, height: int, lights: Sampling, views: S
     layout : "dfmf" (one SVD per channel) or "fmf" (one SVD, channel index fastest in the rows).
     dynamic_range : FMF only: 0 none, 1 log(x + 1e-5) before factorising.
     dtype : storage dtype of U and SxV (float16 as the Bonn files; float32 for tests).
+    stats : optional dict, filled with ``relative_error`` (per factor, in the factorised space,
+        where the truncated SVD is optimal) and ``seconds``.
 
     Example
     -------
@@ -55,12 +60,14 @@ def build_compressed(source, width: int, height: int, lights: Sampling, views: S
         raise BTFValueError("DFMF has no dynamic-range field; use a log colour model (9, 11 or 12) instead")
 
     def block(start, stop):
-        rgb = np.asarray(source(start, stop), dtype=np.float64)
+        rgb = np.asarray(source(start, stop))
+        if rgb.dtype not in (np.float32, np.float64):
+            rgb = rgb.astype(np.float64)
         if rgb.shape != (stop - start, n_rows, 3):
             raise BTFValueError(f"source({start}, {stop}) returned shape {rgb.shape}; expected "
                                 f"({stop - start}, {n_rows}, 3)")
         if layout == "dfmf":
-            return colour.from_rgb(rgb, colour_model)
+            return colour.from_rgb(rgb, colour_model)  # channel planes: the SVD reads each one contiguous
         v = colour.reduce_dynamic_range(rgb, dynamic_range)
         return v.reshape(stop - start, n_rows * 3, 1)  # channel fastest within a row
 
@@ -74,15 +81,18 @@ def build_compressed(source, width: int, height: int, lights: Sampling, views: S
             ks = ks[0]
         ks = [int(ks)]
         svd_rows = n_rows * 3
+    t0 = time.perf_counter()
     res = streamed_svd(block, n_tex, svd_rows, ks, block_size=block_size, oversample=oversample,
                        power_iters=power_iters, seed=seed, dtype=np.float32, progress=progress, cancel=cancel)
+    if stats is not None:
+        stats["relative_error"] = [f.relative_error for f in res]
+        stats["seconds"] = time.perf_counter() - t0
     factors = [Factor(np.asarray(f.U, dtype), np.asarray(f.SxV, dtype), np.asarray(f.S, dtype)) for f in res]
     for f in factors:
         if not (np.all(np.isfinite(f.SxV)) and np.all(np.isfinite(f.S))):
             raise BTFValueError(f"eigentextures overflow {np.dtype(dtype).name}; build with dtype=np.float32")
     size = np.dtype(dtype).itemsize
     hdr = header or BonnHeader()
-    from dataclasses import replace
     hdr = replace(hdr, scalar_sizes=(size,) * len(factors), transposed=None,
                   signature="!DFMF08FCR" if layout == "dfmf" else "!FMF12FCER")
     return CompressedBTF(layout, factors, int(width), int(height), lights, views, colour_model=colour_model,

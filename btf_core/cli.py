@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, colour
-from .errors import BTFError
+from .errors import BTFError, BTFValueError
 from .util import Progress
 
 
@@ -212,6 +212,25 @@ def _origin(text):
     return x, y
 
 
+# ---- synth -----------------------------------------------------------------------------------
+
+def cmd_synth(args) -> int:
+    from .synth.generate import SynthOptions, synthesize
+    from .synth.materials import FAMILIES
+    if args.material not in FAMILIES:
+        raise BTFValueError(f"material {args.material!r}; expected one of {', '.join(FAMILIES)}")
+    o = SynthOptions(size=args.size, sample_size=args.sample_size, sample_pos=args.sample_pos,
+                     pitch_mm=args.pitch, sampling=args.sampling, k=tuple(args.k), colour_model=args.colour_model,
+                     dpi=args.dpi,
+                     lamp_angle_deg=args.lamp_angle, supersample=args.supersample, lamp_samples=args.lamp_samples,
+                     warp=args.warp, fiducial=args.fiducial, noise=not args.no_noise, seed=args.seed)
+    t0 = time.perf_counter()
+    with Progress("sample BTF") as bar:
+        synthesize(args.material, args.output, o, preview=args.preview, progress=bar)
+    print(f"wrote {args.output} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 # ---- demo ------------------------------------------------------------------------------------
 
 def cmd_demo(args) -> int:
@@ -283,6 +302,35 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=("dfmf", "fmf", "native"), default=None)
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(func=cmd_crop)
+
+    s = sub.add_parser("synth", help="make a synthetic capture: sample BTF, four scans, ColorChecker, truth",
+                       description="Generate the ground truth of a procedural material: the measured patch as "
+                                   "a Bonn DFMF file, four flatbed scans of the whole sample turned 90 degrees "
+                                   "clockwise between scans, a ColorChecker grey row, and truth.json.")
+    s.add_argument("material", help="leather, wallpaper, wood, cloth or fibre")
+    s.add_argument("-o", "--output", required=True, help="output folder")
+    s.add_argument("--size", type=_size, default=(512, 512), metavar="WxH",
+                   help="whole sample in BTF texels (default 512x512)")
+    s.add_argument("--sample-size", type=_size, default=(128, 128), metavar="WxH",
+                   help="measured patch in texels (default 128x128)")
+    s.add_argument("--sample-pos", type=_origin, default=None, metavar="X,Y",
+                   help="top-left texel of the patch (default: centred)")
+    s.add_argument("--pitch", type=float, default=0.1, help="BTF texel pitch in mm (default 0.1)")
+    s.add_argument("--sampling", default="dome1", help="angular sampling: dome1 (default), small0, small1, small2")
+    s.add_argument("--k", type=_ks, default=[32, 16, 16], metavar="K[,K,K]",
+                   help="SVD components per channel (default 32,16,16)")
+    s.add_argument("--colour-model", type=int, default=1,
+                   help="Bonn colour model of sample.btf: 1 YUV (default), 0 RGB, 11 Ylog-U/Y-V/Y as UBO2014")
+    s.add_argument("--dpi", type=float, default=600.0, help="scan resolution (default 600)")
+    s.add_argument("--lamp-angle", type=float, default=30.0, help="scanner lamp angle from the normal, degrees")
+    s.add_argument("--supersample", type=int, default=2, help="scan anti-aliasing samples per axis")
+    s.add_argument("--lamp-samples", type=int, default=8, help="directional samples along the line lamp")
+    s.add_argument("--warp", action="store_true", help="add a smooth non-rigid warp to each scan")
+    s.add_argument("--fiducial", action="store_true", help="put the sample on a printed fiducial carrier")
+    s.add_argument("--no-noise", action="store_true", help="noise-free scans")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--preview", action="store_true", help="also write preview.png, a contact sheet")
+    s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("demo", help="run the main job on built-in data",
                        description="Build the example material, summarise it and decode a few images.")

@@ -83,39 +83,76 @@ def to_rgb(values, model: int, *, mean=None, matrix=None) -> np.ndarray:
         + ", ".join(f"{m} ({model_name(m)})" for m in SUPPORTED_MODELS))
 
 
+def _float(a) -> np.ndarray:
+    """``a`` as a float array, keeping float32 input in float32 (block sources of the SVD are large)."""
+    a = np.asarray(a)
+    return a if a.dtype in (np.float32, np.float64) else a.astype(np.float64)
+
+
+_RGB_TO_YUV_EXACT = np.linalg.inv(YUV_TO_RGB)
+_RGB_TO_YCOCG = np.array([[0.25, 0.5, 0.25], [0.5, 0.0, -0.5], [-0.25, 0.5, -0.25]])
+
+
+# Values per channel converted at a time: small enough that the temporaries stay in cache.
+_PLANAR_CHUNK = 1 << 16
+
+
+def from_rgb_planar(rgb, model: int) -> np.ndarray:
+    """:func:`from_rgb` returning channel planes (3, ...): each channel contiguous, which is what
+    a per-channel factorisation consumes; computed in place, in the input's float dtype."""
+    c = _float(rgb)
+    nc = c.shape[-1]
+    out = np.empty((nc,) + c.shape[:-1], c.dtype)
+    flat_in = c.reshape(-1, nc)
+    flat_out = out.reshape(nc, -1)
+    for s in range(0, flat_in.shape[0], _PLANAR_CHUNK):
+        _planar_into(flat_in[s:s + _PLANAR_CHUNK], int(model), flat_out[:, s:s + _PLANAR_CHUNK])
+    return out
+
+
+def _planar_into(c: np.ndarray, model: int, out: np.ndarray) -> None:
+    eps = c.dtype.type(EPS)
+    nc = c.shape[-1]
+    if model in (RGB, LOG_RGB):
+        for i in range(nc):
+            out[i] = c[..., i]
+            if model == LOG_RGB:
+                np.maximum(out[i], 0, out=out[i])
+                out[i] += eps
+                np.log(out[i], out=out[i])
+        return
+    _check_channels(c, model)
+    if model not in (YUV, YLOG_UV, YLOG_UDIVY_VDIVY, YCOCG):
+        raise BTFUnsupportedError(f"colour model {model} ({model_name(model)}) cannot be used for encoding; "
+                                  "use 0 (RGB), 1 (YUV), 4 (YCoCg), 9, 11 or 12")
+    # Solve with the decoder's own matrix so that from_rgb followed by to_rgb is exact.
+    m = (_RGB_TO_YCOCG if model == YCOCG else _RGB_TO_YUV_EXACT).astype(c.dtype)
+    for i in range(3):
+        np.multiply(c[..., 0], m[i, 0], out=out[i])
+        out[i] += m[i, 1] * c[..., 1]
+        out[i] += m[i, 2] * c[..., 2]
+    if model in (YLOG_UV, YLOG_UDIVY_VDIVY):
+        y = out[0]
+        np.maximum(y, 0, out=y)
+        y += eps
+        if model == YLOG_UDIVY_VDIVY:
+            out[1] /= y
+            out[2] /= y
+        np.log(y, out=y)
+
+
 def from_rgb(rgb, model: int) -> np.ndarray:
     """Apply colour model ``model`` to linear RGB (..., 3): the inverse of :func:`to_rgb`.
 
-    Used when building a compressed BTF. Log models clamp negative input to 0 first, since
-    measured reflectance is non-negative and log of a negative value is undefined.
+    Used when building a compressed BTF; float32 input stays float32. Log models clamp negative
+    input to 0 first, since measured reflectance is non-negative and log of a negative value is
+    undefined. (The result is a channels-last view of :func:`from_rgb_planar`.)
 
     >>> x = np.array([[0.2, 0.5, 0.1]])
     >>> bool(np.allclose(to_rgb(from_rgb(x, 11), 11), x, atol=1e-4))
     True
     """
-    c = np.asarray(rgb, dtype=np.float64)
-    model = int(model)
-    if model == RGB:
-        return c
-    if model == LOG_RGB:
-        return np.log(np.maximum(c, 0.0) + EPS)
-    _check_channels(c, model)
-    # Solve with the decoder's own matrix so that from_rgb followed by to_rgb is exact.
-    yuv = c @ np.linalg.inv(YUV_TO_RGB).T
-    if model == YUV:
-        return yuv
-    if model == YLOG_UV:
-        y = np.maximum(yuv[..., 0], 0.0)
-        return np.stack([np.log(y + EPS), yuv[..., 1], yuv[..., 2]], axis=-1)
-    if model == YLOG_UDIVY_VDIVY:
-        y = np.maximum(yuv[..., 0], 0.0)
-        s = y + EPS
-        return np.stack([np.log(y + EPS), yuv[..., 1] / s, yuv[..., 2] / s], axis=-1)
-    if model == YCOCG:
-        r, g, b = c[..., 0], c[..., 1], c[..., 2]
-        return np.stack([0.25 * r + 0.5 * g + 0.25 * b, 0.5 * r - 0.5 * b, -0.25 * r + 0.5 * g - 0.25 * b], axis=-1)
-    raise BTFUnsupportedError(
-        f"colour model {model} ({model_name(model)}) cannot be used for encoding; use 0 (RGB), 1 (YUV) or 11")
+    return np.moveaxis(from_rgb_planar(rgb, model), 0, -1)
 
 
 def restore_dynamic_range(values, method: int) -> np.ndarray:
@@ -127,7 +164,7 @@ def restore_dynamic_range(values, method: int) -> np.ndarray:
 
 
 def reduce_dynamic_range(values, method: int) -> np.ndarray:
-    v = np.asarray(values, dtype=np.float64)
+    v = _float(values)
     if int(method) == 0:
         return v
-    return np.log(np.maximum(v, 0.0) + EPS)
+    return np.log(np.maximum(v, 0) + v.dtype.type(EPS))

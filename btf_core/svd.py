@@ -60,11 +60,22 @@ class SVDFactor:
         Singular values, non-increasing.
     SxV : (n_texels, k) array of the requested ``dtype``
         Right singular vectors scaled by ``S`` (``V @ diag(S)``), i.e. the per-texel weights.
+    energy : float
+        ``||A||_F**2`` of the factorised matrix, accumulated during the last pass (NaN when
+        unknown), so the reconstruction error is known without another pass over the source.
     """
 
     U: np.ndarray
     S: np.ndarray
     SxV: np.ndarray
+    energy: float = float("nan")
+
+    @property
+    def relative_error(self) -> float:
+        """``||A - U @ SxV.T||_F / ||A||_F`` from ``energy`` and ``S`` (Pythagoras, since SxV = A.T U)."""
+        if not np.isfinite(self.energy) or self.energy <= 0:
+            return float("nan")
+        return float(np.sqrt(max(0.0, 1.0 - float(np.sum(np.square(self.S))) / self.energy)))
 
     @property
     def k(self) -> int:
@@ -245,10 +256,12 @@ def streamed_svd(
     else:
         bufs = list(out)
     grams = [np.zeros((l, l)) for l in ls]
+    energies = [0.0] * n_channels
 
     def final_visit(start, stop, blk):
         for c in range(n_channels):
             at = stream.channel(blk, c)
+            energies[c] += float(np.einsum("ij,ij->", at, at, dtype=np.float64))
             z = at @ q_work[c]
             stream.require_finite(z, start, stop, blk)
             z = z.astype(dtype, copy=False)
@@ -281,7 +294,7 @@ def streamed_svd(
         else:
             bufs[c] = None  # drop the n x l view so the flat buffer can be shrunk in place
             sxv = _compact(flats, c, n_texels, l, k)
-        factors.append(SVDFactor(U=u, S=s, SxV=sxv))
+        factors.append(SVDFactor(U=u, S=s, SxV=sxv, energy=energies[c]))
     return factors
 
 

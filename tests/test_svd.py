@@ -308,3 +308,14 @@ def test_all_zero_channel():
     np.testing.assert_array_equal(f.S, 0)
     np.testing.assert_allclose(f.U.T @ f.U, np.eye(3), atol=1e-12)
     assert relative_error(block_of(cube), 50, [f]) == [0.0]
+
+
+def test_energy_gives_the_reconstruction_error_without_another_pass():
+    rng = np.random.default_rng(11)
+    A = rng.standard_normal((60, 8)) @ rng.standard_normal((8, 300)) + 0.05 * rng.standard_normal((60, 300))
+    cube = np.ascontiguousarray(A.T[:, :, None])
+    (f,) = streamed_svd(lambda s, e: cube[s:e], 300, 60, [5], block_size=77, dtype=np.float64)
+    direct = np.linalg.norm(A - f.U @ f.SxV.T) / np.linalg.norm(A)
+    assert f.energy == pytest.approx(np.sum(A ** 2), rel=1e-10)
+    assert f.relative_error == pytest.approx(direct, rel=1e-6)
+    assert f.relative_error > 0.05  # rank 5 of a rank-8 matrix: a real error, not zero

@@ -1,0 +1,185 @@
+"""``btf synth``: write a complete synthetic capture of one procedural material.
+
+What a run writes to its output folder:
+
+* ``sample.btf``: the "measured" patch, a Bonn DFMF file compressed with the streamed SVD;
+* ``scan_0.tif``, ``scan_90.tif``, ``scan_180.tif``, ``scan_270.tif``: four flatbed scans of the
+  whole sample, turned 90 degrees clockwise between scans (16-bit RGB TIFF with dpi);
+* ``colorchecker.tif``: the six grey patches of a ColorChecker scanned through the same response;
+* ``truth.json``: everything needed to evaluate the true ABRDF anywhere (see :mod:`.truth`);
+* ``preview.png`` (with ``preview=True``): a contact sheet of the sample, the scans and the greys.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import colour
+from ..build import build_compressed
+from ..errors import BTFValueError
+from ..io_bonn import write_btf
+from ..sampling import sampling_by_name
+from ..util import atomic_output
+from . import materials as mat
+from . import scanner as scn
+
+SCAN_NAMES = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
+TRUTH_VERSION = 1
+
+
+@dataclass
+class SynthOptions:
+    """Parameters of a synthetic capture (units in the names)."""
+
+    size: tuple[int, int] = (512, 512)  # whole sample, texels at the BTF pitch
+    sample_size: tuple[int, int] = (128, 128)  # the measured patch, texels
+    sample_pos: tuple[int, int] | None = None  # top-left texel of the patch; None: centred
+    pitch_mm: float = 0.1  # BTF texel pitch (the Bonn database's is about 0.1 mm)
+    sampling: str = "dome1"
+    k: tuple[int, ...] = (32, 16, 16)  # components per channel (Y', U/Y, V/Y)
+    # YUV: linear, so SVD truncation errors stay linear. Model 11 (log luminance, as UBO2014) turns
+    # the truncation error of true-black shadows (log(1e-5)) into overshoots of 10-1000x on decoding.
+    colour_model: int = colour.YUV
+    dpi: float = 600.0
+    lamp_angle_deg: float = 30.0
+    supersample: int = 2
+    lamp_samples: int = 8
+    warp: bool = False
+    fiducial: bool = False
+    noise: bool = True
+    seed: int = 0
+    material_overrides: dict = field(default_factory=dict)
+
+    def validate(self):
+        (w, h), (sw, sh) = self.size, self.sample_size
+        if min(w, h, sw, sh) < 1:
+            raise BTFValueError(f"sizes {self.size} and {self.sample_size}: expected positive texel counts")
+        if sw > w or sh > h:
+            raise BTFValueError(f"sample {sw} x {sh} texels does not fit in the whole sample of {w} x {h}")
+        x0, y0 = self.sample_origin()
+        if x0 < 0 or y0 < 0 or x0 + sw > w or y0 + sh > h:
+            raise BTFValueError(f"sample position ({x0}, {y0}) with size {sw} x {sh} lies outside {w} x {h}")
+        if self.pitch_mm <= 0:
+            raise BTFValueError(f"pitch {self.pitch_mm} mm: expected > 0")
+
+    def sample_origin(self) -> tuple[int, int]:
+        if self.sample_pos is not None:
+            return tuple(int(v) for v in self.sample_pos)
+        return ((self.size[0] - self.sample_size[0]) // 2, (self.size[1] - self.sample_size[1]) // 2)
+
+
+def material_source(material, x0: int, y0: int, width: int, pitch_mm: float, lights, views, dtype=np.float64):
+    """``source(start, stop)`` of true ABRDF values (n, views*lights, 3) for texels of a window whose
+    top-left texel is (x0, y0) in the whole sample: the input of the streamed SVD."""
+    L, V = lights.vectors, views.vectors
+
+    def source(start, stop):
+        t = np.arange(start, stop)
+        x, y = x0 + t % width, y0 + t // width
+        u, v = (x + 0.5) * pitch_mm, (y + 0.5) * pitch_mm
+        vals = material.evaluate_grid(u, v, L, V, dtype=dtype)  # (n, nv, nl, 3)
+        return vals.reshape(stop - start, V.shape[0] * L.shape[0], 3)
+
+    return source
+
+
+def decoded_error(btf, source, *, seed: int = 0, n: int = 256) -> float:
+    """Relative Frobenius error of the decoded sample against its source, over all rows of a seeded
+    random subset of ``n`` texels: what the compression costs in the values a renderer sees."""
+    rng = np.random.default_rng(seed)
+    tex = np.sort(rng.choice(btf.n_texels, min(n, btf.n_texels), replace=False))
+    rows = np.arange(btf.n_rows)
+    err2 = ref2 = 0.0
+    for t in tex:
+        true = np.asarray(source(int(t), int(t) + 1), np.float64)[0]
+        dec = btf.decode_values(np.full(rows.size, t), rows % btf.n_lights, rows // btf.n_lights)
+        err2 += float(np.sum((dec - true) ** 2))
+        ref2 += float(np.sum(true ** 2))
+    return float(np.sqrt(err2 / max(ref2, 1e-300)))
+
+
+def synthesize(family: str, out_dir, options: SynthOptions | None = None, *, preview: bool = False,
+               progress=None, log=print) -> dict:
+    """Write a synthetic capture of material ``family`` to ``out_dir``; returns the truth record."""
+    o = options or SynthOptions()
+    o.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    w, h = o.size
+    size_mm = (w * o.pitch_mm, h * o.pitch_mm)
+    material = mat.make_material(family, seed=o.seed, size_mm=size_mm, **o.material_overrides)
+    s = sampling_by_name(o.sampling)
+    x0, y0 = o.sample_origin()
+    sw, sh = o.sample_size
+
+    # 1. the measured patch
+    t0 = time.perf_counter()
+    # float32 is plenty for the SVD's input (it factorises in float32); truth.py evaluates in float64.
+    src = material_source(material, x0, y0, sw, o.pitch_mm, s, s, dtype=np.float32)
+    ks = list(o.k) if len(o.k) > 1 else int(o.k[0])
+    stats = {}
+    btf = build_compressed(src, sw, sh, s, s, ks, colour_model=o.colour_model, ppmm=1.0 / o.pitch_mm,
+                           seed=o.seed, block_size=512, power_iters=1, progress=progress, stats=stats)
+    write_btf(btf, out / "sample.btf")
+    svd_err = stats["relative_error"]
+    lin_err = decoded_error(btf, src, seed=o.seed)
+    t_btf = time.perf_counter() - t0
+    log(f"sample.btf: {sw} x {sh} texels, {s.count} x {s.count} directions, k = {btf.ks}, "
+        f"relative SVD error {', '.join(f'{e:.4f}' for e in svd_err)} (factorised space), "
+        f"{lin_err:.4f} (decoded linear RGB) ({t_btf:.1f} s)")
+
+    # 2. four scans and the grey row
+    t0 = time.perf_counter()
+    model = scn.ScannerModel(dpi=o.dpi, lamp_angle_deg=o.lamp_angle_deg, supersampling=o.supersample,
+                             lamp_samples=o.lamp_samples, noise=o.noise)
+    scans = []
+    for r, name in enumerate(SCAN_NAMES):
+        res = scn.scan(material, r, model, seed=o.seed, warp=scn.Warp() if o.warp else None,
+                       fiducial=scn.Fiducial() if o.fiducial else None)
+        scn.write_scan_tiff(out / name, res)
+        scans.append({"file": name, "rotation_deg_clockwise": 90 * r, **res.to_json()})
+    cc = scn.colorchecker_scan(model, seed=o.seed)
+    scn.write_scan_tiff(out / "colorchecker.tif", cc)
+    t_scan = time.perf_counter() - t0
+    log(f"scans: 4 x {'x'.join(map(str, scans[0]['image_size']))} at {o.dpi:g} dpi + colorchecker.tif ({t_scan:.1f} s)")
+
+    truth = {
+        "version": TRUTH_VERSION,
+        "material": {"family": family, "seed": o.seed, "size_mm": list(size_mm), "params": material.params,
+                     "overrides": o.material_overrides},
+        "options": _jsonable(asdict(o)),
+        "pitch_mm": o.pitch_mm, "size_texels": [w, h],
+        "sample": {"file": "sample.btf", "origin_texels": [x0, y0], "size_texels": [sw, sh],
+                   "sampling": o.sampling, "k": list(btf.ks), "colour_model": o.colour_model,
+                   "svd_relative_error": [float(e) for e in svd_err],
+                   "decoded_relative_error": lin_err,
+                   "decoded_relative_error_meaning": "||decoded - true||_F / ||true||_F over all rows of a "
+                                                     "seeded random subset of up to 256 sample texels"},
+        "scanner": model.to_json(),
+        "scans": scans,
+        "colorchecker": {"file": "colorchecker.tif", **cc.to_json()},
+        "timing_s": {"sample": round(t_btf, 2), "scans": round(t_scan, 2)},
+    }
+    with atomic_output(out / "truth.json") as tmp:
+        tmp.write_text(json.dumps(truth, indent=1))
+    if preview:
+        from .preview import contact_sheet
+        contact_sheet(out, out / "preview.png")
+    truth["timing_s"]["total"] = round(time.perf_counter() - t_start, 2)
+    return truth
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
