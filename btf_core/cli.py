@@ -233,19 +233,24 @@ def cmd_synth(args) -> int:
 
 # ---- demo ------------------------------------------------------------------------------------
 
+# The README demo's data: small enough to make in well under a minute, Dome I like the real thing.
+DEMO_SYNTH = dict(size=(256, 256), sample_size=(64, 64), dpi=300.0, supersample=1, lamp_samples=4)
+
+
 def cmd_demo(args) -> int:
     """The README's main job on built-in data (grows with the pipeline)."""
+    from .synth.generate import SynthOptions, synthesize
     out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    path = out / "example.btf"
-    make_example(path, size=(96, 96), sampling="small2", k=(12, 6, 6))
-    print(f"built {path} in {time.perf_counter() - t0:.1f} s")
-    cmd_info(argparse.Namespace(file=str(path), json=False))
-    for name, light in (("light_left", (45.0, 180.0)), ("light_top", (30.0, 90.0)), ("light_oblique", (60.0, 25.0))):
-        for ext in (".exr", ".png"):
-            cmd_decode(argparse.Namespace(file=str(path), light=light, view=(0.0, 0.0), nearest=False,
-                                          output=str(out / f"{name}{ext}"), exposure=2.0))
+    folder = out / args.material
+    with Progress("sample BTF") as bar:
+        synthesize(args.material, folder, SynthOptions(**DEMO_SYNTH), preview=True, progress=bar)
+    print(f"synthetic capture of {args.material} in {folder} ({time.perf_counter() - t0:.1f} s)")
+    cmd_info(argparse.Namespace(file=str(folder / "sample.btf"), json=False))
+    for name, light in (("sample_light_left", (45.0, 180.0)), ("sample_light_top", (30.0, 90.0))):
+        cmd_decode(argparse.Namespace(file=str(folder / "sample.btf"), light=light, view=(0.0, 0.0), nearest=False,
+                                      output=str(folder / f"{name}.png"), exposure=2.0))
+    print(f"contact sheet: {folder / 'preview.png'}")
     return 0
 
 
@@ -333,8 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("demo", help="run the main job on built-in data",
-                       description="Build the example material, summarise it and decode a few images.")
+                       description="Make a synthetic capture of a material (sample BTF, four scans, "
+                                   "ColorChecker, ground truth, contact sheet), summarise it and decode images.")
     s.add_argument("-o", "--output", default="build/demo")
+    s.add_argument("--material", default="leather", help="leather (default), wallpaper, wood, cloth or fibre")
     s.set_defaults(func=cmd_demo)
     return p
 

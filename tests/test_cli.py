@@ -91,9 +91,10 @@ def test_bad_input_is_one_clear_line_and_exit_2(tmp_path):
 
 
 def test_demo_runs_the_main_job(tmp_path):
-    r = run("demo", "-o", tmp_path / "demo")
-    assert "Ylog_UdivY_VdivY" in r.stdout
-    for name in ("example.btf", "light_left.exr", "light_left.png", "light_top.png", "light_oblique.exr"):
-        assert (tmp_path / "demo" / name).stat().st_size > 0
-    img, attrs = read_image(tmp_path / "demo" / "light_left.png")
-    assert img.shape == (96, 96, 3) and attrs["oiio:format"] == "uint16" and 0.05 < img.mean() < 0.95
+    r = run("demo", "-o", tmp_path / "demo", "--material", "wood")
+    assert "64 x 64 texels" in r.stdout and "151 views x 151 lights (dome1)" in r.stdout
+    folder = tmp_path / "demo" / "wood"
+    for name in ("sample.btf", "truth.json", "preview.png", "scan_0.tif", "sample_light_left.png"):
+        assert (folder / name).stat().st_size > 0
+    img, attrs = read_image(folder / "sample_light_left.png")
+    assert img.shape == (64, 64, 3) and attrs["oiio:format"] == "uint16" and 0.02 < img.mean() < 0.98
