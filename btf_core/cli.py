@@ -231,6 +231,55 @@ def cmd_synth(args) -> int:
     return 0
 
 
+# ---- prepare ---------------------------------------------------------------------------------
+
+def cmd_prepare(args) -> int:
+    from .files import read
+    from .prepare import colour_fit
+    from .prepare.pipeline import prepare_scans, write_scanset
+    from .prepare.scans import load_scan
+    if len(args.scans) != 4:
+        raise BTFValueError(f"{len(args.scans)} scans given ({', '.join(args.scans) or 'none'}); expected four, "
+                            "in the order SCAN_0 SCAN_90 SCAN_180 SCAN_270")
+    if args.colorchecker and args.correction:
+        raise BTFValueError("give either --colorchecker or --correction, not both")
+    btf = read(args.btf)
+    if btf.pitch_mm is None:
+        raise BTFValueError(f"{args.btf}: the BTF has no pitch (ppmm = 0); cannot resample the scans to it")
+    images, dpis = [], []
+    for path in args.scans:
+        img, dpi, _ = load_scan(path, args.dpi)
+        images.append(img)
+        dpis.append(dpi)
+    cc = None
+    if args.colorchecker:
+        cc, _, _ = load_scan(args.colorchecker, args.dpi or 1.0)  # the grey row needs no dpi
+    correction = colour_fit.parse_correction(args.correction) if args.correction else None
+    t0 = time.perf_counter()
+    with Progress("preparing") as bar:
+        ss = prepare_scans(images, dpis, btf.pitch_mm, colorchecker=cc,
+                           colorchecker_name=str(args.colorchecker) if args.colorchecker else "",
+                           correction=correction, reference=args.reference, lamp_azimuth_deg=args.lamp_azimuth,
+                           lamp_angle_deg=args.lamp_angle, nonrigid=args.nonrigid, allow_mirror=args.mirror,
+                           crop=args.crop, names=args.scans, progress=bar)
+    write_scanset(ss, args.output)
+    r = ss.record
+    print(f"wrote {args.output}: 4 x {ss.shape[1]} x {ss.shape[0]} texels at {ss.pitch_mm:g} mm "
+          f"({time.perf_counter() - t0:.1f} s)")
+    for name, reg, az in zip(args.scans, r["registration"], ss.lamp_azimuths_deg):
+        if reg.get("method") == "reference":
+            print(f"  {name}: reference, lamp azimuth {az:.1f} deg")
+        else:
+            print(f"  {name}: turned {90 * reg.get('rotation_k', 0)} deg, {reg['method']}, residual "
+                  f"{reg['residual_px']:.3f} px, correlation {reg['correlation']:.3f}, lamp azimuth {az:.1f} deg")
+    c = r["colour"]
+    if c["method"] == "colorchecker":
+        print(f"  colour: fitted on {c.get('reference')} greys, max dL* {c.get('max_dL', float('nan')):.2f}")
+    print(f"  photometric consistency (median, p95): {r['quality']['photometric_consistency']['median']:.3f}, "
+          f"{r['quality']['photometric_consistency']['p95']:.3f}")
+    return 0
+
+
 # ---- demo ------------------------------------------------------------------------------------
 
 # The README demo's data: small enough to make in well under a minute, Dome I like the real thing.
@@ -336,6 +385,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--preview", action="store_true", help="also write preview.png, a contact sheet")
     s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("prepare", help="register, colour-correct and resample the four scans",
+                       description="Turn four raw flatbed scans (the sample turned 90 degrees clockwise between "
+                                   "scans) into an aligned, colour-corrected scan set at the BTF's texel pitch, "
+                                   "with scanset.json describing transforms, lamp azimuths, colour fit and quality.")
+    s.add_argument("scans", nargs="*", metavar="SCAN", help="SCAN_0 SCAN_90 SCAN_180 SCAN_270 (TIFF, PNG or EXR)")
+    s.add_argument("--btf", required=True, help="the sample BTF (its pitch sets the output's)")
+    s.add_argument("--colorchecker", help="scan of the six grey ColorChecker patches in a row")
+    s.add_argument("--correction", metavar="O,M,G", help="given response instead: o,m,g for all channels or "
+                   "o_r,o_g,o_b:m_r,m_g,m_b:g_r,g_g,g_b")
+    s.add_argument("--reference", default="paper", help="grey reflectances: paper (default) or colour-science-2014")
+    s.add_argument("--lamp-azimuth", type=float, default=90.0,
+                   help="azimuth of the lamp in the first scan's image (degrees, x right, y up; default 90 = top)")
+    s.add_argument("--lamp-angle", type=float, default=30.0, help="lamp angle from the normal, degrees (default 30)")
+    s.add_argument("--dpi", type=float, default=None, help="scan resolution, overriding the files' metadata")
+    s.add_argument("--nonrigid", action="store_true", help="also fit a smooth non-rigid residual (cloth, leather)")
+    s.add_argument("--mirror", action="store_true", help="also consider mirrored scans")
+    s.add_argument("--crop", choices=("material", "overlap"), default="material",
+                   help="crop to the material all scans cover (default) or to their whole overlap")
+    s.add_argument("-o", "--output", required=True, help="output folder")
+    s.set_defaults(func=cmd_prepare)
 
     s = sub.add_parser("demo", help="run the main job on built-in data",
                        description="Make a synthetic capture of a material (sample BTF, four scans, "

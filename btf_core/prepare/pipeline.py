@@ -1,0 +1,317 @@
+"""``btf prepare``: four raw scans -> an aligned, colour-corrected scan set at the BTF's pitch.
+
+Steps (METHOD.md sections 3-4): colour-correct each scan to linear reflectance (eq. 2, fitted on the
+ColorChecker grey row or given); register scans 1-3 onto scan 0 (rotation by a multiple of 90
+degrees, then an affine sub-pixel fit, on a printed fiducial when there is one; optionally a smooth
+non-rigid residual on chromaticity); crop to the material that all four scans cover; resample to
+the BTF's texel pitch; derive each scan's lamp azimuth in the common frame from the lamp's azimuth
+in scan 0 and the transform registration found.
+
+The common frame is scan 0's: x to the right, y up in the image, azimuths counter-clockwise from +x.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
+from . import colour_fit, register, resample
+
+FORMAT = "btf-scanset"
+VERSION = 1
+IMAGE_NAMES = ("scan_0.exr", "scan_90.exr", "scan_180.exr", "scan_270.exr")
+
+
+@dataclass
+class ScanSet:
+    """Four aligned scans of the whole sample at the BTF's texel pitch, in linear reflectance.
+
+    images : four (height, width, 3) float32 arrays, texel row 0 at the top.
+    lamp_azimuths_deg : azimuth of the lamp for each image in the common frame (x right, y up).
+    lamp_angle_deg : the lamp's angle from the surface normal.
+    pitch_mm : texel pitch (the BTF's).
+    record : everything else that goes into scanset.json (transforms, colour fit, quality).
+    """
+
+    images: list
+    lamp_azimuths_deg: list
+    lamp_angle_deg: float
+    pitch_mm: float
+    record: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.images[0].shape[:2]
+
+
+def lamp_azimuth_in_reference(azimuth_deg: float, matrix) -> float:
+    """Azimuth in the reference frame of a direction at ``azimuth_deg`` in a scan's own image frame.
+
+    ``matrix`` (2 x 3) maps reference pixels to the scan's pixels; directions map by the inverse
+    of its linear part. Image pixels have y down, azimuths are measured with y up.
+    """
+    a = np.asarray(matrix, dtype=np.float64)[:, :2]
+    phi = np.radians(azimuth_deg)
+    d_scan = np.array([np.cos(phi), -np.sin(phi)])  # to pixel axes (y down)
+    d_ref = np.linalg.solve(a, d_scan)
+    return float(np.degrees(np.arctan2(-d_ref[1], d_ref[0])))
+
+
+def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(x0, y0, width, height) of the largest axis-aligned rectangle of True in ``mask``."""
+    h, w = mask.shape
+    heights = np.zeros(w, np.int64)
+    best = (0, 0, 0, 0)
+    best_area = 0
+    for y in range(h):
+        heights = np.where(mask[y], heights + 1, 0)
+        # largest rectangle in the histogram ``heights`` (stack algorithm)
+        stack = []
+        for x in range(w + 1):
+            cur = heights[x] if x < w else 0
+            start = x
+            while stack and stack[-1][1] >= cur:
+                start, hh = stack.pop()
+                area = hh * (x - start)
+                if area > best_area:
+                    best_area = area
+                    best = (int(start), int(y - hh + 1), int(x - start), int(hh))
+            stack.append((start, cur))
+    return best
+
+
+def material_mask(image: np.ndarray, fiducial: np.ndarray | None = None, *, tol: float = 0.06) -> np.ndarray:
+    """Pixels of the material: not the lid (the uniform background touching the image border) and
+    not the printed carrier. ``image`` is linear (H, W, 3)."""
+    from scipy import ndimage
+    lum = image.mean(axis=2)
+    border = np.concatenate([lum[0], lum[-1], lum[:, 0], lum[:, -1]])
+    bg = float(np.median(border))
+    smooth = ndimage.uniform_filter(lum, 5)
+    local_sd = np.sqrt(np.maximum(ndimage.uniform_filter(lum ** 2, 5) - smooth ** 2, 0))
+    like_bg = (np.abs(smooth - bg) < tol * max(bg, 1e-3) + 0.01) & (local_sd < 0.02 + 0.05 * bg)
+    lab, _ = ndimage.label(like_bg)
+    edge_labels = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    background = np.isin(lab, edge_labels[edge_labels > 0])
+    mat = ~background
+    if fiducial is not None:
+        mat &= ~ndimage.binary_dilation(fiducial, iterations=3)
+    mat = ndimage.binary_opening(mat, iterations=2)
+    lab, n = ndimage.label(mat)
+    if n == 0:
+        return mat
+    sizes = ndimage.sum(mat, lab, index=np.arange(1, n + 1))
+    return ndimage.binary_fill_holes(lab == 1 + int(np.argmax(sizes)))
+
+
+def photometric_consistency(images, mask=None) -> dict:
+    """|I0 + I180 - I90 - I270| / (I0 + I90 + I180 + I270) on luminance: near 0 for aligned scans
+    of a Lambertian surface under a symmetric lamp (opposite lamps sum to the same shading)."""
+    lum = [im.mean(axis=2) for im in images]
+    s = lum[0] + lum[1] + lum[2] + lum[3]
+    d = np.abs(lum[0] + lum[2] - lum[1] - lum[3]) / np.maximum(s, 1e-6)
+    keep = s > 0.05 * np.median(s)  # away from shadows
+    if mask is not None:
+        keep &= mask
+    v = d[keep] if keep.any() else d.reshape(-1)
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+
+
+def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorchecker_name: str = "colorchecker",
+                  correction=None, reference: str = "paper", lamp_azimuth_deg: float = 90.0,
+                  lamp_angle_deg: float = 30.0, nonrigid: bool = False, allow_mirror: bool = False,
+                  crop: str = "material", names=None, progress=None, cancel=None, log=None) -> ScanSet:
+    """Prepare four scans given as arrays (the library form of ``btf prepare``).
+
+    Parameters
+    ----------
+    scans : four (H, W, 3) float arrays of raw scanner values in [0, 1], in the order taken
+        (0, 90, 180, 270 degrees of clockwise turning).
+    dpis : their resolutions, dots per inch.
+    pitch_mm : the BTF's texel pitch (1 / ppmm).
+    colorchecker : optional (H, W, 3) raw scan of the six grey patches; fits eq. 2 per channel.
+    correction : optional ``(offset, gain, gamma)`` per channel, instead of a ColorChecker. With
+        neither, the raw values are used as they are (and the record says so).
+    reference : grey reflectances to fit against: "paper" or "colour-science-2014".
+    lamp_azimuth_deg : azimuth of the lamp in scan 0's image frame (x right, y up), degrees.
+    lamp_angle_deg : the lamp's angle from the normal, degrees.
+    crop : "material" (the largest rectangle of material that all four scans cover) or "overlap"
+        (the largest rectangle that all four cover, background included).
+    """
+    names = list(names or [f"scan {i}" for i in range(4)])
+
+    def step(done, total, what):
+        if cancel is not None and cancel():
+            raise BTFCancelled("scan preparation cancelled")
+        if progress is not None:
+            progress(done, total)
+        if log is not None and what:
+            log(what)
+
+    if len(scans) != 4 or len(dpis) != 4:
+        raise BTFValueError(f"{len(scans)} scans given; expected four (0, 90, 180, 270 degrees)")
+    if pitch_mm <= 0:
+        raise BTFValueError(f"BTF pitch {pitch_mm} mm: expected > 0 (is the BTF's ppmm set?)")
+    dpis = [float(d) for d in dpis]
+    for n, d in zip(names, dpis):
+        if abs(d - dpis[0]) > 0.01 * dpis[0]:
+            raise BTFValueError(f"{n}: {d:g} dpi but {names[0]} has {dpis[0]:g}; expected all four at one resolution")
+    shapes = [np.asarray(s).shape for s in scans]
+    for n, sh in zip(names, shapes):
+        if len(sh) != 3 or sh[2] != 3:
+            raise BTFValueError(f"{n}: shape {sh}; expected (H, W, 3)")
+        a, b = sorted(sh[:2]), sorted(shapes[0][:2])
+        if abs(a[0] - b[0]) > 0.1 * b[0] or abs(a[1] - b[1]) > 0.1 * b[1]:
+            raise BTFValueError(f"{n}: {sh[1]} x {sh[0]} pixels against {shapes[0][1]} x {shapes[0][0]} for "
+                                f"{names[0]}: more than a turn and a small misregistration can explain")
+    total = 8
+    # 1. colour
+    step(0, total, "colour correction")
+    if colorchecker is not None:
+        patches = colour_fit.find_grey_patches(np.asarray(colorchecker, np.float32), source=colorchecker_name)
+        refl = colour_fit.REFERENCES.get(reference)
+        if refl is None:
+            raise BTFValueError(f"grey reference {reference!r}; expected one of {', '.join(colour_fit.REFERENCES)}")
+        fit = colour_fit.fit_response(patches.means, refl, reference_name=reference)
+        o, m, g = fit.offset, fit.gain, fit.gamma
+        colour_rec = {"method": "colorchecker", "file": colorchecker_name, **fit.to_json()}
+        if fit.warning and log:
+            log(f"warning: {fit.warning}")
+    elif correction is not None:
+        o, m, g = (np.asarray(v, np.float64).reshape(3) for v in correction)
+        colour_rec = {"method": "given", "offset": o.tolist(), "gain": m.tolist(), "gamma": g.tolist()}
+    else:
+        o, m, g = np.zeros(3), np.ones(3), np.ones(3)
+        colour_rec = {"method": "none", "note": "raw scanner values used as linear; give --colorchecker or "
+                                                "--correction for a measured response"}
+    lin = [colour_fit.apply_correction(np.asarray(s, np.float32), o, m, g).astype(np.float32) for s in scans]
+
+    # 2. registration onto scan 0
+    ref = lin[0]
+    regs = [None]
+    warped = [ref]
+    valid = [np.ones(ref.shape[:2], bool)]
+    for i in range(1, 4):
+        step(i, total, f"registering {names[i]}")
+        try:
+            reg = register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror)
+        except BTFError as e:
+            raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {e}") from None
+        regs.append(reg)
+        w, v = register.warp(lin[i], reg, ref.shape[:2])
+        warped.append(w)
+        valid.append(v)
+
+    # 3. crop
+    step(4, total, "cropping")
+    all_valid = np.logical_and.reduce(valid)
+    fid = register.detect_fiducial(ref)
+    if crop == "material":
+        region = material_mask(ref, fid) & all_valid
+    elif crop == "overlap":
+        region = all_valid
+    else:
+        raise BTFValueError(f"crop {crop!r}; expected 'material' or 'overlap'")
+    f = 4  # the rectangle search runs on a coarser grid: O(pixels) in Python otherwise
+    coarse = region[: region.shape[0] // f * f, : region.shape[1] // f * f]
+    coarse = coarse.reshape(coarse.shape[0] // f, f, coarse.shape[1] // f, f).all(axis=(1, 3))
+    cx, cy, cw, ch = largest_rectangle(coarse)
+    x0, y0, wpx, hpx = cx * f, cy * f, cw * f, ch * f
+    if wpx * hpx == 0:
+        raise BTFValueError("the four scans have no common material region; check that they show the same sample")
+
+    # 4. resample to the BTF pitch
+    step(5, total, "resampling")
+    texel_px = pitch_mm * dpis[0] / 25.4
+    out_w, out_h = int(wpx / texel_px), int(hpx / texel_px)
+    if min(out_w, out_h) < 1:
+        raise BTFValueError(f"the common region of {wpx} x {hpx} pixels is smaller than one texel of {pitch_mm} mm")
+    images = [resample.resample_to_pitch(w[y0:y0 + hpx, x0:x0 + wpx], dpis[0], pitch_mm,
+                                         out_shape=(out_h, out_w)).astype(np.float32) for w in warped]
+
+    # 5. lamp azimuths, quality
+    step(6, total, "quality checks")
+    az = [float(lamp_azimuth_deg)]
+    for reg in regs[1:]:
+        az.append(lamp_azimuth_in_reference(lamp_azimuth_deg, reg.matrix))
+    az = [((a + 180.0) % 360.0) - 180.0 for a in az]
+    cons = photometric_consistency([w[y0:y0 + hpx, x0:x0 + wpx] for w in warped])
+    record = {
+        "format": FORMAT, "version": VERSION,
+        "pitch_mm": pitch_mm, "size_texels": [out_w, out_h], "files": list(IMAGE_NAMES),
+        "sources": names, "source_dpi": dpis[0],
+        "frame": "scan 0's image frame: x right, y up; azimuths counter-clockwise from +x, degrees",
+        "lamp": {"azimuth_deg_in_scan_0": float(lamp_azimuth_deg), "angle_deg": float(lamp_angle_deg)},
+        "lamp_azimuths_deg": az,
+        "registration": [{"method": "reference"}] + [r.to_json() for r in regs[1:]],
+        "crop_px": {"x0": x0, "y0": y0, "width": wpx, "height": hpx, "mode": crop},
+        "colour": colour_rec,
+        "quality": {"photometric_consistency": cons,
+                    "worst_residual_px": max(r.residual_px for r in regs[1:]),
+                    "worst_correlation": min(r.correlation for r in regs[1:])},
+    }
+    step(8, total, None)
+    return ScanSet(images, az, float(lamp_angle_deg), float(pitch_mm), record)
+
+
+def write_scanset(scanset: ScanSet, out_dir) -> Path:
+    """Write the images (linear float EXR) and ``scanset.json`` into ``out_dir``, atomically: the
+    folder appears complete or not at all."""
+    from ..imageio import write_image
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp", dir=out.parent))
+    try:
+        for name, img in zip(IMAGE_NAMES, scanset.images):
+            write_image(tmp / name, img, dtype="float")
+        rec = dict(scanset.record, lamp_azimuths_deg=list(scanset.lamp_azimuths_deg),
+                   lamp={**scanset.record.get("lamp", {}), "angle_deg": scanset.lamp_angle_deg},
+                   pitch_mm=scanset.pitch_mm)
+        (tmp / "scanset.json").write_text(json.dumps(rec, indent=1))
+        if out.exists():
+            old = out.with_name(f".{out.name}.old{os.getpid()}")
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def read_scanset(folder) -> ScanSet:
+    """Read a prepared scan set written by :func:`write_scanset`."""
+    from ..imageio import read_image
+    folder = Path(folder)
+    path = folder / "scanset.json"
+    try:
+        rec = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise BTFFormatError("no scanset.json: not a folder written by btf prepare", folder) from None
+    except json.JSONDecodeError as e:
+        raise BTFFormatError(f"not valid JSON ({e})", path) from None
+    if rec.get("format") != FORMAT:
+        raise BTFFormatError(f"format {rec.get('format')!r}; expected {FORMAT!r}", path, "format")
+    try:
+        files, az = rec["files"], [float(a) for a in rec["lamp_azimuths_deg"]]
+        pitch, angle = float(rec["pitch_mm"]), float(rec["lamp"]["angle_deg"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise BTFFormatError(f"missing or malformed field ({e})", path) from None
+    if len(files) != 4 or len(az) != 4:
+        raise BTFFormatError(f"{len(files)} images and {len(az)} lamp azimuths; expected four of each", path)
+    images = []
+    for name in files:
+        img, _ = read_image(folder / name)
+        if images and img.shape != images[0].shape:
+            raise BTFFormatError(f"{img.shape}; expected {images[0].shape} like {files[0]}", folder / name)
+        images.append(img[:, :, :3])
+    return ScanSet(images, az, angle, pitch, rec)

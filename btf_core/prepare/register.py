@@ -1,0 +1,1225 @@
+"""Automatic, sub-pixel, affine registration of the four flatbed scans (METHOD.md 3).
+
+Scan k shows the sample turned k x 90 degrees, lit by a lamp that is fixed in the scanner, so the
+shading of every bump differs between scans. Intensity-based matching is biased by that change
+(research note scanner-photometric.md 2.3: raw-grey ECC converges about 6 px off). This module
+therefore matches
+
+* the **printed carrier** (fiducial) when there is one: flat and matte, it looks the same under
+  every lamp position and does not follow the material's non-rigid warp, so masked ECC on its
+  grey values is both unbiased and precise (``method="fiducial"``);
+* otherwise the **gradient magnitude** of the grey image (``method="gradient-ecc"``), which keeps
+  the sample's outline and its albedo edges and is far less sensitive to the light direction.
+
+Steps: (1) the quarter turn (and optionally a mirror): every ``np.rot90`` candidate is scored by
+Hann-windowed phase correlation plus NCC of downsampled, locally normalised grey images; (2) the
+coarse translation from the same correlation; (3) coarse-to-fine ``cv2.findTransformECC`` with an
+affine model (a flatbed's axes are not equally scaled, research note 1.3, so a rigid model leaves
+pixels of error after a 90-degree turn); for colour scans without a carrier, ECC is tried on the
+gradient magnitude of the chromaticity as well and the feature that matches better is kept;
+(4) optionally a smooth non-rigid residual, fitted on **chromaticity** (never luminance: shading
+would be read as motion) and cross-checked on gradient magnitude; (5) quality figures, a
+:class:`~btf_core.errors.BTFValueError` naming them when they say the result cannot be trusted.
+
+Measured on the synthetic scanner (:mod:`btf_core.synth.scanner`, 150-200 dpi, 20-22 mm samples;
+RMS over the material of the mapping error against the known transforms): 0.01-0.04 px with the
+carrier, 0.02-0.07 px without it (leather, wallpaper, wood; 0.1-0.3 px when the scan is rendered
+without anti-aliasing), 0.15-0.25 px with the default 0.2 mm warp and the flow on wallpaper; on
+leather the flow is rejected (its chromaticity moves with the light) and the warp stays, ~1 px.
+A 2688 x 2688 scan (50 mm at 1200 dpi) registers in about 5 s without the carrier (0.06-0.09 px;
+1.8 s and 0.3 px with ``max_ecc_side=1400``) and in about 2 s with it (0.01-0.02 px), on two cores.
+
+Conventions
+-----------
+Pixel ``(x, y)`` = (column, row), pixel centres at integer coordinates (as in OpenCV, scipy and
+:mod:`btf_core.synth.scanner`). :attr:`Registration.matrix` maps a *reference* pixel to a pixel of
+the *original* scan as it was passed in (not rotated, not mirrored)::
+
+    [x_s, y_s] = matrix @ [x_r + flow[y_r, x_r, 0], y_r + flow[y_r, x_r, 1], 1]
+
+so resampling a scan into the reference frame is sampling it at those positions
+(:func:`warp`). ``rotation_k`` and ``mirrored`` only describe the coarse turn that the matrix
+contains: ``np.rot90(np.fliplr(scan) if mirrored else scan, rotation_k)`` is the scan roughly in
+the reference orientation. For scan k of the usual series (sample turned k x 90 degrees
+clockwise, content counter-clockwise) ``rotation_k == (-k) % 4``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from ..errors import BTFCancelled, BTFValueError
+
+__all__ = ["Registration", "find_rotation", "register", "warp", "detect_fiducial", "rotation_matrix",
+           "MIN_CORRELATION", "MAX_RESIDUAL_PX",
+           "MAX_RESIDUAL_GRADIENT_PX"]
+
+#: Default lowest acceptable :attr:`Registration.correlation`. Scans of the same sample measured
+#: 0.78-1.0 on the synthetic families, different samples of one family and size -0.2-0.34.
+MIN_CORRELATION = 0.6
+#: Default largest acceptable :attr:`Registration.residual_px` on the printed carrier, pixels.
+MAX_RESIDUAL_PX = 0.3
+#: The same without a carrier, where local shifts of gradient magnitude also carry the shading's bias.
+MAX_RESIDUAL_GRADIENT_PX = 1.0
+
+# Longest side of the images on which the 90-degree turn is searched: a few hundred pixels keep the
+# sample's texture recognisable while 8 candidates cost a few milliseconds.
+_ROTATION_SIDE = 256
+# Pixels at the image border that ECC ignores (reach of the Gaussian and Sobel filters).
+_FEATURE_BORDER = 4
+# Longest side of the coarsest ECC level: large enough that the outline and the print pattern
+# dominate, small enough that the coarse translation (+- 1 px there) is inside ECC's basin.
+_COARSE_SIDE = 160
+# Longest side of the finest ECC level on the printed carrier: its cells are large and flat, so
+# half resolution of a 2568 px scan already gave 0.014-0.019 px (0.009 px at full resolution, at
+# 8 times the cost).
+_FIDUCIAL_SIDE = 1400
+# ECC iterations at full resolution (started from the level above).
+_FINEST_ITERATIONS = 4
+# Longest side of the level on which detect_fiducial looks at window statistics and topology.
+_FIDUCIAL_DETECT_SIDE = 640
+# Fewest separate dark cells, and light ones, that a printed carrier must show.
+_FIDUCIAL_MIN_CELLS = 12
+# Longest side at which the non-rigid flow is fitted: it is smooth, so a coarse level suffices.
+_FLOW_SIDE = 600
+# Longest side of the level on which Registration.correlation is measured.
+_CORRELATION_SIDE = 200
+# Membrane penalty of the flow grid, relative to the data term.
+_FLOW_LAMBDA = 0.1
+#: Largest accepted RMS disagreement between the chromaticity flow and its gradient cross-check,
+#: pixels (measured at 150-200 dpi: 0.2-1.03 px on cloth and wallpaper, 2.0-3.0 px on leather,
+#: whose chromaticity moves with the light; scale it with the resolution).
+MAX_FLOW_DISAGREEMENT_PX = 1.5
+
+
+# ----------------------------------------------------------------------------------------------
+# result
+
+
+@dataclass(eq=False)
+class Registration:
+    """How one scan maps onto the reference scan.
+
+    Attributes
+    ----------
+    rotation_k : int
+        ``np.rot90(img, rotation_k)`` (after ``np.fliplr`` when ``mirrored``) brings the scan near
+        the reference orientation; ``(-k) % 4`` for a sample turned k x 90 degrees clockwise.
+    mirrored : bool
+        The scan is a mirror image of the reference (its matrix has a negative determinant).
+    matrix : (2, 3) float64 ndarray
+        Reference pixel ``(x, y, 1)`` -> pixel of the original (unrotated) scan.
+    flow : (H_ref, W_ref, 2) float32 ndarray or None
+        Non-rigid residual displacement ``(dx, dy)`` in reference pixels, added to the reference
+        position before ``matrix``. Meaningful over the material only (extended smoothly beyond
+        it); zero on a detected carrier, which is rigid.
+    method : str
+        ``"fiducial"`` (masked ECC on the printed carrier) or ``"gradient-ecc"`` (ECC on gradient
+        magnitude), with ``"+flow"`` appended when ``flow`` is set.
+    residual_px : float
+        Local misfit, reference pixels: RMS over the four corner boxes of the image of the
+        translation that ECC finds in that box alone between the reference and the aligned scan
+        (on the carrier's grey values, or on grey gradient magnitude). Noise of that estimate is
+        included (it read 0.03-0.3 px where the true error was 0.01-0.07 px): an upper-side estimate.
+    correlation : float
+        Pearson correlation of the aligned grey values, smoothed over 2 px of a level of at most
+        200 px (1 % of the image's side), over the interior of the sample (lid, outline and
+        carrier left out), in [-1, 1]. The same sample measured 0.74-1.0, a different sample of
+        the same family and size -0.4-0.4. (Gradient
+        magnitude over the whole overlap is in ``details["gradient_correlation_overlap"]``; it is
+        dominated by the outline and scored 0.96 for two different leather samples.)
+    details : dict
+        Diagnostics: rotation scores and margin, ECC levels and correlation coefficients, the ECC
+        feature, scale (singular values of the affine), flow statistics or why the flow was
+        rejected, the figures line used in error messages, cumulative timings per step.
+    """
+
+    rotation_k: int
+    mirrored: bool
+    matrix: np.ndarray
+    flow: np.ndarray | None
+    method: str
+    residual_px: float
+    correlation: float
+    details: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        """Plain-Python summary (``json.dumps`` works on it); the flow field is summarised, not stored.
+
+        Examples
+        --------
+        >>> r = Registration(0, False, np.eye(2, 3), None, "fiducial", 0.03, 0.9)
+        >>> r.to_json()["matrix"]
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+        """
+        flow = None
+        if self.flow is not None:
+            mag = np.hypot(self.flow[..., 0], self.flow[..., 1])
+            flow = {"shape": list(self.flow.shape), "max_px": float(mag.max()),
+                    "rms_px": float(np.sqrt(np.mean(mag ** 2)))}
+        return {"rotation_k": int(self.rotation_k), "mirrored": bool(self.mirrored),
+                "matrix": np.asarray(self.matrix, dtype=float).tolist(),
+                "matrix_meaning": "reference pixel (x, y, 1) [+ flow] -> pixel of the original scan; "
+                                  "x = column, y = row, pixel centres at integers",
+                "flow": flow, "method": self.method, "residual_px": float(self.residual_px),
+                "correlation": float(self.correlation), "details": _plain(self.details)}
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+
+
+def _check_image(name: str, img, owner: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise BTFValueError(f"{owner}: {name} of shape {a.shape}; expected (H, W) or (H, W, 3)")
+    if min(a.shape[:2]) < 16:
+        raise BTFValueError(f"{owner}: {name} of shape {a.shape}; expected at least 16 x 16 pixels")
+    if a.dtype.kind not in "fui" or a.dtype == np.bool_:
+        raise BTFValueError(f"{owner}: {name} of dtype {a.dtype}; expected a numeric image")
+    a = a.astype(np.float32, copy=False)
+    if not np.isfinite(a).all():
+        raise BTFValueError(f"{owner}: {name} contains NaN or infinite values; expected finite values")
+    return a
+
+
+def _grey(a: np.ndarray) -> np.ndarray:
+    if a.ndim == 2:
+        return a
+    return cv2.cvtColor(a, cv2.COLOR_RGB2GRAY) if a.dtype == np.float32 else a.mean(axis=2, dtype=np.float32)
+
+
+def _gradmag(grey: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    g = cv2.GaussianBlur(grey, (0, 0), sigma) if sigma > 0 else grey
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return cv2.magnitude(gx, gy)
+
+
+def _resize(a: np.ndarray, size_wh) -> np.ndarray:
+    w, h = int(size_wh[0]), int(size_wh[1])
+    if (w, h) == (a.shape[1], a.shape[0]):
+        return a
+    return cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _level_size(shape, factor: float):
+    h, w = shape[:2]
+    return max(1, int(round(w / factor))), max(1, int(round(h / factor)))
+
+
+def _to_level(shape_full, size_wh):
+    """3x3 mapping full-resolution pixel -> pixel of the image resized to ``size_wh``
+    (cv2.resize aligns pixel edges: x_l = (x + 0.5) / s - 0.5)."""
+    sx, sy = shape_full[1] / size_wh[0], shape_full[0] / size_wh[1]
+    return np.array([[1 / sx, 0, 0.5 / sx - 0.5], [0, 1 / sy, 0.5 / sy - 0.5], [0, 0, 1]])
+
+
+def _h(m) -> np.ndarray:
+    m = np.asarray(m, dtype=np.float64)
+    return m if m.shape == (3, 3) else np.vstack([m, [0, 0, 1]])
+
+
+def rotation_matrix(shape, rotation_k: int, mirrored: bool = False) -> np.ndarray:
+    """3x3 mapping pixel of ``np.rot90(np.fliplr(a) if mirrored else a, rotation_k)`` -> pixel of ``a``.
+
+    Parameters
+    ----------
+    shape : tuple
+        ``a.shape`` (only the first two entries are used).
+    rotation_k : int
+        As in ``np.rot90`` (counter-clockwise quarter turns); any integer.
+    mirrored : bool
+
+    Examples
+    --------
+    >>> a = np.arange(12).reshape(3, 4)
+    >>> m = rotation_matrix(a.shape, 1, True)
+    >>> b = np.rot90(np.fliplr(a), 1)
+    >>> x, y = 2, 3                                 # a pixel of b
+    >>> xa, ya, _ = (m @ [x, y, 1]).astype(int)
+    >>> bool(b[y, x] == a[ya, xa])
+    True
+    """
+    h, w = int(shape[0]), int(shape[1])
+    m = np.eye(3)
+    if mirrored:
+        m = np.array([[-1.0, 0, w - 1], [0, 1, 0], [0, 0, 1]])
+    for _ in range(int(rotation_k) % 4):
+        # np.rot90 once: out[r, c] = in[c, w - 1 - r] for an input of width w.
+        m = m @ np.array([[0.0, -1, w - 1], [1, 0, 0], [0, 0, 1]])
+        h, w = w, h
+    return m
+
+
+def _orient(a: np.ndarray, k: int, mirrored: bool) -> np.ndarray:
+    return np.ascontiguousarray(np.rot90(np.fliplr(a) if mirrored else a, k))
+
+
+def _poll(cancel, what="register"):
+    if cancel is not None and cancel():
+        raise BTFCancelled(f"{what} cancelled")
+
+
+def _pearson(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    if mask is not None:
+        a, b = a[mask], b[mask]
+    a = a.astype(np.float64).ravel()
+    b = b.astype(np.float64).ravel()
+    if a.size < 16:
+        return float("nan")
+    a -= a.mean()
+    b -= b.mean()
+    d = math.sqrt(float(a @ a) * float(b @ b))
+    return float(a @ b / d) if d > 0 else 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# phase correlation
+
+
+def _phase_shift(a: np.ndarray, b: np.ndarray):
+    """Translation ``t = (dx, dy)`` with ``a(p) ~ b(p + t)``, and the peak height.
+
+    Both images are mean-removed and Hann-windowed over their own extent, then zero-padded to a
+    common size: without the window the image borders dominate the spectrum and the peak locks to
+    zero shift on one axis (research note 2.3).
+    """
+    hh = max(a.shape[0], b.shape[0])
+    ww = max(a.shape[1], b.shape[1])
+    fh, fw = cv2.getOptimalDFTSize(hh), cv2.getOptimalDFTSize(ww)
+    spec = []
+    for im in (a, b):
+        win = cv2.createHanningWindow((im.shape[1], im.shape[0]), cv2.CV_32F)
+        x = im.astype(np.float32)
+        x = (x - float((x * win).sum() / win.sum())) * win
+        spec.append(np.fft.rfft2(x, s=(fh, fw)))
+    cross = spec[0] * np.conj(spec[1])
+    cross /= np.abs(cross) + 1e-12 * np.abs(cross).max()
+    r = np.fft.irfft2(cross, s=(fh, fw))
+    # A little smoothing makes the peak of phase-only correlation robust to texture noise.
+    r = ndimage.gaussian_filter(r, 1.0, mode="wrap")
+    iy, ix = np.unravel_index(int(np.argmax(r)), r.shape)
+    peak = float(r[iy, ix])
+
+    def sub(v_m, v0, v_p):
+        den = v_m - 2 * v0 + v_p
+        return 0.0 if den >= 0 else 0.5 * (v_m - v_p) / den
+
+    dy = iy + sub(r[(iy - 1) % fh, ix], r[iy, ix], r[(iy + 1) % fh, ix])
+    dx = ix + sub(r[iy, (ix - 1) % fw], r[iy, ix], r[iy, (ix + 1) % fw])
+    dy = dy - fh if dy > fh / 2 else dy
+    dx = dx - fw if dx > fw / 2 else dx
+    # The peak sits at d where a(p) ~ b(p - d).
+    return (-dx, -dy), peak
+
+
+# ----------------------------------------------------------------------------------------------
+# rotation search
+
+
+def _rotation_candidates(g_ref, g_img, allow_mirror, interior=None):
+    """Score every quarter turn (and mirror) of ``g_img`` against ``g_ref``, best first.
+
+    Each candidate's translation comes from phase correlation, refined by a Euclidean ECC at this
+    level: two scans can differ by 3 degrees (1.5 each), which at the periphery of a fine print is
+    several pixels and cost the right turn half its NCC (0.36 against 0.94 measured). The score is
+    the NCC over ``interior`` (the sample away from its outline): over the whole overlap a square
+    outline matches in every turn, and ECC refined a wrong turn of leather to 0.915, the right one
+    to 0.911; over the interior they scored 0.1 and 0.9.
+    """
+    h, w = g_ref.shape
+    interior = np.ones((h, w), bool) if interior is None else interior
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-5)
+    out = []
+    for mirrored in ((False, True) if allow_mirror else (False,)):
+        for k in range(4):
+            cand = _orient(g_img, k, mirrored)
+            t, peak = _phase_shift(g_ref, cand)
+            m = np.array([[1.0, 0, t[0]], [0, 1, t[1]]])
+            try:
+                _, me = cv2.findTransformECC(g_ref, cand, m.astype(np.float32), cv2.MOTION_EUCLIDEAN, crit, None, 3)
+                # Only a small turn: ECC could otherwise slide towards another quarter turn.
+                if (np.all(np.isfinite(me)) and abs(math.degrees(math.atan2(me[1, 0], me[0, 0]))) < 8.0
+                        and math.hypot(me[0, 2] - t[0], me[1, 2] - t[1]) < 0.1 * max(h, w)):
+                    m = me.astype(np.float64)
+            except cv2.error:
+                pass
+            aligned = cv2.warpAffine(cand, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+            valid = cv2.warpAffine(np.ones(cand.shape, np.uint8), m, (w, h),
+                                   flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP).astype(bool)
+            frac = float(valid.mean())
+            sel = valid & interior
+            ncc = _pearson(g_ref, aligned, sel) if sel.sum() >= 64 else -1.0
+            # An overlap of a sliver can correlate by chance; weight the score by how much overlaps.
+            score = ncc * min(1.0, frac / 0.5)
+            out.append({"k": k, "mirrored": mirrored, "matrix": m, "peak": peak, "ncc": ncc,
+                        "overlap": frac, "score": float(score)})
+    out.sort(key=lambda c: -c["score"])
+    return out
+
+
+def _local_contrast(grey: np.ndarray, sigma: float = 8.0) -> np.ndarray:
+    """Grey values with the local mean removed and divided by the local standard deviation.
+
+    Zero local mean matters: gradient magnitude is high all over a textured sample and near zero
+    on the lid, so its correlation rewards the sample's *outline*, which matches in every quarter
+    turn of a square sample (measured: a wrong turn of leather scored 0.90, the right one 0.78).
+    At this coarse scale the lamp's shading is largely averaged out and the albedo pattern stays.
+    """
+    b = cv2.GaussianBlur(grey, (0, 0), 1.0)
+    d = b - cv2.GaussianBlur(b, (0, 0), sigma)
+    s = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma))
+    eps = 0.1 * float(np.percentile(s, 90)) + 1e-6
+    return d / (s + eps)
+
+
+def _rotation_level(ref_grey, img_grey, side=_ROTATION_SIDE):
+    """Local-contrast images of both scans at one common level, the reference's interior mask
+    there, and the two level sizes."""
+    # One scale factor for both, so that the two downsampled images keep the same pixel pitch.
+    factor = max(1.0, max(ref_grey.shape) / side)
+    sr, si = _level_size(ref_grey.shape, factor), _level_size(img_grey.shape, factor)
+    ref_l = _resize(ref_grey, sr)
+    interior = _sample_interior(ref_l)
+    if interior.mean() < 0.05:
+        interior = None
+    return _local_contrast(ref_l), _local_contrast(_resize(img_grey, si)), interior, sr, si
+
+
+def find_rotation(reference, image, *, allow_mirror: bool = False) -> tuple[int, bool, float]:
+    """Find the quarter turn (and mirror) that brings ``image`` into the orientation of ``reference``.
+
+    Every candidate ``np.rot90(np.fliplr(image) if mirrored else image, k)`` is compared with the
+    reference on downsampled (longer side at most 256 px), locally normalised grey images, whose
+    coarse albedo pattern survives the lamp's changed direction: Hann-windowed phase correlation
+    gives the translation, a Euclidean ECC refines it, and the candidate's score is the
+    normalised cross-correlation (NCC) over the sample's interior (away from its outline, which
+    matches in every turn of a square sample), scaled down when less than half of the reference
+    overlaps.
+
+    Parameters
+    ----------
+    reference, image : (H, W, 3) or (H, W) array_like
+        Scans, values about [0, 1]; sizes may differ.
+    allow_mirror : bool
+        Also try the 4 mirrored candidates.
+
+    Returns
+    -------
+    rotation_k : int in 0..3
+        For ``np.rot90``; ``(-k) % 4`` for a sample turned k x 90 degrees clockwise.
+    mirrored : bool
+    score : float
+        Score of the best candidate (1 is a perfect match; unrelated images score near 0; the
+        right turn of the synthetic samples scored 0.42-1.0, the best wrong one 0.12-0.47).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> ref = cv2.GaussianBlur(rng.random((96, 80)).astype(np.float32), (0, 0), 2)
+    >>> find_rotation(ref, np.rot90(ref, 3))[:2]
+    (1, False)
+    """
+    ref = _grey(_check_image("reference", reference, "find_rotation"))
+    img = _grey(_check_image("image", image, "find_rotation"))
+    g_ref, g_img, interior, _, _ = _rotation_level(ref, img)
+    best = _rotation_candidates(g_ref, g_img, allow_mirror, interior)[0]
+    return best["k"], best["mirrored"], float(best["score"])
+
+
+# ----------------------------------------------------------------------------------------------
+# fiducial detection
+
+
+def detect_fiducial(image, *, window_px: int | None = None) -> np.ndarray | None:
+    """Find the printed carrier (a flat black/white cell pattern framing the sample).
+
+    A pixel belongs to the print where, in a window around it, both near-black and near-white
+    neutral pixels are common and little else is (a binary print has few intermediate values),
+    and the largest such region must frame something: it has to enclose a hole (the sample) of
+    at least 5 % of its filled area. Materials with a fine black-and-white texture of their own
+    could pass the first test but rarely form a frame around the rest of the scan.
+
+    Parameters
+    ----------
+    image : (H, W, 3) or (H, W) array_like
+        A raw scan, values about [0, 1].
+    window_px : int, optional
+        Side of the statistics window; default ``max(9, min(H, W) // 24)`` (a few print cells at
+        the usual sample/carrier proportions).
+
+    Returns
+    -------
+    (H, W) bool ndarray or None
+        True on the printed band (not on the plain strip next to the sample), or None.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(1)
+    >>> img = np.full((200, 200), 0.9, np.float32)
+    >>> cells = rng.random((30, 30)) < 0.5
+    >>> img[20:180, 20:180] = np.where(np.kron(cells, np.ones((6, 6)))[:160, :160], 0.15, 0.8)
+    >>> img[60:140, 60:140] = 0.45                   # the sample
+    >>> m = detect_fiducial(img)
+    >>> bool(m[30, 100]), bool(m[100, 100]), bool(m[5, 5])
+    (True, False, False)
+    """
+    return _detect_fiducial(_check_image("image", image, "detect_fiducial"), window_px)
+
+
+def _detect_fiducial(a: np.ndarray, window_px=None):
+    h, w = a.shape[:2]
+    win = int(window_px) if window_px is not None else max(9, min(h, w) // 24)
+    if win < 3:
+        raise BTFValueError(f"detect_fiducial: window_px = {window_px}; expected >= 3")
+    # Classify pixels on a level of at most _FIDUCIAL_SIDE px: print cells stay many pixels wide
+    # there (17 px for 0.75 mm cells of a 1200 dpi scan), and full-size arrays cost memory passes.
+    a = _resize(a, _level_size(a.shape, max(1.0, max(h, w) / _FIDUCIAL_SIDE)))
+    grey = _grey(a)
+    if a.ndim == 3:
+        r, g, b = cv2.split(a)
+        spread = cv2.max(cv2.max(r, g), b) - cv2.min(cv2.min(r, g), b)
+        neutral = (spread < 0.12 + 0.1 * grey).view(np.uint8)
+    else:
+        neutral = np.ones(grey.shape, np.uint8)
+    dark = cv2.multiply(neutral, (grey < 0.33).view(np.uint8), dtype=cv2.CV_32F)
+    light = cv2.multiply(neutral, (grey > 0.55).view(np.uint8), dtype=cv2.CV_32F)
+    # The window statistics and the topology run on a coarser level still (a few hundred px).
+    factor = max(1.0, max(h, w) / _FIDUCIAL_DETECT_SIDE)
+    size = _level_size((h, w), factor)
+    win_l = max(3, int(round(win / factor)))
+    f_dark = cv2.blur(_resize(dark, size), (win_l, win_l))
+    f_light = cv2.blur(_resize(light, size), (win_l, win_l))
+    f_mid = 1.0 - f_dark - f_light
+    printed = (f_dark > 0.12) & (f_light > 0.12) & (f_mid < 0.35)
+    if printed.mean() < 0.02:
+        return None
+    printed = ndimage.binary_closing(printed, structure=np.ones((3, 3)), iterations=max(1, win_l // 4),
+                                     border_value=0)
+    lab, n = ndimage.label(printed)
+    if n == 0:
+        return None
+    sizes = np.bincount(lab.ravel())[1:]
+    comp = lab == (1 + int(np.argmax(sizes)))
+    if comp.sum() < 0.03 * comp.size:
+        return None
+    filled = ndimage.binary_fill_holes(comp)
+    holes, nh = ndimage.label(filled & ~comp)
+    if nh == 0:
+        return None
+    hole_area = np.bincount(holes.ravel())[1:].max()
+    if hole_area < 0.05 * filled.sum():
+        return None
+    # A print has many separate dark cells and many separate light ones; the band along a dark
+    # sample's outline on a light lid (which passes the tests above for grey input) has one light
+    # piece, the lid.
+    for phase in (dark, light):
+        cells, nc = ndimage.label((_resize(phase, size) > 0.5) & comp)
+        if nc < _FIDUCIAL_MIN_CELLS or np.sum(np.bincount(cells.ravel())[1:] >= 2) < _FIDUCIAL_MIN_CELLS:
+            return None
+    # Only the print itself: windows straddling its edges reach into the plain strip and the lid.
+    comp = ndimage.binary_erosion(comp, iterations=max(1, win_l // 4), border_value=0)
+    if size != (w, h):
+        comp = cv2.resize(comp.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
+    return comp
+
+
+# ----------------------------------------------------------------------------------------------
+# ECC
+
+
+def _chromaticity(a: np.ndarray) -> np.ndarray:
+    """(H, W, 2) float32: r / (r + g + b) and b / (r + g + b); independent of the shading's strength."""
+    s = a.sum(axis=2, keepdims=True)
+    return (a[..., (0, 2)] / np.maximum(s, 1e-3)).astype(np.float32)
+
+
+def _feature(a: np.ndarray, kind: str) -> np.ndarray:
+    """Single-channel float32 image that ECC matches.
+
+    "intensity": grey values (flat print only); "gradient": gradient magnitude of grey;
+    "chroma-gradient": gradient magnitude of the chromaticity, which follows albedo edges only
+    and is blind to shading, but is noise where the material has little colour contrast.
+    """
+    if kind == "intensity":
+        return _grey(a)
+    if kind == "gradient":
+        return _gradmag(_grey(a), 1.0)
+    if kind == "chroma-gradient":
+        c = _chromaticity(a)
+        return cv2.magnitude(_gradmag(np.ascontiguousarray(c[..., 0]), 1.0),
+                             _gradmag(np.ascontiguousarray(c[..., 1]), 1.0))
+    raise AssertionError(kind)
+
+
+def _ecc_levels(shape, finest_side=None, coarse_side=_COARSE_SIDE):
+    """Downsampling factors, coarse to fine: powers of two from a level whose longer side is
+    about ``coarse_side`` down to 1, or to the first level with a side of at most ``finest_side``."""
+    side = max(shape[:2])
+    n = max(0, int(math.floor(math.log2(side / coarse_side))))
+    finest = 0 if finest_side is None or side <= finest_side else int(math.ceil(math.log2(side / finest_side)))
+    return [2.0 ** i for i in range(n, min(finest, n) - 1, -1)]
+
+
+def _level_mask(sr, sc, m_l, ref_mask, cand_mask, border=_FEATURE_BORDER):
+    """ECC's input mask at one level: the candidate's mask, the reference's carried into the
+    candidate's frame, both without a ``border`` of pixels where the feature filters reflected
+    the image edge (two crops of one texture then differ there; left in, they biased the scale
+    of a 160 px test by 0.07 %)."""
+    mask_l = np.zeros((sc[1], sc[0]), np.uint8)
+    mask_l[border:-border, border:-border] = 1
+    if cand_mask is not None:
+        mask_l &= (_resize(cand_mask.astype(np.float32), sc) > 0.99).astype(np.uint8)
+    rm = np.zeros((sr[1], sr[0]), np.uint8)
+    rm[border:-border, border:-border] = 1
+    if ref_mask is not None:
+        rm &= (_resize(ref_mask.astype(np.float32), sr) > 0.99).astype(np.uint8)
+    # ECC (OpenCV 4) masks only its input image: carry the reference's mask into the
+    # candidate's frame with the current estimate.
+    mask_l &= cv2.warpAffine(rm, m_l[:2], sc, flags=cv2.INTER_NEAREST, borderValue=0)
+    return mask_l
+
+
+def _ecc_level(ref_img, cand_img, m, factor, kind, ref_mask, cand_mask, iterations, motion=cv2.MOTION_AFFINE):
+    """One ECC run at 1/factor resolution. ``m``: 3x3 full-resolution reference -> candidate.
+    Returns the refined full-resolution matrix and ECC's correlation coefficient."""
+    sr, sc = _level_size(ref_img.shape, factor), _level_size(cand_img.shape, factor)
+    lr, lc = _to_level(ref_img.shape, sr), _to_level(cand_img.shape, sc)
+    ref_l, cand_l = _feature(_resize(ref_img, sr), kind), _feature(_resize(cand_img, sc), kind)
+    m_l = lc @ m @ np.linalg.inv(lr)
+    mask_l = _level_mask(sr, sc, m_l, ref_mask, cand_mask)
+    if mask_l.sum() < 64:
+        raise BTFValueError(f"register: only {int(mask_l.sum())} usable pixels at ECC level 1/{factor:g}; "
+                            f"the mask or the overlap is too small")
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iterations), 1e-6 if factor > 1 else 1e-5)
+    try:
+        # Gradient features are already smoothed; the print's grey values get ECC's own 5 x 5.
+        cc, w2 = cv2.findTransformECC(ref_l, cand_l, m_l[:2].astype(np.float32), motion, crit,
+                                      mask_l, 5 if kind == "intensity" else 3)
+    except cv2.error as exc:
+        raise BTFValueError(f"register: ECC did not converge at level 1/{factor:g} ({kind}, "
+                            f"{sr[0]}x{sr[1]} px): {str(exc).strip().splitlines()[-1]}") from None
+    return np.linalg.inv(lc) @ _h(w2) @ lr, float(cc)
+
+
+def _ecc_pyramid(ref_img, cand_img, m0, *, kind, levels, ref_mask=None, cand_mask=None, cancel=None,
+                 finest_iterations=_FINEST_ITERATIONS):
+    """Coarse-to-fine affine ECC from ``m0`` (3x3 reference -> candidate pixel, full resolution)
+    over the downsampling factors ``levels``. Returns the matrix and ECC's cc per level."""
+    m = _h(m0)
+    ccs = []
+    for li, factor in enumerate(levels):
+        _poll(cancel)
+        # From the level above, full resolution converges in a few steps (measured: the error at
+        # 2688 px was the same after 5 and 20), and each step there costs ~0.3 s.
+        iters = finest_iterations if (li > 0 and li == len(levels) - 1 and factor == 1.0) else 60
+        m, cc = _ecc_level(ref_img, cand_img, m, factor, kind, ref_mask, cand_mask, iters)
+        ccs.append(cc)
+    return m, ccs
+
+
+# ----------------------------------------------------------------------------------------------
+# quality figures
+
+
+def _sample_interior(grey: np.ndarray, exclude=None, margin: int = 10) -> np.ndarray:
+    """Pixels inside the sample, at least ``margin`` pixels away from its outline.
+
+    The lid is flat, so a gradient-magnitude correlation over the whole overlap mostly measures
+    that the *outline* matches: two different leather samples of one size scored 0.96, the same
+    sample 0.95. The sample is the region enclosed by the image's strongest edges (over 30 % of
+    the 99.5th percentile of gradient magnitude: the outline against the lid, which a texture
+    threshold could not separate from a narrow lid); ``exclude`` (a carrier) is removed first,
+    so that the material's own outline against the carrier's plain strip is the one enclosing.
+    Without a closed outline (a sample larger than the scan) the whole image is used. The
+    margin keeps the correlation's 2 px smoothing of the outline's step away; the largest
+    remaining piece is returned.
+    """
+    gm = _gradmag(grey, 1.0)
+    keep = np.ones(grey.shape, bool) if exclude is None else ~exclude
+    if keep.sum() < 64:
+        return np.zeros(grey.shape, bool)
+    strong = (gm > 0.3 * float(np.percentile(gm[keep], 99.5))) & keep
+    region = ndimage.binary_fill_holes(cv2.morphologyEx(strong.astype(np.uint8), cv2.MORPH_CLOSE,
+                                                        np.ones((5, 5), np.uint8)))
+    if region.mean() < 0.05:
+        region = np.ones(grey.shape, bool)
+    region &= keep
+    # Outside the image counts as "not sample": a sample touching the border is not interior there.
+    inner = cv2.erode(region.astype(np.uint8), np.ones((2 * margin + 1, 2 * margin + 1), np.uint8),
+                      borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    lab, n = ndimage.label(inner)
+    if n > 1:
+        inner = lab == 1 + int(np.argmax(np.bincount(lab.ravel())[1:]))
+    return inner
+
+
+def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELATION_SIDE):
+    """Pearson correlation of the aligned scans' grey values, smoothed over 2 px of a level whose
+    longer side is at most ``side``, over the textured interior of the sample (outline, lid and
+    carrier left out). Returns (correlation, number of pixels).
+
+    Smoothed grey values are the figure that separates "same sample" from "different sample":
+    measured on leather, wallpaper and wood at 150-300 dpi 0.74-1.0 for the same sample (also
+    under opposite lamps, also 1 px off under a warp), -0.4-0.4 for different samples of one
+    family and size, where gradient magnitude over the overlap scored 0.96 (the outline matches)
+    and gradient magnitude over the interior only 0.13 / -0.26 for the *same* leather (its
+    groove walls swap light and shadow). Smoothing over 1 % of the image's side keeps that
+    figure independent of the resolution (2 px at full resolution gave 0.4 for the same leather
+    at 300 dpi). With no usable interior (tiny images) the whole overlap is used.
+    """
+    factor = max(1.0, max(ref_grey.shape) / side)
+    size = _level_size(ref_grey.shape, factor)
+    a = _resize(ref_grey, size)
+    b = _resize(warped_grey, size)
+    v = _resize(valid.astype(np.float32), size) > 0.99
+    exclude = None
+    if carrier is not None:
+        exclude = cv2.dilate((_resize(carrier.astype(np.float32), size) > 0.01).astype(np.uint8),
+                             np.ones((5, 5), np.uint8)).astype(bool)
+    m = _sample_interior(a, exclude) & v
+    if m.sum() < 256:
+        m = v
+        if exclude is not None:
+            m &= ~exclude
+    if m.sum() < 64:
+        return float("nan"), int(m.sum())
+    a, b = cv2.GaussianBlur(a, (0, 0), 2.0), cv2.GaussianBlur(b, (0, 0), 2.0)
+    return _pearson(a, b, m), int(m.sum())
+
+
+def _split_residual(ref_img, warped_img, kind, ref_mask, valid, factor=1.0, iterations=10, frac=0.35):
+    """Local misfit left by the registration, reference pixels: RMS over the four corner boxes
+    (``frac`` of each side) of the translation that a translation-only ECC on that box alone
+    finds between the reference and the scan already resampled into its frame.
+
+    Returns (rms, number of boxes used). Where the mapping is right, each box's translation is
+    estimator noise, and an affine misfit is largest at the corners. Each corner box holds a
+    corner of a sample that fills most of the scan, so its own outline anchors it as it anchors
+    the whole fit; boxes of pure interior would instead report how far the lamp's shading
+    displaces the texture (measured on 1200 dpi leather: 0.5-2 px on gradient magnitude, 3 px
+    on chromaticity, with the registration itself 0.08 px off).
+    """
+    h, w = ref_img.shape[:2]
+    base = valid if ref_mask is None else (valid & ref_mask)
+    bw, bh = int(round(frac * w)), int(round(frac * h))
+    errs = []
+    for y0 in (0, h - bh):
+        for x0 in (0, w - bw):
+            sl = (slice(y0, y0 + bh), slice(x0, x0 + bw))
+            q = base[sl]
+            if q.sum() < 0.1 * q.size or min(q.shape) < 16 * factor:
+                continue
+            try:
+                m_q, _ = _ecc_level(ref_img[sl], warped_img[sl], np.eye(3), factor, kind, q, valid[sl],
+                                    iterations, cv2.MOTION_TRANSLATION)
+            except BTFValueError:
+                continue
+            errs.append(float(m_q[0, 2] ** 2 + m_q[1, 2] ** 2))
+    if not errs:
+        return float("nan"), 0
+    return float(np.sqrt(np.mean(errs))), len(errs)
+
+
+# ----------------------------------------------------------------------------------------------
+# non-rigid residual
+
+
+def _grid_flow(ref_ch, wrp_ch, region, spacing, lam, iterations=8):
+    """Smooth displacement ``f`` with ``ref(p) ~ wrp(p + f(p))`` over ``region``, by Gauss-Newton.
+
+    ``f`` is bilinear between the nodes of a grid of about ``spacing`` pixels, with a membrane
+    penalty ``lam`` (relative to the mean data curvature) on differences of neighbouring nodes.
+    Fitting all nodes jointly solves the aperture problem of local flow (an edge only tells
+    the displacement across it; DIS on a striped wallpaper left the along-stripe component
+    at random, measured 2 px RMS error) and fills texture-free places from their neighbours.
+    Cauchy weights on the residual reduce highlights and shadows that do not move with the material.
+
+    Parameters
+    ----------
+    ref_ch, wrp_ch : (h, w, C) float32
+    region : (h, w) bool
+    spacing : float, pixels
+    lam : float
+
+    Returns
+    -------
+    (h, w, 2) float32 flow, and the number of iterations run.
+    """
+    h, w, nch = ref_ch.shape
+    nx = max(2, int(math.ceil((w - 1) / spacing)) + 1)
+    ny = max(2, int(math.ceil((h - 1) / spacing)) + 1)
+    sx, sy = (w - 1) / (nx - 1), (h - 1) / (ny - 1)
+    n = nx * ny
+    ys, xs = np.nonzero(region)
+    gx, gy = xs / sx, ys / sy
+    ix, iy = np.minimum(gx.astype(np.int64), nx - 2), np.minimum(gy.astype(np.int64), ny - 2)
+    fx, fy = gx - ix, gy - iy
+    nodes = np.stack([iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], 1)
+    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    # Membrane penalty: the graph Laplacian of the node grid.
+    idx = np.arange(n).reshape(ny, nx)
+    lap = np.zeros((n, n))
+    for a, b in ((idx[:, :-1], idx[:, 1:]), (idx[:-1], idx[1:])):
+        a, b = a.ravel(), b.ravel()
+        np.add.at(lap, (a, a), 1.0)
+        np.add.at(lap, (b, b), 1.0)
+        np.add.at(lap, (a, b), -1.0)
+        np.add.at(lap, (b, a), -1.0)
+    big_lap = np.kron(np.eye(2), lap)
+    p = np.zeros(2 * n)
+    xg, yg = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    node_x, node_y = xg / np.float32(sx), yg / np.float32(sy)
+    it = 0
+    for it in range(1, iterations + 1):
+        fxv = (wts * p[:n][nodes]).sum(1)
+        fyv = (wts * p[n:][nodes]).sum(1)
+        mx, my = xg.copy(), yg.copy()
+        mx[ys, xs] += fxv.astype(np.float32)
+        my[ys, xs] += fyv.astype(np.float32)
+        gxx = np.zeros(len(xs))
+        gxy = np.zeros(len(xs))
+        gyy = np.zeros(len(xs))
+        bx = np.zeros(len(xs))
+        by = np.zeros(len(xs))
+        for c in range(nch):
+            wc = cv2.remap(np.ascontiguousarray(wrp_ch[..., c]), mx, my, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+            dx = cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+            dy = cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+            r = wc[ys, xs].astype(np.float64) - ref_ch[ys, xs, c]
+            scale = 1.4826 * float(np.median(np.abs(r))) + 1e-9
+            rw = 1.0 / (1.0 + (r / (3.0 * scale)) ** 2)
+            gxx += rw * dx * dx
+            gxy += rw * dx * dy
+            gyy += rw * dy * dy
+            bx += rw * dx * r
+            by += rw * dy * r
+        hess = np.zeros((2 * n, 2 * n))
+        grad = np.zeros(2 * n)
+        for a in range(4):
+            grad[:n] += np.bincount(nodes[:, a], wts[:, a] * bx, minlength=n)
+            grad[n:] += np.bincount(nodes[:, a], wts[:, a] * by, minlength=n)
+            for b in range(4):
+                pair = nodes[:, a] * n + nodes[:, b]
+                ww = wts[:, a] * wts[:, b]
+                hess[:n, :n] += np.bincount(pair, ww * gxx, minlength=n * n).reshape(n, n)
+                hess[:n, n:] += np.bincount(pair, ww * gxy, minlength=n * n).reshape(n, n)
+                hess[n:, n:] += np.bincount(pair, ww * gyy, minlength=n * n).reshape(n, n)
+        hess[n:, :n] = hess[:n, n:].T
+        s = float(np.mean(np.diag(hess))) + 1e-12
+        a_mat = hess + lam * s * big_lap + 1e-4 * s * np.eye(2 * n)
+        delta = np.linalg.solve(a_mat, -(grad + lam * s * (big_lap @ p)))
+        p += delta
+        if float(np.abs(delta).max()) < 2e-3:
+            break
+    grid = [np.ascontiguousarray(p[i * n:(i + 1) * n].reshape(ny, nx).astype(np.float32)) for i in (0, 1)]
+    flow = np.stack([cv2.remap(g, node_x, node_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                     for g in grid], axis=-1)
+    return flow, it
+
+
+def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None):
+    """Smooth non-rigid residual ``f`` with ``ref(p) ~ warped(p + f(p))``, reference pixels.
+
+    Fitted on chromaticity (research note 2.3: flow on luminance reads the lamp's shading as
+    motion). Where the chromaticity itself changes with the light (materials of one colour with
+    highlights and coloured shadows, such as the synthetic leather: its interior chromaticity
+    appears 2 px displaced between opposite lamps) the flow would be wrong, so a second flow is
+    fitted on grey gradient magnitude as a cross-check: the two have independent shading biases,
+    and their disagreement is returned for the caller to reject the flow.
+
+    Returns
+    -------
+    flow : (H, W, 2) float32 or None
+    info : dict
+    """
+    lam = _FLOW_LAMBDA if lam is None else lam
+    max_side = _FLOW_SIDE if max_side is None else max_side
+    h, w = ref.shape[:2]
+    factor = max(1.0, max(h, w) / max_side)
+    size = _level_size(ref.shape, factor)
+    ref_l, wrp_l = _resize(ref, size), _resize(warped, size)
+    reg = _resize(region.astype(np.float32), size) > 0.99
+    if reg.sum() < 256:
+        return None, {"flow": "rejected: the material region is too small"}
+    spacing = spacing_px / factor
+    smooth = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)  # noqa: E731 (widens Gauss-Newton's basin)
+    c_ref, c_wrp = smooth(_chromaticity(ref_l)), smooth(_chromaticity(wrp_l))
+    f_c, it_c = _grid_flow(c_ref, c_wrp, reg, spacing, lam)
+    g_ref = smooth(_gradmag(_grey(ref_l), 1.0))[..., None]
+    g_wrp = smooth(_gradmag(_grey(wrp_l), 1.0))[..., None]
+    f_g, it_g = _grid_flow(g_ref, g_wrp, reg, spacing, lam)
+    disagree = float(np.sqrt(np.mean(np.sum((f_c - f_g)[reg] ** 2, axis=1)))) * factor
+    f = f_c * np.float32(factor)
+    if (w, h) != size:
+        f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)
+    mag = np.hypot(f[..., 0], f[..., 1])
+    clip = mag > max_flow_px
+    if clip.any():
+        f[clip] *= (max_flow_px / mag[clip])[:, None]
+    return f.astype(np.float32), {"flow_level_factor": factor, "flow_iterations": [it_c, it_g],
+                                  "flow_disagreement_px": disagree, "flow_clipped_fraction": float(clip.mean())}
+
+
+# ----------------------------------------------------------------------------------------------
+# resampling
+
+
+def _sample_maps(matrix, out_shape, flow=None):
+    h, w = int(out_shape[0]), int(out_shape[1])
+    m = np.asarray(matrix, dtype=np.float64)
+    xs = np.arange(w, dtype=np.float32)
+    ys = np.arange(h, dtype=np.float32)
+    gx, gy = np.meshgrid(xs, ys)
+    if flow is not None:
+        gx = gx + flow[..., 0]
+        gy = gy + flow[..., 1]
+    mx = (m[0, 0] * gx + m[0, 1] * gy + m[0, 2]).astype(np.float32)
+    my = (m[1, 0] * gx + m[1, 1] * gy + m[1, 2]).astype(np.float32)
+    return mx, my
+
+
+def warp(image, registration: Registration, out_shape, *, interpolation: str = "cubic",
+         fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Resample a scan into the reference frame.
+
+    Parameters
+    ----------
+    image : (H, W, 3) or (H, W) array_like
+        The original scan (as passed to :func:`register`, not rotated).
+    registration : Registration
+    out_shape : tuple
+        The reference's shape; only ``(H_ref, W_ref)`` are used.
+    interpolation : {"cubic", "linear"}
+        Cubic keeps more of the texture's contrast (the reference is not resampled at all);
+        linear never overshoots.
+    fill : float
+        Value outside the scan (e.g. ``np.nan``).
+
+    Returns
+    -------
+    warped : (H_ref, W_ref[, 3]) float32 ndarray
+    valid : (H_ref, W_ref) bool ndarray
+        True where the sample position lies inside the scan (pixel centres 0 .. W-1, 0 .. H-1).
+
+    Examples
+    --------
+    >>> img = np.random.default_rng(0).random((40, 50)).astype(np.float32)
+    >>> reg = Registration(0, False, np.array([[1.0, 0, 3], [0, 1, 0]]), None, "fiducial", 0, 1)
+    >>> out, valid = warp(img, reg, (40, 50))
+    >>> bool(np.allclose(out[:, :10], img[:, 3:13], atol=1e-6)), bool(valid[:, -3:].any())
+    (True, False)
+    """
+    a = _check_image("image", image, "warp")
+    if not isinstance(registration, Registration):
+        raise BTFValueError(f"warp: registration = {registration!r}; expected a Registration")
+    try:
+        h, w = int(out_shape[0]), int(out_shape[1])
+    except (TypeError, ValueError, IndexError):
+        raise BTFValueError(f"warp: out_shape = {out_shape!r}; expected (H, W[, C])") from None
+    if h < 1 or w < 1:
+        raise BTFValueError(f"warp: out_shape = {out_shape!r}; expected positive sizes")
+    interp = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}.get(interpolation)
+    if interp is None:
+        raise BTFValueError(f"warp: interpolation = {interpolation!r}; expected 'cubic' or 'linear'")
+    flow = registration.flow
+    if flow is not None and flow.shape != (h, w, 2):
+        raise BTFValueError(f"warp: registration.flow of shape {flow.shape}; expected ({h}, {w}, 2) "
+                            f"for out_shape {tuple(out_shape)}")
+    m = np.asarray(registration.matrix, dtype=np.float64)
+    mx, my = _sample_maps(m, (h, w), flow)
+    hs, ws = a.shape[:2]
+    valid = (mx >= -1e-3) & (mx <= ws - 1 + 1e-3) & (my >= -1e-3) & (my <= hs - 1 + 1e-3)
+    if flow is None:
+        out = cv2.warpAffine(a, m.astype(np.float64), (w, h), flags=interp | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REPLICATE)
+    else:
+        out = cv2.remap(a, mx, my, interp, borderMode=cv2.BORDER_REPLICATE)
+    out = out.astype(np.float32, copy=False)
+    out[~valid] = fill
+    return out, valid
+
+
+# ----------------------------------------------------------------------------------------------
+# register
+
+
+def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow_mirror: bool = False,
+             mask=None, progress=None, cancel=None, min_correlation: float = MIN_CORRELATION,
+             max_residual_px: float | None = None, flow_spacing_px: float | None = None,
+             max_flow_px: float | None = None,
+             max_flow_disagreement_px: float = MAX_FLOW_DISAGREEMENT_PX,
+             max_ecc_side: int | None = None) -> Registration:
+    """Register a scan onto the reference scan: quarter turn, affine, optional non-rigid residual.
+
+    Parameters
+    ----------
+    reference : (H_r, W_r, 3) or (H_r, W_r) array_like
+        The reference scan (usually scan 0), raw values about [0, 1].
+    image : (H, W, 3) or (H, W) array_like
+        The scan to register, same scanner and resolution (the affine absorbs small scale
+        differences, not a different dpi).
+    fiducial : {"auto", True, False}
+        Register on the printed carrier (:func:`detect_fiducial`): "auto" when both scans show
+        one, True to require it (BTFValueError when missing), False to ignore it.
+    nonrigid : bool
+        Also estimate a smooth residual flow on chromaticity over the material (colour only).
+    allow_mirror : bool
+        Accept a mirror-image scan (e.g. a sample scanned face down and turned over).
+    mask : (H_r, W_r) bool array_like, optional
+        Reference pixels that may be used (e.g. excluding a ruler or tape); passed on to ECC.
+    progress : callable ``progress(done, total)``, optional
+    cancel : callable ``cancel() -> bool``, optional
+        Polled between steps; True raises :class:`~btf_core.errors.BTFCancelled`.
+    min_correlation : float
+        Lowest acceptable :attr:`Registration.correlation`.
+    max_residual_px : float, optional
+        Largest acceptable :attr:`Registration.residual_px`, pixels; default
+        :data:`MAX_RESIDUAL_PX` for the carrier and :data:`MAX_RESIDUAL_GRADIENT_PX` without
+        one (there the estimate includes the shading's bias on local shifts).
+    flow_spacing_px : float, optional
+        Node spacing of the flow's grid, reference pixels; default 8 % of the longer side
+        (the flow is bilinear between nodes, with a smoothness penalty).
+    max_flow_px : float, optional
+        Flow magnitude limit, reference pixels; default 2 % of the longer side.
+    max_flow_disagreement_px : float
+        The flow is dropped (``flow=None``, reason in ``details["flow"]``) when the chromaticity
+        flow and its cross-check on gradient magnitude disagree by more than this, RMS pixels.
+    max_ecc_side : int, optional
+        Longest side of the finest ECC level: None runs the gradient path up to full resolution
+        and the carrier path up to 1400 px. A 2688 px scan without carrier took about 5 s at full
+        resolution (0.06-0.09 px off) and about 2.5 s with ``max_ecc_side=1400`` (0.3 px off).
+
+    Returns
+    -------
+    Registration
+
+    Raises
+    ------
+    BTFValueError
+        When ECC does not converge or the figures say the result cannot be trusted (correlation
+        below ``min_correlation``, residual above ``max_residual_px``, an implausible scale); the
+        message names the values.
+    BTFCancelled
+        When ``cancel()`` returned True.
+
+    Notes
+    -----
+    Without a carrier, ECC runs on gradient magnitude and, for colour scans, once more at full
+    resolution on the gradient magnitude of the chromaticity; the one whose ECC correlation is
+    higher is kept (the more lighting-invariant signal: chromaticity on strongly coloured
+    patterns, grey gradients on materials of one colour). Gradient magnitude is robust but not
+    immune to the lamp's change and can lock half a period off on periodic weaves (research note
+    2.3); a printed carrier fixed to the sample is the precise choice.
+
+    Examples
+    --------
+    Two views of one random texture, the second turned by 90 degrees and shifted by 3 px:
+
+    >>> rng = np.random.default_rng(0)
+    >>> big = cv2.GaussianBlur(rng.random((240, 240)).astype(np.float32), (0, 0), 2.0)
+    >>> ref = big[40:200, 40:200]
+    >>> img = np.rot90(big)[37:197, 40:200]
+    >>> reg = register(ref, img, fiducial=False)
+    >>> reg.rotation_k, np.abs(np.round(reg.matrix, 1)).tolist()      # (x, y) -> (y, 162 - x)
+    (3, [[0.0, 1.0, 0.0], [1.0, 0.0, 162.0]])
+    """
+    t0 = time.perf_counter()
+    ref = _check_image("reference", reference, "register")
+    img = _check_image("image", image, "register")
+    if fiducial not in ("auto", True, False):
+        raise BTFValueError(f"register: fiducial = {fiducial!r}; expected 'auto', True or False")
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != ref.shape[:2]:
+            raise BTFValueError(f"register: mask of shape {mask.shape}; expected {ref.shape[:2]} (the reference's)")
+        mask = mask.astype(bool)
+        if mask.sum() < 256:
+            raise BTFValueError(f"register: mask selects {int(mask.sum())} pixels; expected at least 256")
+    min_correlation = float(min_correlation)
+    colour = ref.ndim == 3 and img.ndim == 3
+    if nonrigid and not colour:
+        raise BTFValueError("register: nonrigid=True needs colour (H, W, 3) images (the flow runs on chromaticity)")
+    steps = 5
+    done = [0]
+    timings = {}
+
+    def step(name):
+        done[0] += 1
+        timings[name] = round(time.perf_counter() - t0, 4)
+        if progress is not None:
+            progress(done[0], steps)
+        _poll(cancel)
+
+    _poll(cancel)
+    if not colour:
+        ref, img = _grey(ref), _grey(img)
+    ref_grey, img_grey = _grey(ref), _grey(img)
+    details: dict = {"timings_s": timings}
+
+    # 1. quarter turn and coarse translation on downsampled local-contrast images
+    f_ref, f_img, interior, sr, si = _rotation_level(ref_grey, img_grey)
+    cands = _rotation_candidates(f_ref, f_img, allow_mirror, interior)
+    best = cands[0]
+    k, mirrored = best["k"], best["mirrored"]
+    details["rotation_scores"] = [{"k": c["k"], "mirrored": c["mirrored"], "score": round(c["score"], 4)}
+                                  for c in cands]
+    details["rotation_margin"] = float(best["score"] - cands[1]["score"]) if len(cands) > 1 else 1.0
+    p = rotation_matrix(img.shape, k, mirrored)  # candidate pixel -> original pixel
+    cand = _orient(img, k, mirrored)
+    # The coarse (Euclidean) estimate carried to full resolution (edge-aligned resizing commutes with
+    # np.rot90, so the candidate's level size is si, turned).
+    lr = _to_level(ref.shape, sr)
+    lc = _to_level(cand.shape, si if k % 2 == 0 else si[::-1])
+    t_l = _h(best["matrix"])
+    m0 = np.linalg.inv(lc) @ t_l @ lr
+    step("rotation")
+
+    # 2. the printed carrier
+    use_fid = False
+    fid_img = None
+    # Detected even when not registered on: the correlation figure must leave a carrier out,
+    # or two different samples on one carrier would match.
+    fid_ref = _detect_fiducial(ref)
+    if fiducial is not False:
+        fid_img = _detect_fiducial(img) if fid_ref is not None else None
+        use_fid = fid_ref is not None and fid_img is not None
+        if fiducial is True and not use_fid:
+            which = "reference" if fid_ref is None else "image"
+            raise BTFValueError(f"register: fiducial=True but no printed carrier was found in the {which}")
+    step("fiducial")
+
+    # 3. affine ECC, coarse to fine
+    if use_fid:
+        ref_m = fid_ref if mask is None else (fid_ref & mask)
+        side = _FIDUCIAL_SIDE if max_ecc_side is None else min(_FIDUCIAL_SIDE, max_ecc_side)
+        levels = _ecc_levels(ref.shape, side)
+        m_ecc, ccs = _ecc_pyramid(ref, cand, m0, kind="intensity", levels=levels, ref_mask=ref_m,
+                                  cand_mask=_orient(fid_img, k, mirrored), cancel=cancel)
+        kind, method = "intensity", "fiducial"
+    else:
+        ref_m = mask
+        levels = _ecc_levels(ref.shape, max_ecc_side)
+        # All but the finest level on grey gradients; then, for colour, the same level once more
+        # on chromaticity gradients, and the finest level only on the feature that matched better.
+        upper = levels[:-1] if len(levels) > 1 else levels
+        m_ecc, ccs = _ecc_pyramid(ref, cand, m0, kind="gradient", levels=upper, ref_mask=mask, cancel=cancel)
+        kind, method = "gradient", "gradient-ecc"
+        if colour:
+            _poll(cancel)
+            try:
+                # From the grey-gradient optimum at the same level: a few dozen steps suffice.
+                m_c, cc_c = _ecc_level(ref, cand, m_ecc, upper[-1], "chroma-gradient", mask, None, 30)
+            except BTFValueError:
+                m_c, cc_c = None, float("nan")
+            details["ecc_cc_chroma"] = cc_c
+            if m_c is not None and cc_c > ccs[-1]:
+                m_ecc, kind = m_c, "chroma-gradient"
+                ccs[-1] = cc_c
+        if len(levels) > 1:
+            _poll(cancel)
+            m_ecc, cc = _ecc_level(ref, cand, m_ecc, levels[-1], kind, mask, None, _FINEST_ITERATIONS)
+            ccs.append(cc)
+    details["ecc_levels"] = levels
+    details["ecc_cc"] = ccs
+    details["ecc_feature"] = kind
+    matrix = (p @ m_ecc)[:2]
+    step("ecc")
+
+    # 4. the scan in the reference frame, and the optional non-rigid residual on chromaticity
+    reg = Registration(k, mirrored, matrix, None, method, float("nan"), float("nan"), details)
+    warped, valid = warp(img, reg, ref.shape, interpolation="linear")
+    # Keep away from the overlap's edge, where the filters see the fill value.
+    valid = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    if mask is not None:
+        valid &= mask
+    flow = None
+    if nonrigid:
+        side = max(ref.shape[:2])
+        spacing = float(flow_spacing_px) if flow_spacing_px is not None else 0.08 * side
+        max_flow = float(max_flow_px) if max_flow_px is not None else 0.02 * side
+        region = valid.copy()
+        if use_fid:
+            # The material: inside the carrier's frame, away from the print.
+            inner = ndimage.binary_fill_holes(fid_ref) & ~fid_ref
+            region &= ndimage.binary_erosion(inner, iterations=2)
+        f, fdet = _flow_field(ref, warped, region, spacing, max_flow)
+        details.update(fdet)
+        if f is not None and fdet["flow_disagreement_px"] > max_flow_disagreement_px:
+            details["flow"] = (f"rejected: chromaticity and gradient flows disagree by "
+                               f"{fdet['flow_disagreement_px']:.2f} px RMS (max {max_flow_disagreement_px:g}); "
+                               f"the material's colour changes with the light")
+            f = None
+        if f is not None:
+            if use_fid:
+                f[fid_ref] = 0.0  # the carrier is rigid: the affine is its whole mapping
+            # Keep the flow only if it makes the chromaticity agree better over the material.
+            c_ref = _chromaticity(ref)
+            before = float(np.mean(np.abs(c_ref - _chromaticity(warped))[region]))
+            warped_f, valid_f = warp(img, Registration(k, mirrored, matrix, f, method, 0.0, 0.0), ref.shape,
+                                     interpolation="linear")
+            after = float(np.mean(np.abs(c_ref - _chromaticity(warped_f))[region]))
+            details.update({"flow_chroma_mad_before": before, "flow_chroma_mad_after": after})
+            if after < before:
+                flow, warped = f, warped_f
+                valid &= cv2.erode(valid_f.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+                method += "+flow"
+                mag = np.hypot(f[..., 0], f[..., 1])[region]
+                details.update({"flow_rms_px": float(np.sqrt(np.mean(mag ** 2))), "flow_max_px": float(mag.max())})
+            else:
+                details["flow"] = "rejected: it did not improve the chromaticity match"
+    step("warp")
+
+    # 5. quality figures on the aligned images, and the checks
+    overlap = float(valid.mean())
+    correlation, n_corr = _match_correlation(ref_grey, _grey(warped), valid, fid_ref)
+    details["gradient_correlation_overlap"] = (_pearson(_gradmag(ref_grey, 1.0), _gradmag(_grey(warped), 1.0), valid)
+                                               if valid.sum() >= 256 else float("nan"))
+    details["correlation_pixels"] = n_corr
+    # On the scan already resampled into the reference frame, so that the flow is included.
+    # Grey gradients also where chromaticity registered: a corner box of a striped wallpaper has
+    # almost no chromaticity edge across the stripes, and its shift along them is noise (1.9 px
+    # measured, with the registration 0.04 px off).
+    residual, nq = _split_residual(ref, warped, "intensity" if use_fid else "gradient", ref_m, valid, levels[-1])
+    sv = np.linalg.svd(m_ecc[:2, :2], compute_uv=False)
+    details.update({"overlap_fraction": overlap, "residual_boxes": nq,
+                    "scale": sv.tolist()})
+    max_res = float(max_residual_px) if max_residual_px is not None else (
+        MAX_RESIDUAL_PX if use_fid else MAX_RESIDUAL_GRADIENT_PX)
+    figures = (f"correlation {correlation:.3f} (min {min_correlation:g}), residual {residual:.3f} px "
+               f"(max {max_res:g}, {nq} boxes), ECC cc {ccs[-1]:.3f} on {kind}, rotation k={k}"
+               f"{' mirrored' if mirrored else ''} score {best['score']:.3f}, overlap {overlap:.2f}, "
+               f"scale {sv[0]:.4f}/{sv[1]:.4f}, method {method}")
+    details["figures"] = figures
+    if not np.isfinite(correlation) or correlation < min_correlation:
+        raise BTFValueError(f"register: the scans do not match well enough: {figures}")
+    if not np.isfinite(residual) or residual > max_res:
+        raise BTFValueError(f"register: alignment residual too large or not measurable: {figures}")
+    if sv.min() < 0.8 or sv.max() > 1.25:
+        raise BTFValueError(f"register: implausible scale between the scans: {figures}")
+    step("checks")
+
+    details["elapsed_s"] = time.perf_counter() - t0
+    return Registration(k, mirrored, matrix, flow, method, float(residual), float(correlation), details)

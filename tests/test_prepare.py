@@ -1,0 +1,141 @@
+"""btf prepare on btf synth scans with known transforms: registration, colour, lamp azimuths, errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from btf_core import BTFError
+from btf_core.imageio import write_image
+from btf_core.prepare.pipeline import lamp_azimuth_in_reference, largest_rectangle, read_scanset
+from btf_core.synth.generate import SCAN_NAMES, SynthOptions, synthesize
+
+BTF = str(Path(sys.executable).with_name("btf"))
+# 20 mm of material at a 0.2 mm pitch, scanned at 254 dpi: two scan pixels per texel.
+OPTS = dict(size=(100, 100), sample_size=(24, 24), pitch_mm=0.2, sampling="small0", k=(4, 2, 2), dpi=254.0,
+            supersample=1, lamp_samples=3)
+
+
+def run(*args, check=True):
+    p = subprocess.run([BTF, *map(str, args)], capture_output=True, text=True, timeout=600)
+    if check and p.returncode:
+        raise AssertionError(f"btf {' '.join(map(str, args))} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+@pytest.fixture(scope="module", params=["fiducial", "plain"])
+def prepared(request, tmp_path_factory):
+    d = tmp_path_factory.mktemp(request.param)
+    synthesize("leather", d / "synth", SynthOptions(**OPTS, fiducial=request.param == "fiducial", seed=5),
+               log=lambda *a: None)
+    s = d / "synth"
+    run("prepare", *(s / n for n in SCAN_NAMES), "--btf", s / "sample.btf", "--colorchecker", s / "colorchecker.tif",
+        "-o", d / "prepared")
+    return request.param, s, d / "prepared"
+
+
+def _true_mapping_error(truth, record, k):
+    """RMS distance (px) between where our registration and the truth put material points of scan k."""
+    T0 = np.asarray(truth["scans"][0]["transform"])
+    Tk = np.asarray(truth["scans"][k]["transform"])
+    M = np.asarray(record["registration"][k]["matrix"])
+    u, v = np.meshgrid(np.linspace(3, 17, 8), np.linspace(3, 17, 8))
+    pts = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    ref_px = (T0 @ pts)[:2]
+    ours = M @ np.vstack([ref_px, np.ones(ref_px.shape[1])])
+    true = (Tk @ pts)[:2]
+    return float(np.sqrt(np.mean(np.sum((ours - true) ** 2, axis=0))))
+
+
+def test_registration_matches_the_true_transforms(prepared):
+    kind, synth, out = prepared
+    truth = json.loads((synth / "truth.json").read_text())
+    rec = json.loads((out / "scanset.json").read_text())
+    limit = 0.1 if kind == "fiducial" else 0.5
+    for k in (1, 2, 3):
+        err = _true_mapping_error(truth, rec, k)
+        assert err < limit, (kind, k, err, rec["registration"][k])
+        assert rec["registration"][k]["rotation_k"] == (4 - k) % 4  # np.rot90 by -k undoes k clockwise turns
+
+
+def test_colour_fit_recovers_the_scanner_response(prepared):
+    _, synth, out = prepared
+    truth = json.loads((synth / "truth.json").read_text())
+    c = json.loads((out / "scanset.json").read_text())["colour"]
+    assert c["method"] == "colorchecker" and c["reference"] == "paper"
+    for key, true_key in (("offset", "response_offset"), ("gain", "response_gain"), ("gamma", "response_gamma")):
+        np.testing.assert_allclose(c[key], truth["scanner"][true_key], atol=0.005)
+
+
+def test_lamp_azimuths_match_the_truth(prepared):
+    _, synth, out = prepared
+    truth = json.loads((synth / "truth.json").read_text())
+    ss = read_scanset(out)
+    true = [s["lamp_azimuth_deg_material"] for s in truth["scans"]]
+    for k in range(4):
+        # the common frame is scan 0's, which is the material frame turned by scan 0's small misregistration
+        d = (ss.lamp_azimuths_deg[k] - ss.lamp_azimuths_deg[0]) - (true[k] - true[0])
+        assert abs((d + 180) % 360 - 180) < 0.5, (k, ss.lamp_azimuths_deg, true)
+
+
+def test_prepared_images_are_aligned_material_at_the_btf_pitch(prepared):
+    _, synth, out = prepared
+    ss = read_scanset(out)
+    h, w = ss.shape
+    assert ss.pitch_mm == pytest.approx(0.2)
+    assert 80 <= w <= 100 and 80 <= h <= 100  # the 20 mm sample, without lid or carrier
+    # aligned: opposite lamps sum to the same shading, so I0 + I180 matches I90 + I270 texel for
+    # texel, and stops matching when shifted by two texels
+    L = [im.mean(axis=2) for im in ss.images]
+    a, b = L[0] + L[2], L[1] + L[3]
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.75
+    assert np.corrcoef(a[:, 2:].ravel(), b[:, :-2].ravel())[0, 1] < 0.5
+    assert all(float(im.min()) >= 0.0 for im in ss.images)
+    q = ss.record["quality"]["photometric_consistency"]
+    assert q["median"] < 0.2
+
+
+def test_geometry_helpers():
+    m = np.zeros((10, 12), bool)
+    m[2:7, 3:11] = True
+    m[4, 5] = False
+    assert largest_rectangle(m) == (6, 2, 5, 5)
+    # reference (x, y) -> scan (y, 99 - x): the scan's up direction (0, -1) is the reference's +x,
+    # so a lamp at the top of that scan (90) lies at azimuth 0 in the reference frame
+    rot = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 99.0]])
+    assert lamp_azimuth_in_reference(90.0, rot) == pytest.approx(0.0, abs=1e-9)
+    rot = np.array([[0.0, -1.0, 99.0], [1.0, 0.0, 0.0]])  # the other turn: up is the reference's -x
+    assert abs(lamp_azimuth_in_reference(90.0, rot)) == pytest.approx(180.0)
+    assert lamp_azimuth_in_reference(30.0, np.array([[1.0, 0, 5], [0, 1.0, 7]])) == pytest.approx(30.0)
+
+
+def test_bad_input_is_a_clear_error(prepared, tmp_path):
+    _, synth, _ = prepared
+    scans = [synth / n for n in SCAN_NAMES]
+    r = run("prepare", *scans[:3], "--btf", synth / "sample.btf", "-o", tmp_path / "x", check=False)
+    assert r.returncode == 2 and "3 scans given" in r.stderr and "expected four" in r.stderr
+    r = run("prepare", *scans, "--btf", synth / "sample.btf", "--colorchecker", scans[0], "-o", tmp_path / "x",
+            check=False)
+    assert r.returncode == 2 and "scan_0.tif" in r.stderr
+    nodpi = tmp_path / "nodpi.png"
+    from btf_core.synth.scanner import read_scan_tiff
+    img, _ = read_scan_tiff(scans[1])
+    write_image(nodpi, img)
+    r = run("prepare", scans[0], nodpi, scans[2], scans[3], "--btf", synth / "sample.btf", "-o", tmp_path / "x",
+            check=False)
+    assert r.returncode == 2 and "nodpi.png" in r.stderr and "--dpi" in r.stderr
+    small = tmp_path / "small.tif"
+    from btf_core.synth.scanner import write_scan_tiff
+    write_scan_tiff(small, img[: img.shape[0] // 2], dpi=254.0)
+    r = run("prepare", scans[0], small, scans[2], scans[3], "--btf", synth / "sample.btf", "-o", tmp_path / "x",
+            check=False)
+    assert r.returncode == 2 and "small.tif" in r.stderr
+    noise = tmp_path / "noise.tif"
+    write_scan_tiff(noise, np.random.default_rng(0).random(img.shape), dpi=254.0)
+    r = run("prepare", scans[0], scans[1], noise, scans[3], "--btf", synth / "sample.btf", "-o", tmp_path / "x",
+            check=False)
+    assert r.returncode == 2 and "noise.tif" in r.stderr and "registration" in r.stderr
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,343 @@
+"""Registration of scans 1-3 onto scan 0, measured against the synthetic scanner's known transforms.
+
+Every scan is a small sample (20 mm at 150 dpi, anti-aliased with supersampling 2: without it
+the sample's outline is point-sampled and the gradient path loses a factor of 3-5 in precision).
+The truth for a reference pixel is the material point it shows (scan 0's transform, with its warp
+when there is one) carried into scan k by scan k's transform (and warp). Errors are RMS over a
+25 x 25 grid of material points 1 mm inside the sample, in pixels. Measured values are collected
+in MEASURED and printed by the last test (``pytest -s``).
+"""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from btf_core.errors import BTFCancelled, BTFValueError
+from btf_core.prepare.register import (Registration, detect_fiducial, find_rotation, register, rotation_matrix,
+                                       warp)
+from btf_core.synth.materials import make_material
+from btf_core.synth.scanner import LABEL_CARRIER, Fiducial, ScannerModel, Warp, scan
+
+MODEL = ScannerModel(dpi=150, supersampling=2, lamp_samples=3)
+SIZE = (20.0, 20.0)
+SEED = 11
+MEASURED: dict = {}
+
+
+def _scans(family, ks, *, fiducial=False, warped=False, material_seed=1):
+    m = make_material(family, seed=material_seed, size_mm=SIZE)
+    return {k: scan(m, k, MODEL, seed=SEED, fiducial=Fiducial() if fiducial else None,
+                    warp=Warp() if warped else None) for k in ks}
+
+
+@pytest.fixture(scope="module")
+def leather():
+    return _scans("leather", (0, 1, 2, 3))
+
+
+@pytest.fixture(scope="module")
+def wallpaper_fid():
+    return _scans("wallpaper", (0, 1, 2, 3), fiducial=True)
+
+
+@pytest.fixture(scope="module")
+def leather_fid():
+    return _scans("leather", (0, 1, 2), fiducial=True)
+
+
+@pytest.fixture(scope="module")
+def wallpaper():
+    return _scans("wallpaper", (0, 1, 2))
+
+
+@pytest.fixture(scope="module")
+def wallpaper_fid_warp():
+    return _scans("wallpaper", (0, 1, 2), fiducial=True, warped=True)
+
+
+@pytest.fixture(scope="module")
+def wallpaper_warp():
+    return _scans("wallpaper", (0, 2, 3), warped=True)
+
+
+@pytest.fixture(scope="module")
+def leather_warp():
+    return _scans("leather", (0, 2), warped=True)
+
+
+def _grid(s0):
+    w, h = s0.size_mm
+    u, v = np.meshgrid(np.linspace(1.0, w - 1.0, 25), np.linspace(1.0, h - 1.0, 25))
+    return u.ravel(), v.ravel()
+
+
+def mapping_error(s0, sk, reg: Registration, *, with_warp=False, mirror_width=None):
+    """RMS and max distance (px) between where ``reg`` puts material points in scan k and where they are.
+
+    ``with_warp`` False: the affine truth, transforms only (warps ignored). True: the true warped
+    mapping, and ``reg.flow`` is applied. ``mirror_width``: the registered image was
+    ``np.fliplr(sk.image)`` of that width.
+    """
+    u, v = _grid(s0)
+    if with_warp:
+        p0 = np.stack(s0.material_to_pixel(u, v))
+        pk = np.stack(sk.material_to_pixel(u, v))
+    else:
+        ones = np.ones_like(u)
+        p0 = (s0.transform @ np.stack([u, v, ones]))[:2]
+        pk = (sk.transform @ np.stack([u, v, ones]))[:2]
+    if mirror_width is not None:
+        pk[0] = mirror_width - 1 - pk[0]
+    q = p0.copy()
+    if with_warp and reg.flow is not None:
+        q[0] += map_coordinates(reg.flow[..., 0], [p0[1], p0[0]], order=1)
+        q[1] += map_coordinates(reg.flow[..., 1], [p0[1], p0[0]], order=1)
+    pred = reg.matrix @ np.vstack([q, np.ones(q.shape[1])])
+    d = np.hypot(*(pred - pk))
+    return float(np.sqrt(np.mean(d ** 2))), float(d.max())
+
+
+def _gradmag(img):
+    g = img.mean(axis=2)
+    gy, gx = np.gradient(g)
+    return np.hypot(gx, gy)
+
+
+def _ncc(a, b, m):
+    a, b = a[m] - a[m].mean(), b[m] - b[m].mean()
+    return float(a @ b / np.sqrt((a @ a) * (b @ b)))
+
+
+# ----------------------------------------------------------------------------------------------
+# conventions
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_rotation_matrix_matches_numpy(k, mirrored):
+    a = np.arange(35).reshape(5, 7)
+    b = np.rot90(np.fliplr(a) if mirrored else a, k)
+    m = rotation_matrix(a.shape, k, mirrored)
+    ys, xs = np.mgrid[0:b.shape[0], 0:b.shape[1]]
+    xa, ya, _ = np.rint(m @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])).astype(int)
+    assert np.array_equal(b.ravel(), a[ya, xa])
+
+
+def test_warp_samples_the_scan_at_matrix_positions():
+    rng = np.random.default_rng(3)
+    img = rng.random((30, 40, 3)).astype(np.float32)
+    reg = Registration(0, False, np.array([[0.0, 1.0, 2.0], [1.0, 0.0, 1.0]]), None, "test", 0.0, 1.0)
+    out, valid = warp(img, reg, (20, 25), interpolation="linear")
+    # Reference pixel (x, y) shows scan pixel (y + 2, x + 1).
+    assert np.allclose(out[5, 7], img[8, 7])
+    assert valid.all()
+    flow = np.zeros((20, 25, 2), np.float32)
+    flow[..., 0] = 1.0  # one pixel to the right in the reference frame, before the matrix
+    reg.flow = flow
+    out2, _ = warp(img, reg, (20, 25), interpolation="linear")
+    assert np.allclose(out2[5, 7], img[8 + 1, 7])
+
+
+# ----------------------------------------------------------------------------------------------
+# rotation
+
+
+@pytest.mark.parametrize("fixture", ["leather", "wallpaper_fid"])
+def test_find_rotation_every_k(fixture, request):
+    scans = request.getfixturevalue(fixture)
+    for k in (1, 2, 3):
+        rk, mirrored, score = find_rotation(scans[0].image, scans[k].image)
+        assert (rk, mirrored) == ((-k) % 4, False), f"{fixture} k={k}: score {score}"
+        assert score > 0.5
+
+
+# ----------------------------------------------------------------------------------------------
+# accuracy
+
+
+@pytest.mark.parametrize("fixture, ks", [("leather", (1, 2, 3)), ("wallpaper", (1, 2))])
+def test_register_without_fiducial(fixture, ks, request):
+    scans = request.getfixturevalue(fixture)
+    for k in ks:
+        reg = register(scans[0].image, scans[k].image)
+        err, worst = mapping_error(scans[0], scans[k], reg)
+        MEASURED[f"no fiducial, {fixture} k={k}"] = (err, worst, reg.residual_px, reg.correlation,
+                                                       reg.details["elapsed_s"])
+        assert reg.rotation_k == (-k) % 4 and not reg.mirrored
+        assert reg.method == "gradient-ecc"
+        assert err < 0.5, f"{fixture} k={k}: RMS {err:.3f} px"
+        assert np.isfinite(reg.residual_px) and reg.correlation > 0.6
+
+
+@pytest.mark.parametrize("fixture, ks", [("wallpaper_fid", (1, 2, 3)), ("leather_fid", (1, 2))])
+def test_register_with_fiducial(fixture, ks, request):
+    scans = request.getfixturevalue(fixture)
+    for k in ks:
+        reg = register(scans[0].image, scans[k].image)
+        err, worst = mapping_error(scans[0], scans[k], reg)
+        MEASURED[f"fiducial, {fixture} k={k}"] = (err, worst, reg.residual_px, reg.correlation,
+                                                    reg.details["elapsed_s"])
+        assert reg.rotation_k == (-k) % 4
+        assert reg.method == "fiducial"
+        assert err < 0.1, f"{fixture} k={k}: RMS {err:.3f} px"
+        assert reg.residual_px < 0.3
+
+
+@pytest.mark.parametrize("fixture, ks", [("wallpaper_fid_warp", (1, 2)), ("wallpaper_warp", (2, 3))])
+def test_nonrigid_flow_follows_the_warp(fixture, ks, request):
+    scans = request.getfixturevalue(fixture)
+    for k in ks:
+        reg = register(scans[0].image, scans[k].image, nonrigid=True)
+        err, worst = mapping_error(scans[0], scans[k], reg, with_warp=True)
+        rigid = Registration(reg.rotation_k, reg.mirrored, reg.matrix, None, "", 0.0, 0.0)
+        err_affine, _ = mapping_error(scans[0], scans[k], rigid, with_warp=True)
+        MEASURED[f"warp + flow, {fixture} k={k}"] = (err, worst, reg.residual_px, reg.correlation,
+                                                       reg.details["elapsed_s"])
+        MEASURED[f"warp, affine only, {fixture} k={k}"] = (err_affine, float("nan"), float("nan"),
+                                                             float("nan"), float("nan"))
+        assert reg.method.endswith("+flow"), reg.details.get("flow")
+        assert err < 0.5, f"{fixture} k={k}: RMS {err:.3f} px (affine only {err_affine:.3f})"
+        assert err < 0.6 * err_affine
+        if fixture == "wallpaper_fid_warp":
+            # The carrier does not follow the material's warp: the affine is still the carrier's.
+            assert mapping_error(scans[0], scans[k], reg)[0] < 0.1
+            assert np.all(reg.flow[detect_fiducial(scans[0].image)] == 0)
+
+
+def test_nonrigid_flow_rejected_when_chromaticity_moves_with_the_light(leather_warp):
+    # Leather's chromaticity (highlights, coloured shadows in the grooves) shifts ~2 px between
+    # opposite lamps, so a chromaticity flow would be wrong; its gradient cross-check says so.
+    s0, s2 = leather_warp[0], leather_warp[2]
+    reg = register(s0.image, s2.image, nonrigid=True, max_residual_px=5.0)
+    err, worst = mapping_error(s0, s2, reg, with_warp=True)
+    MEASURED["warp, leather (flow rejected) k=2"] = (err, worst, reg.residual_px, reg.correlation,
+                                                      reg.details["elapsed_s"])
+    assert reg.flow is None and reg.details["flow"].startswith("rejected")
+    assert err < 2.0
+
+
+# ----------------------------------------------------------------------------------------------
+# mirror, unrelated content
+
+
+def test_mirrored_scan_detected(leather):
+    s0, s1 = leather[0], leather[1]
+    flipped = np.ascontiguousarray(np.fliplr(s1.image))
+    reg = register(s0.image, flipped, allow_mirror=True)
+    assert reg.mirrored and reg.rotation_k == 3
+    assert np.linalg.det(reg.matrix[:, :2]) < 0
+    err, _ = mapping_error(s0, s1, reg, mirror_width=flipped.shape[1])
+    MEASURED["mirrored, leather k=1"] = (err, float("nan"), reg.residual_px, reg.correlation,
+                                         reg.details["elapsed_s"])
+    assert err < 0.5
+    assert find_rotation(s0.image, flipped, allow_mirror=True)[:2] == (3, True)
+    with pytest.raises(BTFValueError, match="correlation"):
+        register(s0.image, flipped)
+
+
+def test_unrelated_content_raises_with_the_figures(leather):
+    other = scan(make_material("leather", seed=2, size_mm=SIZE), 1, MODEL, seed=SEED)
+    # Same family, size and outline: only the texture tells them apart.
+    with pytest.raises(BTFValueError, match=r"correlation -?[0-9.]+ \(min 0\.6\).*residual"):
+        register(leather[0].image, other.image)
+    noise = np.random.default_rng(5).random(leather[1].image.shape).astype(np.float32)
+    with pytest.raises(BTFValueError, match="correlation"):
+        register(leather[0].image, noise)
+
+
+# ----------------------------------------------------------------------------------------------
+# warp output, fiducial detection
+
+
+def test_warp_output_is_aligned_with_the_reference(wallpaper_fid):
+    s0, s1 = wallpaper_fid[0], wallpaper_fid[1]
+    reg = register(s0.image, s1.image)
+    out, valid = warp(s1.image, reg, s0.image.shape)
+    assert out.shape == s0.image.shape and out.dtype == np.float32
+    assert valid.mean() > 0.9
+    inner = np.zeros_like(valid)
+    inner[3:-3, 3:-3] = True
+    m = valid & inner
+    g0, g1 = _gradmag(s0.image), _gradmag(out)
+    aligned = _ncc(g0, g1, m)
+    shifted = _ncc(g0, np.roll(g1, 1, axis=1), m)
+    MEASURED["warp output gradient NCC (aligned / 1 px off)"] = (aligned, shifted, float("nan"), float("nan"),
+                                                                 float("nan"))
+    assert aligned > 0.9 and aligned > shifted + 0.1
+    _, valid_nan = warp(s1.image, reg, s0.image.shape, fill=np.nan)
+    assert np.array_equal(valid_nan, valid)
+
+
+def test_detect_fiducial(wallpaper_fid, leather_fid, leather, wallpaper):
+    for scans in (wallpaper_fid, leather_fid):
+        s = scans[1]
+        m = detect_fiducial(s.image)
+        carrier = s.labels == LABEL_CARRIER
+        assert m is not None and m.shape == carrier.shape
+        assert carrier[m].mean() > 0.95  # the mask is on the print...
+        assert m[carrier].mean() > 0.8  # ...and covers most of it
+    for scans in (leather, wallpaper):
+        assert detect_fiducial(scans[0].image) is None
+        # Grey input: a dark sample's outline on the light lid is a black/white band too.
+        assert detect_fiducial(scans[0].image.mean(axis=2)) is None
+    with pytest.raises(BTFValueError, match="no printed carrier"):
+        register(leather[0].image, leather[1].image, fiducial=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# interface
+
+
+def test_progress_cancel_and_json(leather):
+    calls = []
+    reg = register(leather[0].image, leather[2].image, progress=lambda d, t: calls.append((d, t)))
+    assert calls and calls[-1][0] == calls[-1][1] and [d for d, _ in calls] == sorted(d for d, _ in calls)
+    doc = json.loads(json.dumps(reg.to_json()))
+    assert doc["rotation_k"] == 2 and len(doc["matrix"]) == 2 and doc["method"] == "gradient-ecc"
+    with pytest.raises(BTFCancelled):
+        register(leather[0].image, leather[2].image, cancel=lambda: True)
+    n = []
+    with pytest.raises(BTFCancelled):
+        register(leather[0].image, leather[2].image, cancel=lambda: n.append(1) or len(n) > 2)
+
+
+def test_grey_input_and_mask(leather):
+    s0, s3 = leather[0], leather[3]
+    reg = register(s0.image.mean(axis=2), s3.image.mean(axis=2))
+    assert reg.rotation_k == 1 and mapping_error(s0, s3, reg)[0] < 0.5
+    mask = np.ones(s0.image.shape[:2], bool)
+    mask[:45, -45:] = False  # e.g. tape over a corner
+    reg = register(s0.image, s3.image, mask=mask)
+    assert mapping_error(s0, s3, reg)[0] < 0.5
+    # Without one whole side of the outline, leather's affine scale rests on interior texture
+    # that the lamp displaces (about 1 px off): the residual says so.
+    mask = np.zeros(s0.image.shape[:2], bool)
+    mask[:, : int(0.7 * mask.shape[1])] = True
+    with pytest.raises(BTFValueError, match="residual"):
+        register(s0.image, s3.image, mask=mask)
+
+
+def test_bad_inputs_raise(leather):
+    img = leather[0].image
+    with pytest.raises(BTFValueError, match="expected"):
+        register(img, img[..., :2])
+    with pytest.raises(BTFValueError, match="NaN"):
+        register(img, np.full_like(img, np.nan))
+    with pytest.raises(BTFValueError, match="mask"):
+        register(img, img, mask=np.ones((3, 3), bool))
+    with pytest.raises(BTFValueError, match="fiducial"):
+        register(img, img, fiducial="yes")
+    with pytest.raises(BTFValueError, match="colour"):
+        register(img.mean(axis=2), img.mean(axis=2), nonrigid=True)
+    reg = Registration(0, False, np.eye(2, 3), np.zeros((4, 4, 2), np.float32), "x", 0.0, 1.0)
+    with pytest.raises(BTFValueError, match="flow"):
+        warp(img, reg, img.shape)
+
+
+def test_zz_report():
+    """Print what the tests measured (run with -s)."""
+    print("\nregistration error against the synthetic truth (RMS / max px), residual_px, correlation, s")
+    for name, (err, worst, res, corr, t) in MEASURED.items():
+        print(f"  {name:52s} {err:7.3f} {worst:7.3f}  res {res:6.3f}  corr {corr:6.3f}  {t:6.2f} s")
