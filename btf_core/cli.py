@@ -49,7 +49,6 @@ def _ks(text: str) -> list[int]:
 
 def summary(btf) -> dict:
     """A JSON-friendly summary of a BTF's header."""
-    from .files import read  # noqa: F401  (keeps import graph obvious for readers)
     h = btf.header
     bytes_per = h.scalar_sizes or ()
     d = {
@@ -123,25 +122,12 @@ def cmd_decode(args) -> int:
         print(f"light {li} ({np.degrees(btf.lights.theta[li]):.1f}, {np.degrees(btf.lights.phi[li]):.1f}) "
               f"view {vi} ({np.degrees(btf.views.theta[vi]):.1f}, {np.degrees(btf.views.phi[vi]):.1f})")
     else:
-        img = decode_image_at(btf, ldir, vdir)
+        img = btf.decode_image_at(ldir, vdir)
     if Path(args.output).suffix.lower() in (".png", ".jpg", ".jpeg"):
         img = linear_to_srgb(img * args.exposure)
     write_image(args.output, img)
     print(f"wrote {args.output} ({btf.width} x {btf.height}, min {img.min():.4g}, max {img.max():.4g})")
     return 0
-
-
-def decode_image_at(btf, light_dir, view_dir, progress=None):
-    """The image for arbitrary directions: exact when they are sampled, interpolated otherwise."""
-    li, lw = btf._light_interp.weights(np.asarray(light_dir)[None])
-    vi, vw = btf._view_interp.weights(np.asarray(view_dir)[None])
-    img = np.zeros((btf.height, btf.width, btf.n_channels), np.float64)
-    for a in range(3):
-        for b in range(3):
-            w = lw[0, a] * vw[0, b]
-            if w > 0:
-                img += w * btf.decode_image(int(li[0, a]), int(vi[0, b]))
-    return img.astype(np.float32)
 
 
 def linear_to_srgb(x):

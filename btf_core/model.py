@@ -292,6 +292,20 @@ class CompressedBTF:
         img = self._finish(raw, np.full(1, light))
         return img.astype(np.float32).reshape(self.height, self.width, self.n_channels)
 
+    def decode_image_at(self, light_dir, view_dir) -> np.ndarray:
+        """The image (height, width, C) for one light and one view direction (3,) in the BTF frame:
+        exact for sampled directions, else the barycentric blend of up to 3 x 3 sampled images
+        (the same angular interpolation as :meth:`decode_at`, without spatial filtering)."""
+        li, lw = self._light_interp.weights(np.asarray(light_dir, dtype=np.float64).reshape(1, 3))
+        vi, vw = self._view_interp.weights(np.asarray(view_dir, dtype=np.float64).reshape(1, 3))
+        img = np.zeros((self.height, self.width, self.n_channels), np.float64)
+        for a in range(3):
+            for b in range(3):
+                w = lw[0, a] * vw[0, b]
+                if w > 0:
+                    img += w * self.decode_image(int(li[0, a]), int(vi[0, b]))
+        return img.astype(np.float32)
+
     def decode_at(self, u, v, light_dirs, view_dirs, *, beyond: str = "clamp", wrap: bool = False,
                   chunk: int = 4096) -> np.ndarray:
         """Values at continuous texel positions and arbitrary directions: (m, C) linear.

@@ -102,3 +102,16 @@ def test_bad_indices_and_index_maps_are_errors():
         btf.decode_abrdf(8, 0)
     with pytest.raises(BTFValueError, match="index_map"):
         btf.with_index_map(np.array([0, 48]), 2, 1)
+
+
+def test_decode_image_at_matches_decode_at_on_texel_centres():
+    btf = random_btf(colour_model=0, level=2)
+    L, V = btf.lights.vectors, btf.views.vectors
+    np.testing.assert_allclose(btf.decode_image_at(L[9], V[3]), btf.decode_image(9, 3), rtol=1e-6, atol=1e-7)
+    ld = spherical_to_cartesian(np.radians(33.0), np.radians(20.0))
+    vd = spherical_to_cartesian(np.radians(12.0), np.radians(-70.0))
+    img = btf.decode_image_at(ld, vd)
+    yy, xx = np.mgrid[0:btf.height, 0:btf.width]
+    m = xx.size
+    ref = btf.decode_at(xx.ravel(), yy.ravel(), np.tile(ld, (m, 1)), np.tile(vd, (m, 1)))
+    np.testing.assert_allclose(img.reshape(-1, 3), ref, rtol=1e-5, atol=1e-6)
