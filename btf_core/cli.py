@@ -124,15 +124,10 @@ def cmd_decode(args) -> int:
     else:
         img = btf.decode_image_at(ldir, vdir)
     if Path(args.output).suffix.lower() in (".png", ".jpg", ".jpeg"):
-        img = linear_to_srgb(img * args.exposure)
+        img = colour.linear_to_srgb(img * args.exposure)
     write_image(args.output, img)
     print(f"wrote {args.output} ({btf.width} x {btf.height}, min {img.min():.4g}, max {img.max():.4g})")
     return 0
-
-
-def linear_to_srgb(x):
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
 
 
 # ---- example, convert, crop ------------------------------------------------------------------

@@ -168,3 +168,9 @@ def reduce_dynamic_range(values, method: int) -> np.ndarray:
     if int(method) == 0:
         return v
     return np.log(np.maximum(v, 0) + v.dtype.type(EPS))
+
+
+def linear_to_srgb(x) -> np.ndarray:
+    """sRGB-encode linear values (clipped to [0, 1]) for 8/16-bit previews; float32."""
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)

@@ -75,3 +75,20 @@ def read_image(path) -> tuple[np.ndarray, dict]:
     if a.ndim == 2:
         a = a[:, :, None]
     return a, attrs
+
+
+def dpi_from_attributes(attrs: dict) -> float | None:
+    """The resolution in dots per inch from OpenImageIO attributes, or None when absent."""
+    x = attrs.get("XResolution")
+    unit = str(attrs.get("ResolutionUnit", "")).lower()
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    if not np.isfinite(x) or x <= 0:
+        return None
+    if unit in ("in", "inch", "inches", "2"):
+        return x
+    if unit in ("cm", "centimeter", "centimetre", "3"):
+        return x * 2.54
+    return None  # "none" or unknown: a pixel aspect only, not a physical size

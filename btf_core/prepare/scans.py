@@ -7,24 +7,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFFormatError, BTFValueError
+from ..imageio import dpi_from_attributes
 
 # Pixel formats a flatbed scanner or an image editor writes; anything else (32-bit integers,
 # 1-bit, double) is far more likely a mistake than a scan.
 ACCEPTED_FORMATS = {"uint8", "uint16", "half", "float"}
-
-
-def dpi_from_attributes(attrs: dict) -> float | None:
-    """The resolution in dots per inch from OpenImageIO attributes, or None when absent."""
-    x = attrs.get("XResolution")
-    unit = str(attrs.get("ResolutionUnit", "")).lower()
-    if x is None or not np.isfinite(float(x)) or float(x) <= 0:
-        return None
-    x = float(x)
-    if unit in ("in", "inch", "inches", "2"):
-        return x
-    if unit in ("cm", "centimeter", "centimetre", "3"):
-        return x * 2.54
-    return None  # "none" or unknown: a pixel aspect only, not a physical size
 
 
 def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..colour import linear_to_srgb
 from ..files import read
 from ..imageio import read_image, write_image
 from ..sampling import spherical_to_cartesian
@@ -37,11 +38,6 @@ def _fit(img: np.ndarray, tile: int = TILE) -> np.ndarray:
     return out
 
 
-def _srgb(x):
-    x = np.clip(x, 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
 def contact_sheet(folder, output) -> Path:
     folder = Path(folder)
     btf = read(folder / "sample.btf")
@@ -50,7 +46,7 @@ def contact_sheet(folder, output) -> Path:
     for phi in (180.0, 90.0, 0.0, -90.0):
         li = int(btf.lights.nearest(spherical_to_cartesian(np.radians(45.0), np.radians(phi))))
         img = btf.decode_image(li, view)
-        top.append(_srgb(img / max(np.percentile(img, 99.5), 1e-6) * 0.9))
+        top.append(linear_to_srgb(img / max(np.percentile(img, 99.5), 1e-6) * 0.9))
     top.append(np.full((TILE, TILE, 3), 0.15, np.float32))
     bottom = []
     for name in ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif", "colorchecker.tif"):

@@ -67,7 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFFormatError, BTFValueError
-from ..imageio import read_image, write_image
+from ..imageio import dpi_from_attributes, read_image, write_image
 
 MM_PER_INCH = 25.4
 
@@ -1038,12 +1038,11 @@ def write_scan_tiff(path, result, *, dpi: float | None = None) -> Path:
 def read_scan_tiff(path) -> tuple[np.ndarray, float]:
     """Read a scan TIFF: (H, W, 3) float32 in [0, 1] and its dpi (from the resolution tags)."""
     img, attrs = read_image(path)
-    unit = str(attrs.get("ResolutionUnit", "")).lower()
-    xres = attrs.get("XResolution")
-    if xres is None or unit not in ("in", "inch", "cm"):
-        raise BTFFormatError(f"no usable resolution (XResolution={xres!r}, ResolutionUnit={unit!r}); "
-                             f"expected dpi in the TIFF resolution tags", path, "XResolution")
-    dpi = float(xres) * (2.54 if unit == "cm" else 1.0)
+    dpi = dpi_from_attributes(attrs)
+    if dpi is None:
+        raise BTFFormatError(f"no usable resolution (XResolution={attrs.get('XResolution')!r}, "
+                             f"ResolutionUnit={attrs.get('ResolutionUnit')!r}); expected dpi in the TIFF "
+                             "resolution tags", path, "XResolution")
     return img, dpi
 
 
