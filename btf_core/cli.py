@@ -261,6 +261,39 @@ def cmd_prepare(args) -> int:
     return 0
 
 
+# ---- extrapolate -----------------------------------------------------------------------------
+
+def cmd_extrapolate(args) -> int:
+    from .extrapolate.engine import ExtrapolationParams, extrapolate, write_extrapolation
+    from .files import read
+    from .prepare.pipeline import open_scanset
+    params = ExtrapolationParams(ws=args.ws, wc=args.wc, R=args.R, theta_deg=args.theta, descriptor=args.descriptor,
+                                 search=args.search, nprobe=args.nprobe, seed=args.seed)
+    params.validate()
+    t0 = time.perf_counter()
+    btf = read(args.btf)
+    with open_scanset(args.scans) as scans:
+        with Progress("extrapolating") as bar:
+            result = extrapolate(btf, scans, params, progress=bar)
+    t1 = time.perf_counter()
+    with Progress("writing") as bar:
+        paths = write_extrapolation(result, args.output, format=args.format, progress=bar)
+    t2 = time.perf_counter()
+    r = result.record
+    (w, h), s = r["target"]["size_texels"], r["search"]
+    print(f"wrote {paths['btf']}: {w} x {h} texels from a {btf.width} x {btf.height} sample "
+          f"(R = {params.R}, ws = {params.ws:g}, wc = {params.wc:g}, {params.descriptor}; "
+          f"{t1 - t0:.1f} s + {t2 - t1:.1f} s writing)")
+    m = r["matching_lights"]
+    print(f"  BTF lights {m['lights']} at theta {m['light_theta_deg']}, phi {m['light_phi_deg']} deg; "
+          f"colour factors {', '.join(f'{v:.3f}' for v in r['colour_factors'])}")
+    print(f"  search: {s['method']} ({', '.join(f'{k} {v}' for k, v in s.items() if k != 'method')}); "
+          f"{r['distinct_sample_texels_used']} distinct sample texels used; distance median "
+          f"{r['distance']['median']:.3f}, p95 {r['distance']['p95']:.3f}")
+    print(f"  index map {paths['index']}, distance {paths['distance']}, record {paths['record']}")
+    return 0
+
+
 # ---- demo ------------------------------------------------------------------------------------
 
 # The README demo's data: small enough to make in well under a minute, Dome I like the real thing.
@@ -268,19 +301,47 @@ DEMO_SYNTH = dict(size=(256, 256), sample_size=(64, 64), dpi=300.0, supersample=
 
 
 def cmd_demo(args) -> int:
-    """The README's main job on built-in data (grows with the pipeline)."""
+    """The README's main job on built-in data: btf synth, btf prepare, btf extrapolate, a picture."""
+    from .extrapolate.compare import abrdf_errors, comparison_picture, tiling_index_map
+    from .files import read
+    from .imageio import write_image
+    from .prepare.pipeline import read_scanset
     from .synth.generate import SynthOptions, synthesize
+    from .synth.truth import load_truth
     out = Path(args.output)
     t0 = time.perf_counter()
     folder = out / args.material
+    print(f"1. btf synth {args.material} -o {folder}")
     with Progress("sample BTF") as bar:
         synthesize(args.material, folder, SynthOptions(**DEMO_SYNTH), preview=True, progress=bar)
-    print(f"synthetic capture of {args.material} in {folder} ({time.perf_counter() - t0:.1f} s)")
     cmd_info(argparse.Namespace(file=str(folder / "sample.btf"), json=False))
-    for name, light in (("sample_light_left", (45.0, 180.0)), ("sample_light_top", (30.0, 90.0))):
-        cmd_decode(argparse.Namespace(file=str(folder / "sample.btf"), light=light, view=(0.0, 0.0), nearest=False,
-                                      output=str(folder / f"{name}.png"), exposure=2.0))
-    print(f"contact sheet: {folder / 'preview.png'}")
+    scans = [str(folder / n) for n in ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")]
+    run = build_parser().parse_args
+    print(f"2. btf prepare ... -o {folder / 'prepared'}")
+    cmd_prepare(run(["prepare", *scans, "--btf", str(folder / "sample.btf"), "--colorchecker",
+                     str(folder / "colorchecker.tif"), "-o", str(folder / "prepared")]))
+    print(f"3. btf extrapolate ... -o {folder / 'full.btf'}")
+    cmd_extrapolate(run(["extrapolate", "--btf", str(folder / "sample.btf"), "--scans", str(folder / "prepared"),
+                         "-o", str(folder / "full.btf")]))
+    print("4. comparison with the ground truth")
+    sample, full = read(folder / "sample.btf"), read(folder / "full.btf")
+    truth = load_truth(folder)
+    u, v = truth.target_positions_mm(read_scanset(folder / "prepared").record)
+    light = np.array([np.sin(np.radians(45)) * np.cos(np.radians(135)), np.sin(np.radians(45)) * np.sin(np.radians(135)),
+                      np.cos(np.radians(45))])
+    img, rmse = comparison_picture(sample, full, truth, u, v, light)
+    scale = 0.8 / max(float(np.nanpercentile(img, 99)), 1e-6)
+    picture = folder / "extrapolation.png"
+    write_image(picture, colour.linear_to_srgb(np.nan_to_num(img * scale, nan=1.0)), dtype="uint8")
+    tile_btf = sample.with_index_map(tiling_index_map(sample.width, sample.height, full.width, full.height),
+                                     full.width, full.height)
+    e_full, e_tile = abrdf_errors(full, truth, u, v), abrdf_errors(tile_btf, truth, u, v)
+    print(f"  {picture}: the sample tiled | the extrapolation | the ground truth, light at 45 deg from the "
+          f"top left, top view; image RMSE {rmse['tiled']:.4f} (tiled), {rmse['extrapolated']:.4f} (extrapolated)")
+    print(f"  ABRDF error over {e_full['texels']} texels x {e_full['pairs']} light-view pairs: RMSE "
+          f"{e_tile['rmse']:.4f} tiled, {e_full['rmse']:.4f} extrapolated; log RMSE {e_tile['log_rmse']:.3f} tiled, "
+          f"{e_full['log_rmse']:.3f} extrapolated")
+    print(f"done in {time.perf_counter() - t0:.1f} s; contact sheet of the capture: {folder / 'preview.png'}")
     return 0
 
 
@@ -388,9 +449,36 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True, help="output folder")
     s.set_defaults(func=cmd_prepare)
 
+    s = sub.add_parser("extrapolate", help="extrapolate a sample BTF to the whole sample seen by the scans",
+                       description="Make the BTF of the whole sample: for every texel of the prepared scans, copy "
+                                   "the sample texel whose constraint vector (surface descriptors and colours under "
+                                   "four lights, over a (2R+1)^2 window) is nearest. Writes the BTF, its index map "
+                                   "(<stem>_index.png: R = sample column, G = sample row, 16-bit), the match "
+                                   "distance (<stem>_distance.exr) and a record (<stem>.json).")
+    s.add_argument("--btf", required=True, help="the sample BTF")
+    s.add_argument("--scans", required=True, help="a scan set folder written by btf prepare")
+    s.add_argument("--ws", type=float, default=1.0, help="weight of the surface descriptors (default 1)")
+    s.add_argument("--wc", type=float, default=10.0, help="weight of the colours (default 10)")
+    s.add_argument("-R", type=int, default=1, help="neighbourhood radius: windows of (2R+1)^2 texels (default 1)")
+    s.add_argument("--theta", type=float, default=22.0,
+                   help="zenith angle of the BTF lights matched to the scans, degrees (default 22)")
+    s.add_argument("--descriptor", choices=("difference", "normals"), default="difference",
+                   help="surface descriptor: the paper's L* differences (default) or photometric normals")
+    s.add_argument("--search", choices=("auto", "kdtree", "ivf", "exact"), default="auto",
+                   help="nearest-neighbour search: auto (kd-tree up to 32 dimensions, else ivf), kdtree (exact), "
+                        "ivf (approximate, recall >= 0.99 measured), exact (brute force)")
+    s.add_argument("--nprobe", type=int, default=None, help="ivf: lists scanned per query (more: slower, better)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the ivf index's k-means")
+    s.add_argument("--format", choices=("dfmf", "fmf", "native"), default=None,
+                   help="output container (default: native for .btfn, else the sample's layout)")
+    s.add_argument("-o", "--output", required=True, help="output BTF file")
+    s.set_defaults(func=cmd_extrapolate)
+
     s = sub.add_parser("demo", help="run the main job on built-in data",
-                       description="Make a synthetic capture of a material (sample BTF, four scans, "
-                                   "ColorChecker, ground truth, contact sheet), summarise it and decode images.")
+                       description="Make a synthetic capture of a material (sample BTF, four scans, ColorChecker, "
+                                   "ground truth), prepare the scans, extrapolate the sample to the whole "
+                                   "material, and compare with the ground truth (extrapolation.png: the sample "
+                                   "tiled | the extrapolation | the truth, under one light).")
     s.add_argument("-o", "--output", default="build/demo")
     s.add_argument("--material", default="leather", help="leather (default), wallpaper, wood, cloth or fibre")
     s.set_defaults(func=cmd_demo)

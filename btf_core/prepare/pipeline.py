@@ -50,6 +50,10 @@ class ScanSet:
     def shape(self) -> tuple[int, int]:
         return self.images[0].shape[:2]
 
+    def rows(self, y0: int, y1: int) -> list:
+        """Rows ``y0 .. y1 - 1`` of the four images: four (y1 - y0, W, 3) arrays (views, no copy)."""
+        return [im[y0:y1, :, :3] for im in self.images]
+
 
 def lamp_azimuth_in_reference(azimuth_deg: float, matrix) -> float:
     """Azimuth in the reference frame of a direction at ``azimuth_deg`` in a scan's own image frame.
@@ -288,10 +292,7 @@ def write_scanset(scanset: ScanSet, out_dir) -> Path:
     return out
 
 
-def read_scanset(folder) -> ScanSet:
-    """Read a prepared scan set written by :func:`write_scanset`."""
-    from ..imageio import read_image
-    folder = Path(folder)
+def _read_record(folder: Path):
     path = folder / "scanset.json"
     try:
         rec = json.loads(path.read_text())
@@ -308,6 +309,14 @@ def read_scanset(folder) -> ScanSet:
         raise BTFFormatError(f"missing or malformed field ({e})", path) from None
     if len(files) != 4 or len(az) != 4:
         raise BTFFormatError(f"{len(files)} images and {len(az)} lamp azimuths; expected four of each", path)
+    return rec, files, az, pitch, angle
+
+
+def read_scanset(folder) -> ScanSet:
+    """Read a prepared scan set written by :func:`write_scanset` into memory."""
+    from ..imageio import read_image
+    folder = Path(folder)
+    rec, files, az, pitch, angle = _read_record(folder)
     images = []
     for name in files:
         img, _ = read_image(folder / name)
@@ -315,3 +324,68 @@ def read_scanset(folder) -> ScanSet:
             raise BTFFormatError(f"{img.shape}; expected {images[0].shape} like {files[0]}", folder / name)
         images.append(img[:, :, :3])
     return ScanSet(images, az, angle, pitch, rec)
+
+
+class ScanFiles:
+    """A prepared scan set read lazily, in bands of rows (for targets larger than memory).
+
+    Has the attributes of :class:`ScanSet` except ``images``; :meth:`rows` reads from the files.
+    """
+
+    def __init__(self, folder):
+        import OpenImageIO as oiio
+        self.folder = Path(folder)
+        self.record, files, self.lamp_azimuths_deg, self.pitch_mm, self.lamp_angle_deg = _read_record(self.folder)
+        self._inputs = []
+        shape = None
+        for name in files:
+            path = self.folder / name
+            inp = oiio.ImageInput.open(str(path))
+            if inp is None:
+                self.close()
+                raise BTFFormatError(f"OpenImageIO cannot read it ({oiio.geterror()})", path)
+            spec = inp.spec()
+            if spec.nchannels < 3:
+                inp.close()
+                self.close()
+                raise BTFFormatError(f"{spec.nchannels} channels; expected RGB", path)
+            if shape is not None and (spec.height, spec.width) != shape:
+                inp.close()
+                self.close()
+                raise BTFFormatError(f"{spec.width} x {spec.height}; expected {shape[1]} x {shape[0]} like "
+                                     f"{files[0]}", path)
+            shape = (spec.height, spec.width)
+            self._inputs.append((inp, path))
+        self.shape = shape
+        self.files = files
+
+    def rows(self, y0: int, y1: int) -> list:
+        import OpenImageIO as oiio
+        out = []
+        for inp, path in self._inputs:
+            data = inp.read_scanlines(0, 0, int(y0), int(y1), 0, 0, 3, oiio.FLOAT)
+            if data is None:
+                raise BTFFormatError(f"reading rows {y0}-{y1} failed ({inp.geterror()})", path)
+            out.append(np.asarray(data, np.float32).reshape(y1 - y0, self.shape[1], 3))
+        return out
+
+    def load(self) -> ScanSet:
+        """All four images in memory, as a :class:`ScanSet`."""
+        return ScanSet(self.rows(0, self.shape[0]), list(self.lamp_azimuths_deg), self.lamp_angle_deg,
+                       self.pitch_mm, self.record)
+
+    def close(self) -> None:
+        for inp, _ in self._inputs:
+            inp.close()
+        self._inputs = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def open_scanset(folder) -> ScanFiles:
+    """Open a prepared scan set for reading in bands (see :class:`ScanFiles`)."""
+    return ScanFiles(folder)

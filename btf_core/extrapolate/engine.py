@@ -1,0 +1,321 @@
+"""``btf extrapolate``: the BTF of the whole sample from a sample BTF and a prepared scan set
+(METHOD.md sections 4-7).
+
+The result keeps the sample's eigen-ABRDFs ``U`` and copies, for every target texel, the
+eigentexture row of the sample texel whose constraint vector is nearest (eq. 16). It is held as the
+sample plus an integer index map (:meth:`CompressedBTF.with_index_map`), which every writer
+materialises tile by tile.
+
+Everything on the target side runs in bands of rows: colour statistics, descriptor statistics and
+the search each stream over the scans, so memory stays bounded by the band size, the sample and the
+index map, whatever the target size.
+
+Example (arrays; the Blender panel drives the same function)::
+
+    from btf_core.files import read
+    from btf_core.prepare.pipeline import open_scanset
+    result = extrapolate(read("sample.btf"), open_scanset("prepared"), ExtrapolationParams(R=1))
+    write_extrapolation(result, "full.btf")
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BTFCancelled, BTFValueError
+from . import constraints as con
+from . import descriptors as desc
+from .matching import btf_images, colour_factors, matching_lights
+from .search import METHODS, NearestSearch
+
+BAND_TEXELS = 1 << 16
+PITCH_TOLERANCE = 0.005  # relative; scan sets store the pitch they were resampled to
+
+
+@dataclass
+class ExtrapolationParams:
+    """Parameters of the extrapolation (the paper's names; angles in degrees).
+
+    ws, wc : weights of the surface descriptors and of the colour values (eq. 11).
+    R : neighbourhood radius; constraint vectors have 14 (2R + 1)^2 values.
+    theta_deg : zenith angle of the BTF lights matched to the scans (the paper: 22).
+    descriptor : "difference" (the paper's L* differences) or "normals" (photometric normals).
+    search : "auto", "kdtree", "ivf" or "exact" (see :mod:`.search`).
+    nprobe : lists scanned per query by the "ivf" search (default: its own).
+    seed : seeds the search's k-means (results are reproducible).
+    """
+
+    ws: float = 1.0
+    wc: float = 10.0
+    R: int = 1
+    theta_deg: float = 22.0
+    descriptor: str = "difference"
+    search: str = "auto"
+    nprobe: int | None = None
+    seed: int = 0
+
+    def validate(self) -> None:
+        for name in ("ws", "wc"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise BTFValueError(f"weight {name} = {v}; expected a finite value >= 0")
+        if self.ws == 0 and self.wc == 0:
+            raise BTFValueError("weights ws = 0 and wc = 0: every sample texel would match; expected at least one > 0")
+        if int(self.R) != self.R or self.R < 0:
+            raise BTFValueError(f"R = {self.R}; expected an integer >= 0")
+        if not (0.0 <= self.theta_deg < 90.0):
+            raise BTFValueError(f"theta = {self.theta_deg} degrees; expected 0 <= theta < 90")
+        if self.descriptor not in desc.KINDS:
+            raise BTFValueError(f"descriptor {self.descriptor!r}; expected one of {', '.join(desc.KINDS)}")
+        if self.search not in METHODS:
+            raise BTFValueError(f"search {self.search!r}; expected one of {', '.join(METHODS)}")
+        if self.nprobe is not None and self.nprobe < 1:
+            raise BTFValueError(f"nprobe = {self.nprobe}; expected >= 1")
+
+
+@dataclass
+class Extrapolation:
+    """The result of :func:`extrapolate`.
+
+    btf : the extrapolated BTF (target size), the sample's factors plus ``index_map``.
+    index_map : (H, W) int32, the sample texel (row-major index) each target texel copies.
+    distance : (H, W) float32, Euclidean distance of the constraint vectors matched (a confidence).
+    record : parameters, matched lights, colour factors, statistics, search method and timings.
+    """
+
+    btf: object
+    index_map: np.ndarray
+    distance: np.ndarray
+    record: dict
+
+
+class _ArrayRows:
+    """Row access for scans held in memory (a :class:`ScanSet` or plain arrays)."""
+
+    def __init__(self, images):
+        self.images = [np.asarray(im, np.float32) for im in images]
+
+    def rows(self, y0, y1):
+        return [im[y0:y1, :, :3] for im in self.images]
+
+
+def _rows_of(scans):
+    return scans if hasattr(scans, "rows") else _ArrayRows(scans.images)
+
+
+def check_compatible(btf, scans, params: ExtrapolationParams) -> None:
+    """Clear errors for a BTF and a scan set that cannot be matched."""
+    if btf.n_channels != 3:
+        raise BTFValueError(f"{btf.source or 'BTF'}: {btf.n_channels} channels; expected 3 (RGB) to match RGB scans")
+    if btf.pitch_mm is None:
+        raise BTFValueError(f"{btf.source or 'BTF'}: no texel pitch (ppmm = 0); cannot check it against the scans'")
+    if abs(scans.pitch_mm - btf.pitch_mm) > PITCH_TOLERANCE * btf.pitch_mm:
+        raise BTFValueError(f"scan set pitch {scans.pitch_mm:g} mm but {btf.source or 'the BTF'} has "
+                            f"{btf.pitch_mm:g} mm; expected the same (prepare the scans with this BTF)")
+    rec = getattr(scans, "record", {}) or {}
+    frame = rec.get("frame")
+    if frame is not None and not str(frame).startswith("scan 0's image frame"):
+        raise BTFValueError(f"scan set frame {frame!r}; expected scan 0's image frame (x right, y up), "
+                            "which is the BTF's texel frame")
+    rot = np.asarray(btf.header.rotations)
+    if rot.size and not np.allclose(rot, np.eye(3)[None], atol=1e-6):
+        raise BTFValueError(f"{btf.source or 'BTF'}: {rot.shape[0]} non-identity local frames (rotations); "
+                            "expected none: the scans' frame must be the BTF's texel frame")
+    if len(scans.lamp_azimuths_deg) != 4:
+        raise BTFValueError(f"{len(scans.lamp_azimuths_deg)} lamp azimuths; expected four")
+    con.sample_candidates(btf.width, btf.height, int(params.R))
+
+
+def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progress=None, cancel=None,
+                log=None, band_texels: int = BAND_TEXELS) -> Extrapolation:
+    """Extrapolate ``btf`` (the sample) to the whole sample seen by ``scans``.
+
+    Parameters
+    ----------
+    btf : :class:`~btf_core.model.CompressedBTF`, the measured sample (RGB, with a pitch).
+    scans : a :class:`~btf_core.prepare.pipeline.ScanSet` (in memory) or a scan set opened with
+        :func:`~btf_core.prepare.pipeline.open_scanset` (read in bands): four (H, W, 3) linear
+        images at the BTF's pitch, with ``lamp_azimuths_deg``, ``lamp_angle_deg`` and ``pitch_mm``.
+    params : :class:`ExtrapolationParams`.
+    progress : optional ``progress(done, total)`` callback (rows of the target over the passes).
+    cancel : optional callable; when it returns True the run stops with :class:`BTFCancelled`.
+    log : optional callable taking one line of text.
+    band_texels : target texels per band (memory per band is about 600 bytes per texel at R = 1).
+    """
+    p = params or ExtrapolationParams()
+    p.validate()
+    check_compatible(btf, scans, p)
+    R = int(p.R)
+    H, W = scans.shape
+    rows_of = _rows_of(scans)
+    band = max(1, band_texels // W)
+    timings = {}
+    total = 3 * H
+    done = [0]
+
+    def tick(n, what=None):
+        if cancel is not None and cancel():
+            raise BTFCancelled("extrapolation cancelled")
+        done[0] += n
+        if progress is not None:
+            progress(min(done[0], total), total)
+        if log is not None and what:
+            log(what)
+
+    # 1. BTF side: the four images, colour means, descriptors, constraint vectors, the index
+    t0 = time.perf_counter()
+    match = matching_lights(btf, scans.lamp_azimuths_deg, p.theta_deg)
+    B = btf_images(btf, match)
+    btf_means = np.mean([b.reshape(-1, 3).astype(np.float64).mean(axis=0) for b in B], axis=0)
+    timings["btf_images_s"] = time.perf_counter() - t0
+    tick(0, f"BTF images: view {match.view}, lights {list(match.lights)}")
+
+    # 2. scan side, pass 1: channel means for the colour alignment (eq. 3-5)
+    t0 = time.perf_counter()
+    sums = np.zeros(3)
+    for y0 in range(0, H, band):
+        ims = rows_of.rows(y0, min(H, y0 + band))
+        sums += sum(im.reshape(-1, 3).astype(np.float64).sum(axis=0) for im in ims)
+        tick(min(band, H - y0))
+    scan_means = sums / (4.0 * H * W)
+    f = colour_factors(btf_means, scan_means).astype(np.float32)
+
+    # pass 2: descriptor statistics of the scans
+    scan_dirs = desc.light_vectors(scans.lamp_azimuths_deg, scans.lamp_angle_deg)
+    moments = desc.Moments(2)
+    for y0 in range(0, H, band):
+        ims = [im * f for im in rows_of.rows(y0, min(H, y0 + band))]
+        moments.add(desc.raw_surface(ims, p.descriptor, scan_dirs))
+        tick(min(band, H - y0))
+    scan_stats = (moments.mean, moments.std)
+    timings["scan_statistics_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    raw_b = desc.raw_surface(B, p.descriptor, match.directions)
+    mb = desc.Moments(2)
+    mb.add(raw_b)
+    d_b = desc.standardise(raw_b, mb.mean, mb.std, name=f"{btf.source or 'BTF'}: {p.descriptor} descriptor")
+    features_b = con.texel_features(B, d_b, p.ws, p.wc)
+    candidates = con.sample_candidates(btf.width, btf.height, R)
+    vectors_b = con.sample_vectors(features_b, R)
+    index = NearestSearch(vectors_b, p.search, nprobe=p.nprobe, seed=p.seed)
+    timings["index_s"] = time.perf_counter() - t0
+    tick(0, f"index: {index.method} over {vectors_b.shape[0]} sample vectors of {vectors_b.shape[1]} values")
+
+    # 3. pass 3: target constraint vectors and the search, band by band
+    t0 = time.perf_counter()
+    index_map = np.empty((H, W), np.int32)
+    distance = np.empty((H, W), np.float32)
+    t_vec = t_search = 0.0
+    for y0 in range(0, H, band):
+        y1 = min(H, y0 + band)
+        top, bottom = max(0, y0 - R), min(H, y1 + R)
+        ts = time.perf_counter()
+        ims = [im * f for im in rows_of.rows(top, bottom)]
+        d_s = desc.standardise(desc.raw_surface(ims, p.descriptor, scan_dirs), *scan_stats,
+                               name=f"scans: {p.descriptor} descriptor")
+        feats = con.texel_features(ims, d_s, p.ws, p.wc)
+        q = con.target_vectors(feats, R, y0, y1, halo=(top, H))
+        t_vec += time.perf_counter() - ts
+        ts = time.perf_counter()
+        idx, d2 = index.query(q)
+        t_search += time.perf_counter() - ts
+        index_map[y0:y1] = candidates[idx].reshape(y1 - y0, W)
+        distance[y0:y1] = np.sqrt(np.maximum(d2, 0)).reshape(y1 - y0, W)
+        tick(y1 - y0)
+    timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
+
+    out = btf.with_index_map(index_map.reshape(-1), W, H)
+    used = np.unique(index_map)
+    record = {
+        "format": "btf-extrapolation", "version": 1,
+        "sample": {"file": btf.source, "size_texels": [btf.width, btf.height], "k": list(btf.ks)},
+        "target": {"size_texels": [W, H], "pitch_mm": float(scans.pitch_mm)},
+        "params": asdict(p),
+        "matching_lights": match.to_json(),
+        "scan_lamp": {"azimuths_deg": [float(a) for a in scans.lamp_azimuths_deg],
+                      "angle_deg": float(scans.lamp_angle_deg)},
+        "colour_factors": f.astype(float).tolist(),
+        "btf_channel_means": btf_means.tolist(), "scan_channel_means": scan_means.tolist(),
+        "descriptor_stats": {"btf": {"mean": mb.mean.tolist(), "std": mb.std.tolist()},
+                             "scans": {"mean": scan_stats[0].tolist(), "std": scan_stats[1].tolist()}},
+        "border": {"sample": f"candidates are the {len(candidates)} texels whose full window lies inside the sample",
+                   "target": "windows mirrored at the image edges (numpy 'symmetric')"},
+        "dimension": con.dimension(R),
+        "search": index.record,
+        "distance": {"median": float(np.median(distance)), "p95": float(np.percentile(distance, 95)),
+                     "max": float(distance.max())},
+        "distinct_sample_texels_used": int(used.size),
+        "timing_s": {k: round(v, 3) for k, v in timings.items()},
+    }
+    return Extrapolation(out, index_map, distance, record)
+
+
+def side_paths(output) -> dict:
+    """The files written beside an extrapolated BTF ``output``: index map, distance map, record."""
+    out = Path(output)
+    stem = out.with_suffix("")
+    return {"index": Path(f"{stem}_index.png"), "distance": Path(f"{stem}_distance.exr"),
+            "record": Path(f"{stem}.json")}
+
+
+def index_map_image(index_map: np.ndarray, sample_width: int) -> np.ndarray:
+    """(H, W, 3) image of an index map: R = sample column x, G = sample row y, B = 0, as integers
+    divided by 65535 (so a 16-bit PNG stores the integers exactly)."""
+    x = (index_map % sample_width).astype(np.float64)
+    y = (index_map // sample_width).astype(np.float64)
+    return np.stack([x, y, np.zeros_like(x)], axis=-1) / 65535.0
+
+
+def read_index_map(path, sample_width: int) -> np.ndarray:
+    """The (H, W) int64 index map back from the image written by :func:`write_extrapolation`."""
+    from ..imageio import read_image
+    img, _ = read_image(path)
+    xy = np.rint(img[:, :, :2].astype(np.float64) * 65535.0).astype(np.int64)
+    return xy[:, :, 1] * sample_width + xy[:, :, 0]
+
+
+def write_extrapolation(result: Extrapolation, output, *, format: str | None = None, progress=None,
+                        cancel=None) -> dict:
+    """Write the extrapolated BTF to ``output`` and, beside it, ``<stem>_index.png`` (the index map:
+    16-bit RGB, R = sample column, G = sample row), ``<stem>_distance.exr`` (constraint distance)
+    and ``<stem>.json`` (the record). Every file is written under a temporary name and renamed; a
+    cancel leaves none of them behind half-written. Returns the paths."""
+    from .. import files
+    from ..imageio import write_image
+    from ..util import atomic_output
+    paths = side_paths(output)
+    sw = result.btf.sample_width or result.btf.width
+    sh = result.btf.sample_height or result.btf.height
+    if max(sw, sh) > 65535:
+        raise BTFValueError(f"sample of {sw} x {sh} texels: the 16-bit index map image holds at most 65535")
+
+    def prog(done, total):
+        if cancel is not None and cancel():
+            raise BTFCancelled("writing cancelled")
+        if progress is not None:
+            progress(done, total)
+
+    t0 = time.perf_counter()
+    written = files.write(result.btf, output, format=format, progress=prog)
+    rec = dict(result.record, output={"file": str(written), "format": format or "default",
+                                      "index_map": paths["index"].name, "distance": paths["distance"].name})
+    try:
+        with atomic_output(paths["index"]) as tmp:
+            write_image(tmp, index_map_image(result.index_map, sw), dtype="uint16")
+        with atomic_output(paths["distance"]) as tmp:
+            write_image(tmp, result.distance, dtype="float")
+        rec["timing_s"] = dict(rec.get("timing_s", {}), write_s=round(time.perf_counter() - t0, 3))
+        with atomic_output(paths["record"]) as tmp:
+            tmp.write_text(json.dumps(rec, indent=1))
+    except BaseException:
+        for pth in (written, paths["index"], paths["distance"]):
+            pth.unlink(missing_ok=True)
+        raise
+    result.record = rec
+    return {"btf": written, **paths}
