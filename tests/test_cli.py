@@ -91,10 +91,19 @@ def test_bad_input_is_one_clear_line_and_exit_2(tmp_path):
 
 
 def test_demo_runs_the_main_job(tmp_path):
-    r = run("demo", "-o", tmp_path / "demo", "--material", "wood")
+    """synth, prepare, extrapolate, picture; the extrapolation beats tiling against the ground truth."""
+    import re
+    r = run("demo", "-o", tmp_path / "demo")
     assert "64 x 64 texels" in r.stdout and "151 views x 151 lights (dome1)" in r.stdout
-    folder = tmp_path / "demo" / "wood"
-    for name in ("sample.btf", "truth.json", "preview.png", "scan_0.tif", "sample_light_left.png"):
+    folder = tmp_path / "demo" / "leather"
+    for name in ("sample.btf", "truth.json", "preview.png", "scan_0.tif", "prepared/scanset.json", "full.btf",
+                 "full_index.png", "full.json", "extrapolation.png"):
         assert (folder / name).stat().st_size > 0
-    img, attrs = read_image(folder / "sample_light_left.png")
-    assert img.shape == (64, 64, 3) and attrs["oiio:format"] == "uint16" and 0.02 < img.mean() < 0.98
+    img, attrs = read_image(folder / "extrapolation.png")
+    full, _ = read_image(folder / "full_index.png")
+    assert img.shape[0] == full.shape[0] and img.shape[1] > 3 * full.shape[1] and attrs["oiio:format"] == "uint8"
+    m = re.search(r"RMSE ([0-9.]+) tiled, ([0-9.]+) extrapolated; log RMSE ([0-9.]+) tiled, ([0-9.]+) extrapolated",
+                  r.stdout)
+    assert m, r.stdout
+    tiled, extrapolated, log_tiled, log_extrapolated = (float(v) for v in m.groups())
+    assert extrapolated < tiled and log_extrapolated < log_tiled

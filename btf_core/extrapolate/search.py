@@ -7,9 +7,11 @@ The structure follows the dimension (research/synthesis-anchors.md section 2, an
 * ``"ivf"``: an inverted file over a PCA projection, searched with BLAS, approximate. The default
   above 32 dimensions (R = 1 has 126), where kd-trees degrade to brute force. The sample's
   vectors are projected onto the principal axes that keep all but 1e-4 of their variance (about
-  64 of 126 for R = 1); k-means splits them into lists of about 256; each query scans the
-  ``nprobe`` (16 or more, at least 1/16 of the lists) lists nearest to it with one matrix
-  product per list and batch of queries. Lists are scanned by a small thread pool.
+  64 of 126 for R = 1); k-means splits them into lists of about 512; each query scans the
+  ``nprobe`` lists nearest to it (10, or 1/12 of the lists if more) with one matrix product per
+  list and batch of queries, and keeps the nearest in the projected space. Lists are scanned by
+  a small thread pool. Measured recall of the exact nearest neighbour on ``btf synth`` leather,
+  256^2 sample, 126 dimensions: 0.994 (``bench/bench_search.py``).
 * ``"exact"``: brute force with BLAS (``|q|^2 - 2 q.s + |s|^2`` in float32 blocks, the best few
   candidates re-ranked in float64). Exact up to float rounding; the reference for recall tests.
 
@@ -29,8 +31,9 @@ from ..errors import BTFValueError
 
 METHODS = ("auto", "kdtree", "exact", "ivf")
 KDTREE_MAX_DIM = 32
-IVF_LIST_SIZE = 256
-IVF_MIN_PROBE = 16
+IVF_LIST_SIZE = 512
+IVF_MIN_PROBE = 10
+IVF_PROBE_FRACTION = 12  # scan at least 1/12 of the lists
 IVF_VARIANCE_LEFT = 1e-4
 
 
@@ -83,9 +86,10 @@ def kmeans(x: np.ndarray, k: int, *, iters: int = 10, seed: int = 0, max_points:
     for _ in range(iters):
         a = _nearest_centroid(sub, c)
         counts = np.bincount(a, minlength=k)
-        sums = np.zeros_like(c, dtype=np.float64)
-        np.add.at(sums, a, sub)
+        order = np.argsort(a, kind="stable")
         full = counts > 0
+        sums = np.zeros_like(c, dtype=np.float64)
+        sums[full] = np.add.reduceat(sub[order].astype(np.float64), np.cumsum(counts)[full] - counts[full], axis=0)
         c[full] = (sums[full] / counts[full, None]).astype(np.float32)
         if not full.all():  # restart empty clusters at points far from their centroid
             far = np.argsort(-np.einsum("ij,ij->i", sub - c[a], sub - c[a]))[: int((~full).sum())]
@@ -113,7 +117,7 @@ class NearestSearch:
     ----------
     data : (n, d) float array.
     method : "auto", "kdtree", "ivf" or "exact" (see the module docstring).
-    nprobe : lists scanned per query by "ivf" (default: 16, or 1/16 of the lists if more).
+    nprobe : lists scanned per query by "ivf" (default: 10, or 1/12 of the lists if more).
     threads : worker threads for "ivf" (default: the CPU count, at most 4).
     seed : seeds the k-means of "ivf", so results are reproducible.
 
@@ -136,7 +140,7 @@ class NearestSearch:
         t0 = time.perf_counter()
         if self.method == "kdtree":
             from scipy.spatial import cKDTree
-            self._tree = cKDTree(self.data, balanced_tree=False, compact_nodes=False)
+            self._tree = cKDTree(self.data)  # the default median splits: 1.6x faster queries here than sliding
         elif self.method == "exact":
             self._norms = np.einsum("ij,ij->i", self.data, self.data)
         else:
@@ -152,11 +156,12 @@ class NearestSearch:
         x = self.data
         n, d = x.shape
         self._mean = x.mean(axis=0)
-        sub = x[:: max(1, n // 20000)] - self._mean
-        _, s, vt = np.linalg.svd(sub.astype(np.float64), full_matrices=False)
-        var = np.cumsum(s ** 2) / max(float(np.sum(s ** 2)), 1e-300)
+        sub = (x[:: max(1, n // 20000)] - self._mean).astype(np.float64)
+        evals, evecs = np.linalg.eigh(sub.T @ sub)  # principal axes, ascending
+        evals, evecs = np.maximum(evals[::-1], 0), evecs[:, ::-1]
+        var = np.cumsum(evals) / max(float(np.sum(evals)), 1e-300)
         dims = int(min(d, np.searchsorted(var, 1.0 - IVF_VARIANCE_LEFT) + 1))
-        self._proj = np.ascontiguousarray(vt[:dims].T, dtype=np.float32)
+        self._proj = np.ascontiguousarray(evecs[:, :dims], dtype=np.float32)
         y = self._project(x)
         nlist = max(1, n // IVF_LIST_SIZE)
         cent = kmeans(y, nlist, seed=seed) if nlist > 1 else y.mean(axis=0, keepdims=True)
@@ -171,7 +176,7 @@ class NearestSearch:
                 np.concatenate([-2.0 * yl, np.einsum("ij,ij->i", yl, yl)[:, None]], axis=1).T))
             self._ids.append(order[lo:hi])
         self._centroids = cent
-        self._nprobe = int(min(nlist, nprobe or max(IVF_MIN_PROBE, nlist // 16)))
+        self._nprobe = int(min(nlist, nprobe or max(IVF_MIN_PROBE, -(-nlist // IVF_PROBE_FRACTION))))
         self._threads = int(threads or min(4, os.cpu_count() or 1))
         self.params = {"pca_dims": dims, "lists": nlist, "nprobe": self._nprobe, "threads": self._threads}
 
@@ -179,10 +184,18 @@ class NearestSearch:
         return np.ascontiguousarray((x - self._mean) @ self._proj, dtype=np.float32)
 
     def _query_ivf(self, q: np.ndarray) -> np.ndarray:
+        from threadpoolctl import threadpool_limits
         y = self._project(q)
         m = y.shape[0]
-        probe = _nearest_centroid(y, self._centroids, self._nprobe) if self._nprobe > 1 else \
-            _nearest_centroid(y, self._centroids)[:, None]
+        probe = np.empty((m, self._nprobe), np.int64)
+
+        def probe_chunk(s):
+            sl = slice(s, s + 8192)
+            probe[sl] = _nearest_centroid(y[sl], self._centroids, self._nprobe) if self._nprobe > 1 else \
+                _nearest_centroid(y[sl], self._centroids)[:, None]
+
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self._threads) as pool:
+            list(pool.map(probe_chunk, range(0, m, 8192)))
         y1 = np.concatenate([y, np.ones((m, 1), np.float32)], axis=1)
         flat = probe.reshape(-1)
         order = np.argsort(flat, kind="stable")  # pair positions grouped by list
@@ -203,15 +216,10 @@ class NearestSearch:
                 pair_d[p] = dist[np.arange(p.size), j]
                 pair_i[p] = self._ids[lst][j]
 
-        if self._threads > 1:
-            # one BLAS thread per worker: the products are small, and BLAS threads on top of
-            # ours oversubscribe the cores (measured 1.5x slower on 2 cores)
-            from threadpoolctl import threadpool_limits
-            with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self._threads) as pool:
-                list(pool.map(scan, range(len(self._lists))))
-        else:
-            for lst in range(len(self._lists)):
-                scan(lst)
+        # one BLAS thread per worker: the products are small, and BLAS threads on top of ours
+        # oversubscribe the cores (measured 1.5x slower on 2 cores)
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self._threads) as pool:
+            list(pool.map(scan, range(len(self._lists))))
         best = pair_d.reshape(m, nprobe).argmin(axis=1)
         return pair_i.reshape(m, nprobe)[np.arange(m), best]
 
