@@ -23,25 +23,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_extrapolate import ensure_sample  # noqa: E402
 
-from btf_core.extrapolate import constraints as con  # noqa: E402
-from btf_core.extrapolate import descriptors as desc  # noqa: E402
-from btf_core.extrapolate.matching import btf_images, colour_factors, matching_lights  # noqa: E402
+from btf_core.extrapolate.engine import ExtrapolationParams, constraint_vectors  # noqa: E402
 from btf_core.extrapolate.search import NearestSearch  # noqa: E402
 from btf_core.files import read  # noqa: E402
 from btf_core.prepare.pipeline import read_scanset  # noqa: E402
 
 
 def vectors(folder, R):
-    btf = read(folder / "sample.btf")
-    ss = read_scanset(folder / "prepared")
-    m = matching_lights(btf, ss.lamp_azimuths_deg)
-    B = btf_images(btf, m)
-    f = colour_factors(np.mean([b.reshape(-1, 3).mean(0) for b in B], 0),
-                       np.mean([s.reshape(-1, 3).mean(0) for s in ss.images], 0)).astype(np.float32)
-    S = [s * f for s in ss.images]
-    fb = con.texel_features(B, desc.surface_descriptors(B), 1.0, 10.0)
-    fs = con.texel_features(S, desc.surface_descriptors(S), 1.0, 10.0)
-    return con.sample_vectors(fb, R), con.target_vectors(fs, R)
+    return constraint_vectors(read(folder / "sample.btf"), read_scanset(folder / "prepared"), ExtrapolationParams(R=R))
 
 
 def exact64(data, queries):

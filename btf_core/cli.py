@@ -294,6 +294,58 @@ def cmd_extrapolate(args) -> int:
     return 0
 
 
+# ---- evaluate --------------------------------------------------------------------------------
+
+def scanset_geometry(btf_path, scans=None) -> dict:
+    """Where the texels of an extrapolated BTF lie in the scans: from ``scans``/scanset.json, else from
+    the record ``<stem>.json`` that ``btf extrapolate`` wrote beside the BTF."""
+    from .errors import BTFFormatError
+    from .extrapolate.engine import side_paths
+    if scans:
+        path = Path(scans) / "scanset.json"
+    else:
+        path = side_paths(btf_path)["record"]
+    try:
+        rec = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise BTFFormatError("not found; give --scans PREPARED_DIR (the scan set the BTF was extrapolated from)",
+                             path) from None
+    except json.JSONDecodeError as e:
+        raise BTFFormatError(f"not valid JSON ({e})", path) from None
+    return rec if scans else rec.get("scanset", {})
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import baseline_maps, evaluate
+    from .files import read
+    from .synth.truth import load_truth
+    truth = load_truth(args.truth)
+    full = read(args.file)
+    sample = read(args.sample or Path(args.truth) / truth.record["sample"]["file"])
+    u, v = truth.target_positions_mm(scanset_geometry(args.file, args.scans))
+    if u.shape != (full.height, full.width):
+        raise BTFValueError(f"{args.file}: {full.width} x {full.height} texels but the scan set has "
+                            f"{u.shape[1]} x {u.shape[0]}; expected the BTF extrapolated from that scan set")
+    methods = {"extrapolated": full, **baseline_maps(sample, full.width, full.height, args.seed)}
+    t0 = time.perf_counter()
+    with Progress("evaluating") as bar:
+        r = evaluate(sample, methods, truth, u, v, n_texels=args.texels, seed=args.seed, progress=bar)
+    print(f"{args.file}: ABRDF error against the ground truth over {r['texels']} texels x {r['pairs']} light-view "
+          f"pairs (oracle in {r['oracle_space']}; {time.perf_counter() - t0:.1f} s)")
+    print(f"  {'method':<14} {'RMSE':>8} {'/ oracle':>9} {'log RMSE':>9} {'/ oracle':>9} {'specular':>9} {'diffuse':>9}")
+    rows = [("oracle", r["oracle"], 1.0, 1.0)] + [(n, m, r["ratio_to_oracle"][n], r["log_ratio_to_oracle"][n])
+                                                   for n, m in r["methods"].items()]
+    for name, m, ratio, lratio in rows:
+        print(f"  {name:<14} {m['rmse']:8.4f} {ratio:9.2f} {m['log_rmse']:9.3f} {lratio:9.2f} "
+              f"{m['rmse_specular']:9.4f} {m['rmse_diffuse']:9.4f}")
+    if args.json:
+        from .util import atomic_output
+        out = {k: v for k, v in r.items() if k not in ("oracle_index", "texel_subset")}
+        with atomic_output(args.json) as tmp:
+            Path(tmp).write_text(json.dumps(dict(out, file=str(args.file), truth=str(args.truth)), indent=1))
+    return 0
+
+
 # ---- demo ------------------------------------------------------------------------------------
 
 # The README demo's data: small enough to make in well under a minute, Dome I like the real thing.
@@ -473,6 +525,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output container (default: native for .btfn, else the sample's layout)")
     s.add_argument("-o", "--output", required=True, help="output BTF file")
     s.set_defaults(func=cmd_extrapolate)
+
+    s = sub.add_parser("evaluate", help="measure an extrapolated BTF against the ground truth of btf synth data",
+                       description="ABRDF error (linear and log RMSE, near-specular and diffuse pairs) of an "
+                                   "extrapolated BTF against the true ABRDF, over a seeded subset of target texels "
+                                   "and all light-view pairs, next to the oracle (the best sample texel per target "
+                                   "texel) and the baselines (the sample tiled, a random sample texel).")
+    s.add_argument("file", help="the extrapolated BTF")
+    s.add_argument("--truth", required=True, help="the btf synth folder (truth.json)")
+    s.add_argument("--scans", default=None, help="the scan set it was extrapolated from (default: from <stem>.json)")
+    s.add_argument("--sample", default=None, help="the sample BTF (default: the truth folder's sample.btf)")
+    s.add_argument("--texels", type=int, default=1024, help="target texels in the seeded subset (default 1024)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("demo", help="run the main job on built-in data",
                        description="Make a synthetic capture of a material (sample BTF, four scans, ColorChecker, "

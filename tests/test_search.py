@@ -5,9 +5,7 @@ import numpy as np
 import pytest
 
 from btf_core.errors import BTFValueError
-from btf_core.extrapolate import constraints as con
-from btf_core.extrapolate import descriptors as desc
-from btf_core.extrapolate.matching import btf_images, colour_factors, matching_lights
+from btf_core.extrapolate.engine import ExtrapolationParams, constraint_vectors, extrapolate
 from btf_core.extrapolate.search import NearestSearch, choose_method
 from btf_core.files import read
 from btf_core.prepare.pipeline import read_scanset
@@ -32,16 +30,7 @@ def brute64(data, queries):
 
 def vectors(folder, R):
     """Sample and target constraint vectors exactly as the engine builds them (in memory)."""
-    btf = read(folder / "sample.btf")
-    ss = read_scanset(folder / "prepared")
-    m = matching_lights(btf, ss.lamp_azimuths_deg)
-    B = btf_images(btf, m)
-    f = colour_factors(np.mean([b.reshape(-1, 3).mean(0) for b in B], 0),
-                       np.mean([s.reshape(-1, 3).mean(0) for s in ss.images], 0)).astype(np.float32)
-    S = [s * f for s in ss.images]
-    fb = con.texel_features(B, desc.surface_descriptors(B), 1.0, 10.0)
-    fs = con.texel_features(S, desc.surface_descriptors(S), 1.0, 10.0)
-    return con.sample_vectors(fb, R), con.target_vectors(fs, R)
+    return constraint_vectors(read(folder / "sample.btf"), read_scanset(folder / "prepared"), ExtrapolationParams(R=R))
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +46,17 @@ def test_kdtree_is_exact_for_r0(capture):
     gi, gd = brute64(xb, xs)
     np.testing.assert_allclose(d2, gd, rtol=1e-4, atol=1e-6)
     assert np.mean(idx == gi) > 0.999  # the rest are exact ties
+
+
+def test_engine_uses_these_vectors(capture):
+    """The banded engine finds what a search over the in-memory vectors finds."""
+    from btf_core.extrapolate.constraints import sample_candidates
+    btf = read(capture / "sample.btf")
+    ss = read_scanset(capture / "prepared")
+    xb, xs = vectors(capture, 0)
+    idx, _ = NearestSearch(xb).query(xs)
+    res = extrapolate(btf, ss, ExtrapolationParams(R=0))
+    np.testing.assert_array_equal(res.index_map.reshape(-1), sample_candidates(btf.width, btf.height, 0)[idx])
 
 
 def test_exact_method_equals_brute_force(capture):

@@ -236,6 +236,10 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         "format": "btf-extrapolation", "version": 1,
         "sample": {"file": btf.source, "size_texels": [btf.width, btf.height], "k": list(btf.ks)},
         "target": {"size_texels": [W, H], "pitch_mm": float(scans.pitch_mm)},
+        # where the target texels lie in the scans (for evaluation against a ground truth)
+        "scanset": {**{k: (getattr(scans, "record", {}) or {}).get(k)
+                       for k in ("size_texels", "crop_px", "source_dpi", "pitch_mm", "lamp_azimuths_deg")},
+                    "folder": str(getattr(scans, "folder", "")) or None},
         "params": asdict(p),
         "matching_lights": match.to_json(),
         "scan_lamp": {"azimuths_deg": [float(a) for a in scans.lamp_azimuths_deg],
@@ -254,6 +258,24 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         "timing_s": {k: round(v, 3) for k, v in timings.items()},
     }
     return Extrapolation(out, index_map, distance, record)
+
+
+def constraint_vectors(btf, scans, params: ExtrapolationParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``C^B_R`` of the sample's candidate texels and ``C^S_R`` of every target texel, in memory, built
+    exactly as :func:`extrapolate` builds them band by band (for analysis, tests and benchmarks)."""
+    p = params or ExtrapolationParams()
+    p.validate()
+    check_compatible(btf, scans, p)
+    match = matching_lights(btf, scans.lamp_azimuths_deg, p.theta_deg)
+    B = btf_images(btf, match)
+    images = _rows_of(scans).rows(0, scans.shape[0])
+    f = colour_factors(np.mean([b.reshape(-1, 3).astype(np.float64).mean(axis=0) for b in B], axis=0),
+                       np.mean([im.reshape(-1, 3).astype(np.float64).mean(axis=0) for im in images], axis=0))
+    S = [im * f.astype(np.float32) for im in images]
+    scan_dirs = desc.light_vectors(scans.lamp_azimuths_deg, scans.lamp_angle_deg)
+    fb = con.texel_features(B, desc.surface_descriptors(B, p.descriptor, match.directions), p.ws, p.wc)
+    fs = con.texel_features(S, desc.surface_descriptors(S, p.descriptor, scan_dirs), p.ws, p.wc)
+    return con.sample_vectors(fb, int(p.R)), con.target_vectors(fs, int(p.R))
 
 
 def side_paths(output) -> dict:
@@ -302,20 +324,16 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
             progress(done, total)
 
     t0 = time.perf_counter()
-    written = files.write(result.btf, output, format=format, progress=prog)
-    rec = dict(result.record, output={"file": str(written), "format": format or "default",
-                                      "index_map": paths["index"].name, "distance": paths["distance"].name})
-    try:
-        with atomic_output(paths["index"]) as tmp:
-            write_image(tmp, index_map_image(result.index_map, sw), dtype="uint16")
-        with atomic_output(paths["distance"]) as tmp:
-            write_image(tmp, result.distance, dtype="float")
+    # the side files go to temporary names and are renamed only after the BTF itself has been
+    # written (and renamed) completely: a cancel leaves the previous outputs, if any, as they were
+    with atomic_output(paths["index"]) as tmp_index, atomic_output(paths["distance"]) as tmp_distance, \
+            atomic_output(paths["record"]) as tmp_record:
+        write_image(tmp_index, index_map_image(result.index_map, sw), dtype="uint16")
+        write_image(tmp_distance, result.distance, dtype="float")
+        written = files.write(result.btf, output, format=format, progress=prog)
+        rec = dict(result.record, output={"file": str(written), "format": format or "default",
+                                          "index_map": paths["index"].name, "distance": paths["distance"].name})
         rec["timing_s"] = dict(rec.get("timing_s", {}), write_s=round(time.perf_counter() - t0, 3))
-        with atomic_output(paths["record"]) as tmp:
-            tmp.write_text(json.dumps(rec, indent=1))
-    except BaseException:
-        for pth in (written, paths["index"], paths["distance"]):
-            pth.unlink(missing_ok=True)
-        raise
+        tmp_record.write_text(json.dumps(rec, indent=1))
     result.record = rec
     return {"btf": written, **paths}

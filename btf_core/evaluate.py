@@ -1,0 +1,225 @@
+"""Measured quality of an extrapolated BTF against the ground truth of ``btf synth`` data.
+
+Errors are taken over a seeded random subset of target texels (all of them when
+``n_texels >= W H``) and **all** light-view pairs of the BTF's sampling:
+
+* ``rmse``: root mean square of decoded linear RGB minus the true values;
+* ``log_rmse``: the same on ``log(value + 0.01)`` (0.01 is about 3 % of a white Lambertian's
+  1/pi: closer to what the eye sees, and not dominated by highlights);
+* both also split into near-specular pairs (the view within ``specular_deg``, default 15 degrees,
+  of the light's mirror direction) and the rest (diffuse).
+
+**The oracle**: for every target texel, the sample texel whose decoded ABRDF is nearest to the true
+one. No method that copies sample texels can beat it. For colour models that are affine in the
+factors (RGB, YUV, PCA, YCoCg; no dynamic-range reduction) it is exact in linear RGB, found in the
+sample's eigen-space without decoding a single sample ABRDF: with ``x_c(s) = U_c SxV_c(s)`` and
+``rgb = M x + m``, ``|rgb(s) - t|^2 = q(s) - 2 p(t) . SxV(s) + |t - m|^2``, where ``q(s)`` is a
+quadratic form in ``SxV(s)`` with the Gram matrices ``U_c^T W U_c'`` (W: the cosine weights when the
+file stores the cosine) and ``p_c(t) = U_c^T W (M^T (t - m))_c``. For logarithmic models the search
+uses the factor space (nearest ``SxV`` to the projection of the true values), which the record says.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import colour
+from .errors import BTFValueError
+
+LOG_EPS = 0.01
+SPECULAR_DEG = 15.0
+AFFINE_MODELS = (colour.RGB, colour.YUV, colour.PCA, colour.YCOCG)
+
+
+def subset_texels(width: int, height: int, n_texels: int | None, seed: int = 0) -> np.ndarray:
+    """Sorted target texel indices: all when ``n_texels`` is None or >= W H, else a seeded subset."""
+    n = width * height
+    if n_texels is None or n_texels >= n:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, int(n_texels), replace=False))
+
+
+def specular_mask(btf, specular_deg: float = SPECULAR_DEG) -> np.ndarray:
+    """(n_rows,) bool: the view lies within ``specular_deg`` of the light's mirror direction."""
+    L, V = btf.lights.vectors, btf.views.vectors
+    mirror = L * np.array([-1.0, -1.0, 1.0])
+    cos = np.clip(V @ mirror.T, -1, 1)  # (nv, nl)
+    return (np.degrees(np.arccos(cos)) < specular_deg).reshape(-1)
+
+
+def decode_rows(btf, sample_texels) -> np.ndarray:
+    """Decoded linear ABRDFs (n, n_rows, 3) of rows ``sample_texels`` of ``btf``'s SxV (no index map)."""
+    t = np.asarray(sample_texels, np.int64)
+    raw = np.empty((t.size, btf.n_rows, btf.n_channels), np.float64)
+    for fi, chans in btf._distinct_factors():
+        sxv = np.asarray(btf.factors[fi].SxV[t], np.float32)
+        for c in chans:
+            raw[:, :, c] = sxv @ btf.channel_U(c).T
+    lights = np.tile(np.arange(btf.n_lights), btf.n_views)
+    return btf._finish(raw, lights[None, :])
+
+
+class Oracle:
+    """For true ABRDFs, the nearest sample texel (see the module docstring)."""
+
+    def __init__(self, sample, chunk: int = 4096):
+        self.sample = sample
+        self.exact = int(sample.colour_model) in AFFINE_MODELS and not sample.dynamic_range
+        nc = sample.n_channels
+        self.U = [sample.channel_U(c).astype(np.float64) for c in range(nc)]
+        w = np.ones(sample.n_rows)
+        if sample.cosine_flag:
+            cos = np.tile(np.cos(sample.lights.theta), sample.n_views)
+            w = 1.0 / np.maximum(cos, 1e-6) ** 2
+        self.w = w
+        S = [np.asarray(sample.channel_SxV(c), np.float64) for c in range(nc)]
+        self.S = np.concatenate(S, axis=1)  # (n_sample, sum k)
+        self.splits = np.cumsum([u.shape[1] for u in self.U])[:-1]
+        if self.exact:
+            h = sample.header
+            zero = colour.to_rgb(np.zeros((1, nc)), sample.colour_model, mean=h.colour_mean, matrix=h.colour_matrix)[0]
+            M = np.stack([colour.to_rgb(np.eye(nc)[c:c + 1], sample.colour_model, mean=h.colour_mean,
+                                        matrix=h.colour_matrix)[0] - zero for c in range(nc)], axis=1)  # rgb = M x + m
+            self.M, self.m = M, zero
+            G = M.T @ M
+            blocks = [[G[c, d] * (self.U[c].T * w) @ self.U[d] for d in range(nc)] for c in range(nc)]
+            Q = np.block(blocks)
+            self.q = np.einsum("ij,jk,ik->i", self.S, Q, self.S)  # |M x(s)|^2 summed over rows
+        self.chunk = chunk
+
+    @property
+    def space(self) -> str:
+        return "linear RGB (exact)" if self.exact else "factor space (log colour model)"
+
+    def nearest(self, truth_values) -> np.ndarray:
+        """Sample texel (n,) nearest to each true ABRDF (n, n_rows, 3)."""
+        t = np.asarray(truth_values, np.float64)
+        if self.exact:
+            tt = (t - self.m) @ self.M  # (n, rows, nc): M^T (t - m) per row
+            p = np.concatenate([np.einsum("nr,rk->nk", tt[:, :, c] * self.w, self.U[c]) for c in range(len(self.U))],
+                               axis=1)
+            score = self.q[None, :] - 2.0 * p @ self.S.T
+        else:
+            raw = colour.from_rgb(np.maximum(t, 0), self.sample.colour_model)
+            p = np.concatenate([np.einsum("nr,rk->nk", raw[:, :, c], self.U[c]) for c in range(len(self.U))], axis=1)
+            score = -2.0 * p @ self.S.T + np.einsum("ij,ij->i", self.S, self.S)[None, :]
+        return np.argmin(score, axis=1)
+
+
+def _ratio(a: float, b: float) -> float:
+    if b > 0:
+        return a / b
+    return 1.0 if a == 0 else float("inf")
+
+
+class _Acc:
+    def __init__(self, spec):
+        self.spec = spec
+        self.sums = {k: 0.0 for k in ("lin", "log", "lin_s", "log_s", "lin_d", "log_d")}
+        self.n = {"all": 0, "s": 0, "d": 0}
+
+    def add(self, dec, truth):
+        e = (dec - truth) ** 2
+        g = (np.log(np.maximum(dec, 0) + LOG_EPS) - np.log(np.maximum(truth, 0) + LOG_EPS)) ** 2
+        self.sums["lin"] += float(e.sum())
+        self.sums["log"] += float(g.sum())
+        self.sums["lin_s"] += float(e[:, self.spec].sum())
+        self.sums["log_s"] += float(g[:, self.spec].sum())
+        self.sums["lin_d"] += float(e[:, ~self.spec].sum())
+        self.sums["log_d"] += float(g[:, ~self.spec].sum())
+        n = dec.shape[0] * dec.shape[2]
+        self.n["all"] += n * dec.shape[1]
+        self.n["s"] += n * int(self.spec.sum())
+        self.n["d"] += n * int((~self.spec).sum())
+
+    def result(self) -> dict:
+        r = lambda s, n: float(np.sqrt(s / n)) if n else float("nan")  # noqa: E731
+        return {"rmse": r(self.sums["lin"], self.n["all"]), "log_rmse": r(self.sums["log"], self.n["all"]),
+                "rmse_specular": r(self.sums["lin_s"], self.n["s"]), "rmse_diffuse": r(self.sums["lin_d"], self.n["d"]),
+                "log_rmse_specular": r(self.sums["log_s"], self.n["s"]),
+                "log_rmse_diffuse": r(self.sums["log_d"], self.n["d"])}
+
+
+def evaluate(sample, methods: dict, truth, u_mm, v_mm, *, n_texels: int | None = 1024, seed: int = 0,
+             specular_deg: float = SPECULAR_DEG, chunk: int = 32, progress=None) -> dict:
+    """ABRDF errors of several methods against the truth, with the oracle.
+
+    Parameters
+    ----------
+    sample : the sample BTF (the oracle's candidates; its U and sampling).
+    methods : name -> either an index map (W H,) of sample texels (a copying method) or a
+        target-size CompressedBTF (decoded as it is).
+    truth : :class:`~btf_core.synth.truth.Truth`, :class:`BTFTruth`, or anything with
+        ``values_mm(u, v, lights, views) -> (m, n_views, n_lights, 3)``.
+    u_mm, v_mm : (H, W) material positions of the target texels (``Truth.target_positions_mm``).
+    n_texels, seed : the seeded subset of target texels (None: all).
+
+    Returns ``{"methods": {name: metrics, ...}, "oracle": metrics, "ratio_to_oracle": {name: rmse ratio},
+    "oracle_space": ..., "texels": n, "pairs": n_rows, ...}``; metrics as in the module docstring.
+    """
+    H, W = np.shape(u_mm)
+    tex = subset_texels(W, H, n_texels, seed)
+    spec = specular_mask(sample, specular_deg)
+    oracle = Oracle(sample)
+    L, V = sample.lights.vectors, sample.views.vectors
+    uu, vv = np.asarray(u_mm).reshape(-1)[tex], np.asarray(v_mm).reshape(-1)[tex]
+    for name, m in methods.items():
+        if isinstance(m, np.ndarray):
+            if m.shape != (W * H,):
+                raise BTFValueError(f"method {name}: index map of shape {m.shape}; expected ({W * H},)")
+        elif (m.width, m.height) != (W, H) or m.n_rows != sample.n_rows:
+            raise BTFValueError(f"method {name}: {m.width} x {m.height} texels, {m.n_rows} rows; expected {W} x {H}, "
+                                f"{sample.n_rows} rows like the sample")
+    accs = {name: _Acc(spec) for name in methods}
+    acc_oracle = _Acc(spec)
+    oracle_idx = np.empty(tex.size, np.int64)
+    for s in range(0, tex.size, chunk):
+        sl = slice(s, s + chunk)
+        tv = truth.values_mm(uu[sl], vv[sl], L, V).reshape(-1, sample.n_rows, 3)
+        o = oracle.nearest(tv)
+        oracle_idx[sl] = o
+        acc_oracle.add(decode_rows(sample, o), tv)
+        for name, m in methods.items():
+            if isinstance(m, np.ndarray):
+                dec = decode_rows(sample, m[tex[sl]])
+            else:
+                dec = decode_rows(m, m.sample_texel(tex[sl]))
+            accs[name].add(dec, tv)
+        if progress is not None:
+            progress(min(s + chunk, tex.size), tex.size)
+    res_o = acc_oracle.result()
+    out = {name: a.result() for name, a in accs.items()}
+    return {"methods": out, "oracle": res_o,
+            "ratio_to_oracle": {n: _ratio(r["rmse"], res_o["rmse"]) for n, r in out.items()},
+            "log_ratio_to_oracle": {n: _ratio(r["log_rmse"], res_o["log_rmse"]) for n, r in out.items()},
+            "oracle_space": oracle.space, "texels": int(tex.size), "pairs": int(sample.n_rows), "seed": seed,
+            "specular_deg": specular_deg, "specular_pairs": int(spec.sum()), "log_eps": LOG_EPS,
+            "oracle_index": oracle_idx, "texel_subset": tex}
+
+
+class BTFTruth:
+    """A BTF used as the ground truth (e.g. a large measured BTF with a patch cut out of it, as in
+    Steinhausen et al. 2014): the value at material position (u, v) mm is that of the texel holding
+    it (nearest, wrapping around the BTF), for the BTF's own sampled directions only."""
+
+    def __init__(self, btf):
+        if btf.pitch_mm is None:
+            raise BTFValueError(f"{btf.source or 'BTF'}: no pitch; a ground truth needs positions in mm")
+        self.btf = btf
+
+    def values_mm(self, u, v, lights, views) -> np.ndarray:
+        b = self.btf
+        if not (np.array_equal(np.asarray(lights), b.lights.vectors) and np.array_equal(np.asarray(views), b.views.vectors)):
+            raise BTFValueError("BTFTruth: only the BTF's own sampled light and view directions are available")
+        x = np.floor(np.asarray(u, np.float64) / b.pitch_mm).astype(np.int64) % b.width
+        y = np.floor(np.asarray(v, np.float64) / b.pitch_mm).astype(np.int64) % b.height
+        dec = decode_rows(b, b.sample_texel(y * b.width + x))
+        return dec.reshape(-1, b.n_views, b.n_lights, b.n_channels)
+
+
+def baseline_maps(sample, width: int, height: int, seed: int = 0) -> dict:
+    """Index maps of the baselines that need no scans: the sample tiled, a random texel per target."""
+    from .extrapolate.compare import tiling_index_map
+    rng = np.random.default_rng(seed)
+    return {"tiled": tiling_index_map(sample.width, sample.height, width, height),
+            "random": rng.integers(0, sample.n_texels, width * height)}
