@@ -540,6 +540,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None, help="also write the figures to this JSON file")
     s.set_defaults(func=cmd_evaluate)
 
+    from . import render
+    render.add_parser(sub)
+
     s = sub.add_parser("demo", help="run the main job on built-in data",
                        description="Make a synthetic capture of a material (sample BTF, four scans, ColorChecker, "
                                    "ground truth), prepare the scans, extrapolate the sample to the whole "

@@ -92,3 +92,34 @@ def dpi_from_attributes(attrs: dict) -> float | None:
     if unit in ("cm", "centimeter", "centimetre", "3"):
         return x * 2.54
     return None  # "none" or unknown: a pixel aspect only, not a physical size
+
+
+def write_image_rows(path, width: int, height: int, channels: int, rows, *, dtype: str = "uint16",
+                     attributes: dict | None = None) -> Path:
+    """Write an image strip by strip, for images too large to hold twice in memory.
+
+    ``rows`` yields ``(y0, block)`` with ``block`` (n, width, channels) already in the file's type
+    (``uint16``, ``uint8`` or float32 for 'float'), in increasing ``y0`` covering every row once.
+    """
+    import OpenImageIO as oiio
+
+    types = {"half": oiio.HALF, "float": oiio.FLOAT, "uint16": oiio.UINT16, "uint8": oiio.UINT8}
+    with atomic_output(path) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise BTFValueError(f"{path}: OpenImageIO cannot write this file type ({oiio.geterror()})")
+        spec = oiio.ImageSpec(int(width), int(height), int(channels), types[dtype])
+        if channels == 3:
+            spec.channelnames = ("R", "G", "B")
+        for k, v in (attributes or {}).items():
+            spec.attribute(k, v)
+        if not out.open(str(tmp), spec):
+            raise BTFValueError(f"{path}: writing failed ({out.geterror()})")
+        try:
+            for y0, block in rows:
+                block = np.ascontiguousarray(block)
+                if not out.write_scanlines(int(y0), int(y0) + block.shape[0], 0, block):
+                    raise BTFValueError(f"{path}: writing rows from {y0} failed ({out.geterror()})")
+        finally:
+            out.close()
+    return Path(path)

@@ -82,3 +82,30 @@ def test_specular_mask():
     top = int(np.argmax(V[:, 2]))
     assert m[top, int(np.argmax(L[:, 2]))]  # light and view at the normal: the mirror configuration
     assert not m[top, int(np.argmin(L[:, 2]))]
+
+
+def test_cli(capture, tmp_path):
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / "full.btf"
+    base = [sys.executable, "-m", "btf_core"]
+    r = subprocess.run([*base, "extrapolate", "--btf", str(capture / "sample.btf"), "--scans",
+                        str(capture / "prepared"), "-R", "0", "-o", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    js = tmp_path / "eval.json"
+    r = subprocess.run([*base, "evaluate", str(out), "--truth", str(capture), "--texels", "64", "--json", str(js)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rec = json.loads(js.read_text())
+    assert rec["texels"] == 64 and set(rec["methods"]) == {"extrapolated", "tiled", "random"}
+    assert rec["ratio_to_oracle"]["extrapolated"] < rec["ratio_to_oracle"]["tiled"]
+    assert "oracle" in r.stdout and "extrapolated" in r.stdout
+    # the record beside the BTF is what locates its texels; without it, --scans is needed
+    out.with_suffix(".json").unlink()
+    r = subprocess.run([*base, "evaluate", str(out), "--truth", str(capture), "--texels", "8"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--scans" in r.stderr
+    r = subprocess.run([*base, "evaluate", str(out), "--truth", str(capture), "--texels", "8", "--scans",
+                        str(capture / "prepared")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -287,11 +287,12 @@ def side_paths(output) -> dict:
 
 
 def index_map_image(index_map: np.ndarray, sample_width: int) -> np.ndarray:
-    """(H, W, 3) image of an index map: R = sample column x, G = sample row y, B = 0, as integers
-    divided by 65535 (so a 16-bit PNG stores the integers exactly)."""
-    x = (index_map % sample_width).astype(np.float64)
-    y = (index_map // sample_width).astype(np.float64)
-    return np.stack([x, y, np.zeros_like(x)], axis=-1) / 65535.0
+    """(H, W, 3) uint16 image of an index map: R = sample column x, G = sample row y, B = 0."""
+    im = np.asarray(index_map)
+    out = np.zeros(im.shape + (3,), np.uint16)
+    out[..., 0] = im % sample_width
+    out[..., 1] = im // sample_width
+    return out
 
 
 def read_index_map(path, sample_width: int) -> np.ndarray:
@@ -309,7 +310,7 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
     and ``<stem>.json`` (the record). Every file is written under a temporary name and renamed; a
     cancel leaves none of them behind half-written. Returns the paths."""
     from .. import files
-    from ..imageio import write_image
+    from ..imageio import write_image, write_image_rows
     from ..util import atomic_output
     paths = side_paths(output)
     sw = result.btf.sample_width or result.btf.width
@@ -328,7 +329,9 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
     # written (and renamed) completely: a cancel leaves the previous outputs, if any, as they were
     with atomic_output(paths["index"]) as tmp_index, atomic_output(paths["distance"]) as tmp_distance, \
             atomic_output(paths["record"]) as tmp_record:
-        write_image(tmp_index, index_map_image(result.index_map, sw), dtype="uint16")
+        H = result.index_map.shape[0]
+        write_image_rows(tmp_index, result.index_map.shape[1], H, 3,
+                         ((y, index_map_image(result.index_map[y:y + 256], sw)) for y in range(0, H, 256)))
         write_image(tmp_distance, result.distance, dtype="float")
         written = files.write(result.btf, output, format=format, progress=prog)
         rec = dict(result.record, output={"file": str(written), "format": format or "default",
