@@ -24,7 +24,8 @@ def run(*args, check=True):
     return p
 
 
-@pytest.mark.parametrize("cmd", ["info", "decode", "example", "convert", "crop", "synth", "prepare", "demo"])
+@pytest.mark.parametrize("cmd", ["info", "decode", "example", "convert", "crop", "synth", "prepare", "extrapolate",
+                                 "evaluate", "render", "demo"])
 def test_every_subcommand_has_help(cmd):
     out = run(cmd, "--help").stdout
     assert out.startswith("usage: btf " + cmd)
