@@ -199,6 +199,8 @@ def test_bad_input(parts):
         extrapolate(btf, ss, ExtrapolationParams(R=-1))
     with pytest.raises(BTFValueError, match="theta"):
         extrapolate(btf, ss, ExtrapolationParams(theta_deg=95))
+    with pytest.raises(BTFValueError, match="expected four .H, W, 3. images of one size"):
+        extrapolate(btf, replace(ss, images=ss.images[:3] + [ss.images[3][:-1]]))
     with pytest.raises(BTFValueError, match="no texel pitch"):
         extrapolate(replace(btf, ppmm=0.0), ss)
 

@@ -40,8 +40,9 @@ def image_metrics(img: np.ndarray, ref: np.ndarray, scale: float) -> dict:
 
 
 def svg_plot(series: dict, xs, path: Path, *, title: str, ylabel: str) -> None:
-    """A small line plot (log x axis at 1 + w_c) as SVG: no plotting library needed."""
-    W, H, m = 520, 320, 50
+    """A small line plot (log axes: 1 + w_c across, the value up) as SVG: no plotting library needed."""
+    W, H, m = 560, 320, 50
+    series = {k: list(np.log10(np.asarray(v, float))) for k, v in series.items()}
     allv = [v for ys in series.values() for v in ys if np.isfinite(v)]
     lo, hi = min(allv), max(allv)
     lo, hi = lo - 0.05 * (hi - lo + 1e-9), hi + 0.05 * (hi - lo + 1e-9)
@@ -59,7 +60,7 @@ def svg_plot(series: dict, xs, path: Path, *, title: str, ylabel: str) -> None:
     for x, xv in zip(lx, xs):
         out.append(f'<text x="{X(x):.1f}" y="{H - m + 14}" text-anchor="middle">{xv:g}</text>')
     for t in np.linspace(lo, hi, 5):
-        out.append(f'<text x="{m - 4}" y="{Y(t) + 4:.1f}" text-anchor="end">{t:.2f}</text>')
+        out.append(f'<text x="{m - 4}" y="{Y(t) + 4:.1f}" text-anchor="end">{10 ** t:.2g}</text>')
     for i, (name, ys) in enumerate(series.items()):
         c = colours[i % len(colours)]
         pts = " ".join(f"{X(x):.1f},{Y(y):.1f}" for x, y in zip(lx, ys))
@@ -67,6 +68,13 @@ def svg_plot(series: dict, xs, path: Path, *, title: str, ylabel: str) -> None:
         out.append(f'<text x="{W - m + 4}" y="{Y(ys[-1]) + 4:.1f}" fill="{c}">{name}</text>')
     out.append("</svg>")
     path.write_text("\n".join(out))
+
+
+def plot_wc(base: Path, results: dict, materials, wc_sweep) -> None:
+    series = {mat: [results[mat]["ratio_to_oracle"][f"sweep R1 ws1 wc{wc:g}"] for wc in wc_sweep]
+              for mat in materials if mat in results}
+    svg_plot(series, wc_sweep, base / "error_vs_wc.svg", title="ABRDF RMSE / oracle against w_c (R = 1, w_s = 1)",
+             ylabel="RMSE / oracle (log scale)")
 
 
 def make_figures(base: Path, materials, sets, wc_sweep) -> None:
@@ -103,10 +111,7 @@ def make_figures(base: Path, materials, sets, wc_sweep) -> None:
         write_image(base / f"grid_{mat}.png", grid, dtype="uint8")
         print(f"{mat}: {base / f'grid_{mat}.png'}", flush=True)
     results_path.write_text(json.dumps(results, indent=1))
-    series = {mat: [results[mat]["ratio_to_oracle"][f"sweep R1 ws1 wc{wc:g}"] for wc in wc_sweep]
-              for mat in materials if mat in results}
-    svg_plot(series, wc_sweep, base / "error_vs_wc.svg", title="ABRDF RMSE / oracle against w_c",
-             ylabel="RMSE / oracle")
+    plot_wc(base, results, materials, wc_sweep)
     lines = ["| material | " + " | ".join(f"{label} PSNR / SSIM" for label in ["sample tiled"] + [s for s, _ in sets]) + " |",
              "|" + "---|" * (len(sets) + 2)]
     for mat in materials:

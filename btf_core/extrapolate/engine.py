@@ -128,6 +128,11 @@ def check_compatible(btf, scans, params: ExtrapolationParams) -> None:
                             "expected none: the scans' frame must be the BTF's texel frame")
     if len(scans.lamp_azimuths_deg) != 4:
         raise BTFValueError(f"{len(scans.lamp_azimuths_deg)} lamp azimuths; expected four")
+    images = getattr(scans, "images", None)
+    if images is not None:
+        shapes = [np.shape(im) for im in images]
+        if len(shapes) != 4 or any(len(sh) != 3 or sh[2] < 3 or sh[:2] != shapes[0][:2] for sh in shapes):
+            raise BTFValueError(f"scan images of shapes {shapes}; expected four (H, W, 3) images of one size")
     con.sample_candidates(btf.width, btf.height, int(params.R))
 
 
