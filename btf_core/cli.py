@@ -330,6 +330,11 @@ def cmd_evaluate(args) -> int:
     t0 = time.perf_counter()
     with Progress("evaluating") as bar:
         r = evaluate(sample, methods, truth, u, v, n_texels=args.texels, seed=args.seed, progress=bar)
+    if args.render:
+        from .evaluate import rendering_metrics
+        rb = {n: (m if not isinstance(m, np.ndarray) else sample.with_index_map(m, full.width, full.height))
+              for n, m in methods.items()}
+        r["rendering"] = rendering_metrics(rb, truth, u, v, full.pitch_mm or sample.pitch_mm, size=args.render)
     print(f"{args.file}: ABRDF error against the ground truth over {r['texels']} texels x {r['pairs']} light-view "
           f"pairs (oracle in {r['oracle_space']}; {time.perf_counter() - t0:.1f} s)")
     print(f"  {'method':<14} {'RMSE':>8} {'/ oracle':>9} {'log RMSE':>9} {'/ oracle':>9} {'specular':>9} {'diffuse':>9}")
@@ -338,6 +343,8 @@ def cmd_evaluate(args) -> int:
     for name, m, ratio, lratio in rows:
         print(f"  {name:<14} {m['rmse']:8.4f} {ratio:9.2f} {m['log_rmse']:9.3f} {lratio:9.2f} "
               f"{m['rmse_specular']:9.4f} {m['rmse_diffuse']:9.4f}")
+    for name, m in r.get("rendering", {}).items():
+        print(f"  cylinder rendering, {name}: PSNR {m['psnr_db']:.1f} dB, SSIM {m['ssim']:.3f} against the truth's")
     if args.json:
         from .util import atomic_output
         out = {k: v for k, v in r.items() if k not in ("oracle_index", "texel_subset")}
@@ -537,6 +544,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sample", default=None, help="the sample BTF (default: the truth folder's sample.btf)")
     s.add_argument("--texels", type=int, default=1024, help="target texels in the seeded subset (default 1024)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--render", type=_size, nargs="?", const=(256, 256), default=None, metavar="WxH",
+                   help="also render the cylinder scene (btf render's default) of each method and of the truth, "
+                        "and report PSNR and SSIM against the truth's (default size 256x256)")
     s.add_argument("--json", default=None, help="also write the figures to this JSON file")
     s.set_defaults(func=cmd_evaluate)
 

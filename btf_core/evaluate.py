@@ -217,6 +217,29 @@ class BTFTruth:
         return dec.reshape(-1, b.n_views, b.n_lights, b.n_channels)
 
 
+def image_metrics(image, reference, exposure: float = 1.0) -> dict:
+    """PSNR (dB) and SSIM (scikit-image) of a rendering against the reference rendering, both (H, W, 3)
+    linear, compared as the previews show them: scaled by ``exposure``, clipped to [0, 1], sRGB-encoded."""
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+    a = colour.linear_to_srgb(np.clip(np.asarray(image, np.float64) * exposure, 0, 1))
+    b = colour.linear_to_srgb(np.clip(np.asarray(reference, np.float64) * exposure, 0, 1))
+    return {"psnr_db": float(peak_signal_noise_ratio(b, a, data_range=1.0)),
+            "ssim": float(structural_similarity(b, a, data_range=1.0, channel_axis=2))}
+
+
+def rendering_metrics(btfs: dict, truth, u_mm, v_mm, pitch_mm: float, *, size=(256, 256)) -> dict:
+    """PSNR and SSIM of the reference renderer's cylinder images of each BTF in ``btfs`` (name ->
+    target-size CompressedBTF) against the same scene rendered from the truth, at the exposure of
+    the truth's preview."""
+    from .render import Scene, grid_texel_to_mm, preview_exposure, render_btf, render_truth
+    H, W = np.shape(u_mm)
+    scene = Scene.default_for(W * pitch_mm, H * pitch_mm, size=tuple(size))
+    ref = render_truth(truth, scene, texel_to_mm=grid_texel_to_mm(u_mm, v_mm), width_texels=W, height_texels=H,
+                       pitch_mm=pitch_mm)
+    exposure = preview_exposure(ref, scene)
+    return {name: image_metrics(render_btf(b, scene), ref, exposure) for name, b in btfs.items()}
+
+
 def baseline_maps(sample, width: int, height: int, seed: int = 0) -> dict:
     """Index maps of the baselines that need no scans: the sample tiled, a random texel per target."""
     from .extrapolate.compare import tiling_index_map

@@ -94,13 +94,15 @@ def test_cli(capture, tmp_path):
                         str(capture / "prepared"), "-R", "0", "-o", str(out)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     js = tmp_path / "eval.json"
-    r = subprocess.run([*base, "evaluate", str(out), "--truth", str(capture), "--texels", "64", "--json", str(js)],
-                       capture_output=True, text=True)
+    r = subprocess.run([*base, "evaluate", str(out), "--truth", str(capture), "--texels", "64", "--json", str(js),
+                        "--render", "96x96"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     rec = json.loads(js.read_text())
     assert rec["texels"] == 64 and set(rec["methods"]) == {"extrapolated", "tiled", "random"}
     assert rec["ratio_to_oracle"]["extrapolated"] < rec["ratio_to_oracle"]["tiled"]
     assert "oracle" in r.stdout and "extrapolated" in r.stdout
+    ren = rec["rendering"]
+    assert ren["extrapolated"]["ssim"] > ren["tiled"]["ssim"] and ren["extrapolated"]["psnr_db"] > 10
     # the record beside the BTF is what locates its texels; without it, --scans is needed
     out.with_suffix(".json").unlink()
     r = subprocess.run([*base, "evaluate", str(out), "--truth", str(capture), "--texels", "8"],

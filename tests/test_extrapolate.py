@@ -229,3 +229,27 @@ def test_cli(capture, tmp_path):
     assert r.returncode == 2 and "ws = 0 and wc = 0" in r.stderr
     r = subprocess.run([*cmd[:7], str(tmp_path), *cmd[8:]], capture_output=True, text=True)
     assert r.returncode == 2 and "scanset.json" in r.stderr
+
+
+def test_fmf_sample_writes_fmf(tmp_path):
+    """A sample stored as FMF (one factor, channels interleaved in U) extrapolates to an FMF file whose
+    single SxV has the chosen sample rows; any scan set of arrays is accepted."""
+    from btf_core import Factor
+    from conftest import random_btf
+    btf = random_btf(width=12, height=10, ks=(6,), level=2, layout="fmf", dtype=np.float32)
+    f = btf.factors[0]
+    btf = replace(btf, factors=[Factor(np.abs(f.U), np.abs(f.SxV), f.S)])  # positive RGB values
+    rng = np.random.default_rng(0)
+    images = [rng.uniform(0.1, 0.6, (9, 14, 3)).astype(np.float32) for _ in range(4)]
+    scans = ScanSet(images, [90.0, 0.0, -90.0, 180.0], 30.0, btf.pitch_mm)
+    res = extrapolate(btf, scans, ExtrapolationParams(R=1))
+    assert res.index_map.shape == (9, 14)
+    out = tmp_path / "full.btf"
+    write_extrapolation(res, out, format="fmf")
+    full = read(out)
+    assert full.layout == "fmf" and (full.width, full.height) == (14, 9)
+    want = np.asarray(btf.factors[0].SxV)[res.index_map.reshape(-1)].astype(np.float16)  # Bonn files: half floats
+    np.testing.assert_array_equal(np.asarray(full.factors[0].SxV), want)
+    with pytest.raises(BTFValueError, match="FMF"):
+        write_extrapolation(res, tmp_path / "x.btf", format="dfmf")
+    assert not (tmp_path / "x.btf").exists() and not side_paths(tmp_path / "x.btf")["index"].exists()

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from btf_core import colour
+from btf_core.evaluate import image_metrics
 from btf_core.files import read
 from btf_core.imageio import write_image
 from btf_core.prepare.pipeline import read_scanset
@@ -28,15 +29,6 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     buf.set_pixels(oiio.ROI(0, w, band, band + h), np.ascontiguousarray(img, np.float32))
     oiio.ImageBufAlgo.render_text(buf, 4, 16, text, 14, "", (0.0, 0.0, 0.0))
     return np.asarray(buf.get_pixels(oiio.FLOAT)).reshape(h + band, w, 3)
-
-
-def image_metrics(img: np.ndarray, ref: np.ndarray, scale: float) -> dict:
-    """PSNR and SSIM (scikit-image) of sRGB-encoded renderings at the preview exposure, in [0, 1]."""
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
-    a = colour.linear_to_srgb(np.clip(img * scale, 0, 1))
-    b = colour.linear_to_srgb(np.clip(ref * scale, 0, 1))
-    return {"psnr_db": float(peak_signal_noise_ratio(b, a, data_range=1.0)),
-            "ssim": float(structural_similarity(b, a, data_range=1.0, channel_axis=2))}
 
 
 def svg_plot(series: dict, xs, path: Path, *, title: str, ylabel: str) -> None:
