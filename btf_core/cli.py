@@ -315,6 +315,17 @@ def scanset_geometry(btf_path, scans=None) -> dict:
     return rec if scans else rec.get("scanset", {})
 
 
+def _params_of(btf_path) -> dict:
+    """The extrapolation parameters recorded beside ``btf_path`` (defaults when there is no record)."""
+    from .extrapolate.engine import ExtrapolationParams, side_paths
+    try:
+        rec = json.loads(side_paths(btf_path)["record"].read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+    known = ExtrapolationParams.__dataclass_fields__
+    return {k: v for k, v in rec.get("params", {}).items() if k in known}
+
+
 def cmd_evaluate(args) -> int:
     from .evaluate import baseline_maps, evaluate
     from .files import read
@@ -327,6 +338,17 @@ def cmd_evaluate(args) -> int:
         raise BTFValueError(f"{args.file}: {full.width} x {full.height} texels but the scan set has "
                             f"{u.shape[1]} x {u.shape[0]}; expected the BTF extrapolated from that scan set")
     methods = {"extrapolated": full, **baseline_maps(sample, full.width, full.height, args.seed)}
+    scans_dir = args.scans or scanset_geometry(args.file).get("folder")
+    if args.paper_baselines and scans_dir and (Path(scans_dir) / "scanset.json").exists():
+        # the paper's method with colour only (w_s = 0) and surface only (w_c = 0), at FULL's other settings
+        from .extrapolate.engine import ExtrapolationParams, extrapolate
+        from .prepare.pipeline import open_scanset
+        params = _params_of(args.file)
+        with open_scanset(scans_dir) as scans:
+            for name, change in (("colour only", {"ws": 0.0}), ("surface only", {"wc": 0.0})):
+                p = ExtrapolationParams(**{**params, **change})
+                if p.ws or p.wc:
+                    methods[name] = extrapolate(sample, scans, p).index_map.reshape(-1)
     t0 = time.perf_counter()
     with Progress("evaluating") as bar:
         r = evaluate(sample, methods, truth, u, v, n_texels=args.texels, seed=args.seed, progress=bar)
@@ -544,6 +566,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sample", default=None, help="the sample BTF (default: the truth folder's sample.btf)")
     s.add_argument("--texels", type=int, default=1024, help="target texels in the seeded subset (default 1024)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-paper-baselines", dest="paper_baselines", action="store_false",
+                   help="skip the baselines that rerun the extrapolation with colour only (ws = 0) and surface "
+                        "only (wc = 0); they need the scan set (--scans, or the folder in <stem>.json)")
     s.add_argument("--render", type=_size, nargs="?", const=(256, 256), default=None, metavar="WxH",
                    help="also render the cylinder scene (btf render's default) of each method and of the truth, "
                         "and report PSNR and SSIM against the truth's (default size 256x256)")

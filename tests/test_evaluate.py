@@ -98,7 +98,8 @@ def test_cli(capture, tmp_path):
                         "--render", "96x96"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     rec = json.loads(js.read_text())
-    assert rec["texels"] == 64 and set(rec["methods"]) == {"extrapolated", "tiled", "random"}
+    assert rec["texels"] == 64
+    assert set(rec["methods"]) == {"extrapolated", "tiled", "random", "colour only", "surface only"}
     assert rec["ratio_to_oracle"]["extrapolated"] < rec["ratio_to_oracle"]["tiled"]
     assert "oracle" in r.stdout and "extrapolated" in r.stdout
     ren = rec["rendering"]
