@@ -383,7 +383,8 @@ DEMO_SYNTH = dict(size=(256, 256), sample_size=(64, 64), dpi=300.0, supersample=
 
 def cmd_demo(args) -> int:
     """The README's main job on built-in data: btf synth, btf prepare, btf extrapolate, a picture."""
-    from .extrapolate.compare import abrdf_errors, comparison_picture, tiling_index_map
+    from .evaluate import evaluate
+    from .extrapolate.compare import comparison_picture, tiling_index_map
     from .files import read
     from .imageio import write_image
     from .prepare.pipeline import read_scanset
@@ -414,14 +415,14 @@ def cmd_demo(args) -> int:
     scale = 0.8 / max(float(np.nanpercentile(img, 99)), 1e-6)
     picture = folder / "extrapolation.png"
     write_image(picture, colour.linear_to_srgb(np.nan_to_num(img * scale, nan=1.0)), dtype="uint8")
-    tile_btf = sample.with_index_map(tiling_index_map(sample.width, sample.height, full.width, full.height),
-                                     full.width, full.height)
-    e_full, e_tile = abrdf_errors(full, truth, u, v), abrdf_errors(tile_btf, truth, u, v)
+    tiled = tiling_index_map(sample.width, sample.height, full.width, full.height)
+    r = evaluate(sample, {"extrapolated": full, "tiled": tiled}, truth, u, v, n_texels=256)
+    e_full, e_tile = r["methods"]["extrapolated"], r["methods"]["tiled"]
     print(f"  {picture}: the sample tiled | the extrapolation | the ground truth, light at 45 deg from the "
           f"top left, top view; image RMSE {rmse['tiled']:.4f} (tiled), {rmse['extrapolated']:.4f} (extrapolated)")
-    print(f"  ABRDF error over {e_full['texels']} texels x {e_full['pairs']} light-view pairs: RMSE "
+    print(f"  ABRDF error over {r['texels']} texels x {r['pairs']} light-view pairs (btf evaluate): RMSE "
           f"{e_tile['rmse']:.4f} tiled, {e_full['rmse']:.4f} extrapolated; log RMSE {e_tile['log_rmse']:.3f} tiled, "
-          f"{e_full['log_rmse']:.3f} extrapolated")
+          f"{e_full['log_rmse']:.3f} extrapolated; the oracle {r['oracle']['rmse']:.4f}")
     print(f"done in {time.perf_counter() - t0:.1f} s; contact sheet of the capture: {folder / 'preview.png'}")
     return 0
 

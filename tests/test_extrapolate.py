@@ -11,7 +11,8 @@ import pytest
 from scipy import ndimage
 
 from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
-from btf_core.extrapolate.compare import abrdf_errors, tiling_index_map
+from btf_core.evaluate import evaluate
+from btf_core.extrapolate.compare import tiling_index_map
 from btf_core.extrapolate.matching import btf_images, matching_lights
 from btf_core.extrapolate.engine import (ExtrapolationParams, extrapolate, read_index_map, side_paths,
                                          write_extrapolation)
@@ -95,8 +96,8 @@ def test_better_than_tiling(parts, result):
     u, v = truth.target_positions_mm(ss.record)
     W, H = result.btf.width, result.btf.height
     tiled = btf.with_index_map(tiling_index_map(btf.width, btf.height, W, H), W, H)
-    e_full = abrdf_errors(result.btf, truth, u, v)
-    e_tile = abrdf_errors(tiled, truth, u, v)
+    r = evaluate(btf, {"full": result.btf, "tiled": tiled}, truth, u, v, n_texels=256)
+    e_full, e_tile = r["methods"]["full"], r["methods"]["tiled"]
     assert e_full["rmse"] < 0.8 * e_tile["rmse"], (e_full, e_tile)
     assert e_full["log_rmse"] < 0.8 * e_tile["log_rmse"], (e_full, e_tile)
 
@@ -107,7 +108,8 @@ def test_normals_descriptor_is_better_than_tiling(parts):
     u, v = truth.target_positions_mm(ss.record)
     W, H = res.btf.width, res.btf.height
     tiled = btf.with_index_map(tiling_index_map(btf.width, btf.height, W, H), W, H)
-    assert abrdf_errors(res.btf, truth, u, v)["rmse"] < 0.8 * abrdf_errors(tiled, truth, u, v)["rmse"]
+    r = evaluate(btf, {"full": res.btf, "tiled": tiled}, truth, u, v, n_texels=256)["methods"]
+    assert r["full"]["rmse"] < 0.8 * r["tiled"]["rmse"]
     assert res.record["params"]["descriptor"] == "normals"
 
 
