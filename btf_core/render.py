@@ -587,18 +587,7 @@ def write_render(image, path, scene: Scene, *, exposure: float | None = None, te
     return path, png, exposure
 
 
-# ---- command line (wired into btf_core.cli by its owner) ---------------------------------
-
-def _size_arg(text: str) -> tuple[int, int]:
-    import argparse
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected WIDTHxHEIGHT in pixels, e.g. 512x512") from None
-    if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected positive sizes")
-    return w, h
-
+# ---- command line (btf_core.cli adds it with add_parser) ---------------------------------
 
 def add_parser(sub):
     """Add the ``render`` subcommand to an argparse subparsers object ``sub``."""
@@ -617,7 +606,8 @@ def add_parser(sub):
                     "from its top-left corner.")
     s.add_argument("file", nargs="?", help="the BTF to render (optional with --truth)")
     s.add_argument("-o", "--output", required=True, help="output .exr (the PNG preview goes beside it)")
-    s.add_argument("--size", type=_size_arg, default=None, metavar="WxH",
+    from .cli import _size  # the CLI's own WxH parser (cli imports this module only when building it)
+    s.add_argument("--size", type=_size, default=None, metavar="WxH",
                    help="image size (default 512x512, or the --scene file's)")
     s.add_argument("--truth", metavar="DIR", help="a btf synth folder (truth.json): render its ground truth too")
     s.add_argument("--scans", metavar="PREPARED_DIR", help="with --truth: the scan set FILE was extrapolated from")
