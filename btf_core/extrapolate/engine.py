@@ -236,7 +236,9 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
 
     out = btf.with_index_map(index_map.reshape(-1), W, H)
-    used = np.unique(index_map)
+    used = int(np.count_nonzero(np.bincount(index_map.reshape(-1), minlength=btf.n_sample_texels)))
+    # statistics from every 7th texel: a copy of the whole map would add 4 bytes per target texel
+    dist_sub = distance.reshape(-1)[::7]
     record = {
         "format": "btf-extrapolation", "version": 1,
         "sample": {"file": btf.source, "size_texels": [btf.width, btf.height], "k": list(btf.ks)},
@@ -257,9 +259,9 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
                    "target": "windows mirrored at the image edges (numpy 'symmetric')"},
         "dimension": con.dimension(R),
         "search": index.record,
-        "distance": {"median": float(np.median(distance)), "p95": float(np.percentile(distance, 95)),
-                     "max": float(distance.max())},
-        "distinct_sample_texels_used": int(used.size),
+        "distance": {"median": float(np.median(dist_sub)), "p95": float(np.percentile(dist_sub, 95)),
+                     "max": float(distance.max()), "note": "median and p95 over every 7th target texel"},
+        "distinct_sample_texels_used": used,
         "timing_s": {k: round(v, 3) for k, v in timings.items()},
     }
     return Extrapolation(out, index_map, distance, record)
