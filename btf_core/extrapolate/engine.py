@@ -236,7 +236,10 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
 
     out = btf.with_index_map(index_map.reshape(-1), W, H)
-    used = int(np.count_nonzero(np.bincount(index_map.reshape(-1), minlength=btf.n_sample_texels)))
+    counts = np.zeros(btf.n_sample_texels, np.int64)
+    for y0 in range(0, H, band):  # in bands: bincount would copy the whole map to int64
+        counts += np.bincount(index_map[y0:y0 + band].reshape(-1), minlength=btf.n_sample_texels)
+    used = int(np.count_nonzero(counts))
     # statistics from every 7th texel: a copy of the whole map would add 4 bytes per target texel
     dist_sub = distance.reshape(-1)[::7]
     record = {
@@ -317,7 +320,7 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
     and ``<stem>.json`` (the record). Every file is written under a temporary name and renamed; a
     cancel leaves none of them behind half-written. Returns the paths."""
     from .. import files
-    from ..imageio import write_image, write_image_rows
+    from ..imageio import write_image_rows
     from ..util import atomic_output
     paths = side_paths(output)
     sw = result.btf.sample_width or result.btf.width
@@ -339,7 +342,8 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
         H = result.index_map.shape[0]
         write_image_rows(tmp_index, result.index_map.shape[1], H, 3,
                          ((y, index_map_image(result.index_map[y:y + 256], sw)) for y in range(0, H, 256)))
-        write_image(tmp_distance, result.distance, dtype="float")
+        write_image_rows(tmp_distance, result.distance.shape[1], H, 1,
+                         ((y, result.distance[y:y + 256, :, None]) for y in range(0, H, 256)), dtype="float")
         written = files.write(result.btf, output, format=format, progress=prog)
         rec = dict(result.record, output={"file": str(written), "format": format or "default",
                                           "index_map": paths["index"].name, "distance": paths["distance"].name})

@@ -181,6 +181,24 @@ class NearestSearch:
         self._threads = int(threads or min(4, os.cpu_count() or 1))
         self.params = {"pca_dims": dims, "lists": nlist, "nprobe": self._nprobe, "threads": self._threads}
 
+    def _workers(self) -> ThreadPoolExecutor:
+        # One pool for the index's lifetime: fresh threads per query would each get a new malloc
+        # arena, and freed arenas are not returned to the system (measured: +0.4 GB at 8192^2).
+        if getattr(self, "_pool", None) is None:
+            self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="btf-ivf")
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the worker threads (they also stop with the index or at exit)."""
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __del__(self):
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False)
+
     def _project(self, x: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray((x - self._mean) @ self._proj, dtype=np.float32)
 
@@ -195,7 +213,8 @@ class NearestSearch:
             probe[sl] = _nearest_centroid(y[sl], self._centroids, self._nprobe) if self._nprobe > 1 else \
                 _nearest_centroid(y[sl], self._centroids)[:, None]
 
-        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self._threads) as pool:
+        pool = self._workers()
+        with threadpool_limits(limits=1, user_api="blas"):
             list(pool.map(probe_chunk, range(0, m, 8192)))
         y1 = np.concatenate([y, np.ones((m, 1), np.float32)], axis=1)
         flat = probe.reshape(-1)
@@ -219,7 +238,7 @@ class NearestSearch:
 
         # one BLAS thread per worker: the products are small, and BLAS threads on top of ours
         # oversubscribe the cores (measured 1.5x slower on 2 cores)
-        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(self._threads) as pool:
+        with threadpool_limits(limits=1, user_api="blas"):
             list(pool.map(scan, range(len(self._lists))))
         best = pair_d.reshape(m, nprobe).argmin(axis=1)
         return pair_i.reshape(m, nprobe)[np.arange(m), best]
