@@ -333,12 +333,13 @@ def cmd_evaluate(args) -> int:
     truth = load_truth(args.truth)
     full = read(args.file)
     sample = read(args.sample or Path(args.truth) / truth.record["sample"]["file"])
-    u, v = truth.target_positions_mm(scanset_geometry(args.file, args.scans))
+    geometry = scanset_geometry(args.file, args.scans)
+    u, v = truth.target_positions_mm(geometry)
     if u.shape != (full.height, full.width):
         raise BTFValueError(f"{args.file}: {full.width} x {full.height} texels but the scan set has "
                             f"{u.shape[1]} x {u.shape[0]}; expected the BTF extrapolated from that scan set")
     methods = {"extrapolated": full, **baseline_maps(sample, full.width, full.height, args.seed)}
-    scans_dir = args.scans or scanset_geometry(args.file).get("folder")
+    scans_dir = args.scans or geometry.get("folder")
     if args.paper_baselines and scans_dir and (Path(scans_dir) / "scanset.json").exists():
         # the paper's method with colour only (w_s = 0) and surface only (w_c = 0), at FULL's other settings
         from .extrapolate.engine import ExtrapolationParams, extrapolate
