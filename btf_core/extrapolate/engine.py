@@ -94,20 +94,6 @@ class Extrapolation:
     record: dict
 
 
-class _ArrayRows:
-    """Row access for scans held in memory (a :class:`ScanSet` or plain arrays)."""
-
-    def __init__(self, images):
-        self.images = [np.asarray(im, np.float32) for im in images]
-
-    def rows(self, y0, y1):
-        return [im[y0:y1, :, :3] for im in self.images]
-
-
-def _rows_of(scans):
-    return scans if hasattr(scans, "rows") else _ArrayRows(scans.images)
-
-
 def check_compatible(btf, scans, params: ExtrapolationParams) -> None:
     """Clear errors for a BTF and a scan set that cannot be matched."""
     if btf.n_channels != 3:
@@ -157,7 +143,6 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     check_compatible(btf, scans, p)
     R = int(p.R)
     H, W = scans.shape
-    rows_of = _rows_of(scans)
     band = max(1, band_texels // W)
     timings = {}
     total = 3 * H
@@ -184,7 +169,7 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     t0 = time.perf_counter()
     sums = np.zeros(3)
     for y0 in range(0, H, band):
-        ims = rows_of.rows(y0, min(H, y0 + band))
+        ims = scans.rows(y0, min(H, y0 + band))
         sums += sum(im.reshape(-1, 3).astype(np.float64).sum(axis=0) for im in ims)
         tick(min(band, H - y0))
     scan_means = sums / (4.0 * H * W)
@@ -194,7 +179,7 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     scan_dirs = desc.light_vectors(scans.lamp_azimuths_deg, scans.lamp_angle_deg)
     moments = desc.Moments(2)
     for y0 in range(0, H, band):
-        ims = [im * f for im in rows_of.rows(y0, min(H, y0 + band))]
+        ims = [im * f for im in scans.rows(y0, min(H, y0 + band))]
         moments.add(desc.raw_surface(ims, p.descriptor, scan_dirs))
         tick(min(band, H - y0))
     scan_stats = (moments.mean, moments.std)
@@ -221,7 +206,7 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         y1 = min(H, y0 + band)
         top, bottom = max(0, y0 - R), min(H, y1 + R)
         ts = time.perf_counter()
-        ims = [im * f for im in rows_of.rows(top, bottom)]
+        ims = [im * f for im in scans.rows(top, bottom)]
         d_s = desc.standardise(desc.raw_surface(ims, p.descriptor, scan_dirs), *scan_stats,
                                name=f"scans: {p.descriptor} descriptor")
         feats = con.texel_features(ims, d_s, p.ws, p.wc)
@@ -278,7 +263,7 @@ def constraint_vectors(btf, scans, params: ExtrapolationParams | None = None) ->
     check_compatible(btf, scans, p)
     match = matching_lights(btf, scans.lamp_azimuths_deg, p.theta_deg)
     B = btf_images(btf, match)
-    images = _rows_of(scans).rows(0, scans.shape[0])
+    images = scans.rows(0, scans.shape[0])
     f = colour_factors(np.mean([b.reshape(-1, 3).astype(np.float64).mean(axis=0) for b in B], axis=0),
                        np.mean([im.reshape(-1, 3).astype(np.float64).mean(axis=0) for im in images], axis=0))
     S = [im * f.astype(np.float32) for im in images]

@@ -369,11 +369,6 @@ class ScanFiles:
             out.append(np.asarray(data, np.float32).reshape(y1 - y0, self.shape[1], 3))
         return out
 
-    def load(self) -> ScanSet:
-        """All four images in memory, as a :class:`ScanSet`."""
-        return ScanSet(self.rows(0, self.shape[0]), list(self.lamp_azimuths_deg), self.lamp_angle_deg,
-                       self.pitch_mm, self.record)
-
     def close(self) -> None:
         for inp, _ in self._inputs:
             inp.close()
