@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test bench lock clean
+.PHONY: setup setup-blender demo test test-core test-blender bench lock clean
 
 PIP    := $(VENV)/bin/python -m pip install --quiet --disable-pip-version-check
 
@@ -20,8 +20,28 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/btf demo -o build/demo
 
-test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests
+# The Blender side runs on the real bpy module from PyPI, once on the LTS and once on the latest
+# release: .venv-blender42 (bpy 4.2.0) and .venv-blender50 (bpy 5.0.1), each with btf_core installed.
+BLENDERS := 42 50
+BLENDER_STAMPS := $(foreach b,$(BLENDERS),$(VENV)-blender$(b)/.installed)
+
+$(VENV)-blender%/.installed: requirements-blender%.lock pyproject.toml
+	$(PYTHON) -m venv $(VENV)-blender$*
+	$(VENV)-blender$*/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes -r requirements-blender$*.lock
+	$(VENV)-blender$*/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	touch $@
+
+setup-blender: $(BLENDER_STAMPS)
+
+test: $(STAMP) $(BLENDER_STAMPS)
+	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests --ignore=tests/blender
+	for b in $(BLENDERS); do $(VENV)-blender$$b/bin/python -m pytest -q tests/blender || exit 1; done
+
+test-core: $(STAMP)
+	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests --ignore=tests/blender
+
+test-blender: $(BLENDER_STAMPS)
+	for b in $(BLENDERS); do $(VENV)-blender$$b/bin/python -m pytest -q tests/blender || exit 1; done
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run_all.py
@@ -32,6 +52,7 @@ lock:
 	build/lockenv/bin/pip install --quiet pip-tools==7.4.1
 	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements.lock requirements.in
 	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements-oracle.lock requirements-oracle.in
+	for b in $(BLENDERS); do build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements-blender$$b.lock requirements-blender$$b.in; done
 
 clean:
-	rm -rf $(VENV) build
+	rm -rf $(VENV) $(VENV)-blender* build
