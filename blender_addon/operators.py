@@ -1,0 +1,263 @@
+"""Operators: one per step, each blocking in background mode and modal with a timer in the UI.
+
+The pattern of Blender's own extension manager: ``execute`` runs the step to completion (background
+mode, scripts, ``bpy.ops.btf.x()``); ``invoke`` in an interactive session starts the step's job in a
+worker thread and returns ``RUNNING_MODAL``; a 0.1 s timer polls it (:class:`ModalDriver`), updating the
+panel's progress bar and the status bar; Esc or the Cancel button stops it. Blender data is written only
+in the step's ``finish``, on the main thread, when the job has ended, inside the operator's single undo
+step; between ticks the operator keeps the job (plain Python) and no Blender data references.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import bpy
+
+from . import jobs, steps
+from ._core import core
+
+TIMER_S = 0.1
+
+
+def _console_progress(job):
+    # blocking runs print at most every 5 % so that background logs stay readable
+    pct = int(100 * job.fraction)
+    if pct >= getattr(job, "_printed", -5) + 5:
+        job._printed = pct
+        print(f"{job.label}: {pct}%", file=sys.stderr, flush=True)
+
+
+def start(context, name: str, *, blocking: bool, **overrides):
+    """Gather the step's inputs (main thread) and start its job; returns ``(step, job)``.
+
+    ``overrides`` replace keyword arguments of the core call (scripts and tests: e.g. ``band_texels``).
+    Raises the core's ``BTFError`` when the inputs are missing or wrong (the operator reports it).
+    """
+    step = steps.STEPS[name]
+    kwargs = {**step.inputs(context), **overrides}
+    job = jobs.Job(step.name, step.run, kwargs, label=step.label)
+    if blocking:
+        job.on_progress = _console_progress
+    jobs.submit(job, blocking=blocking)
+    return step, job
+
+
+def complete(context, step, job) -> tuple[set, list]:
+    """Finish an ended job on the main thread: returns the operator status and the reports to give."""
+    if job.status == jobs.CANCELLED:
+        return {"CANCELLED"}, [({"WARNING"}, f"{step.label} cancelled; nothing was written")]
+    if job.status == jobs.FAILED:
+        if job.details:
+            print(job.details, file=sys.stderr)
+        return {"CANCELLED"}, [({"ERROR"}, f"{step.label} failed: {job.error}")]
+    return finish(context, step, job.result, job.seconds)
+
+
+def finish(context, step, result, seconds: float) -> tuple[set, list]:
+    try:
+        lines = step.finish(context, result)
+    except core("errors").BTFError as e:
+        return {"CANCELLED"}, [({"ERROR"}, f"{step.label} failed: {e}")]
+    record = result.to_json() if hasattr(result, "to_json") else {}
+    record.update(lines=list(lines), seconds=round(float(seconds), 3))
+    steps.store_result(context.scene.btf, step.name, record)
+    return {"FINISHED"}, [({"INFO"}, f"{step.label}: {lines[0] if lines else 'done'} ({seconds:.1f} s)")]
+
+
+def _set_status(context, text):
+    ws = getattr(context, "workspace", None)
+    if ws is not None:
+        ws.status_text_set(text)
+    screen = getattr(context, "screen", None)
+    if screen is not None:
+        for area in screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+class ModalDriver:
+    """The modal loop of one running job, free of operator and event objects so a test can drive it.
+
+    ``tick(context, event_type)`` returns the operator's status set and the reports to give.
+    """
+
+    def __init__(self, step, job):
+        self.step = step
+        self.job = job
+
+    def tick(self, context, event_type: str) -> tuple[set, list]:
+        if event_type == "ESC" or (self.job.running and self.job._cancelled()):
+            self.job.cancel()
+            _set_status(context, None)
+            return {"CANCELLED"}, [({"WARNING"}, f"{self.step.label} cancelled; nothing was written")]
+        if event_type != "TIMER":
+            return {"PASS_THROUGH"}, []
+        if self.job.running:
+            _set_status(context, f"{self.job.message}   (Esc to cancel)")
+            return {"RUNNING_MODAL"}, []
+        _set_status(context, None)
+        return complete(context, self.step, self.job)
+
+
+class StepOperator:
+    """Mixin of the step operators; ``step`` names an entry of :data:`steps.STEPS`."""
+
+    bl_options = {"REGISTER", "UNDO"}
+    step = ""
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "btf", None)
+        if s is None:
+            return False
+        job = jobs.get(cls.step)
+        if job is not None and job.running:
+            cls.poll_message_set(f"{job.label} is running")
+            return False
+        ok, why = steps.STEPS[cls.step].ready(s)
+        if not ok:
+            cls.poll_message_set(why)
+        return ok
+
+    def _report_all(self, reports):
+        for kind, text in reports:
+            self.report(kind, text)
+
+    def execute(self, context):
+        step = steps.STEPS[self.step]
+        try:
+            if step.run is None:
+                return self._main_thread(context, step)
+            step, job = start(context, self.step, blocking=True)
+        except (core("errors").BTFError, RuntimeError) as e:
+            self.report({"ERROR"}, f"{step.label}: {e}")
+            return {"CANCELLED"}
+        status, reports = complete(context, step, job)
+        self._report_all(reports)
+        return status
+
+    def _main_thread(self, context, step):
+        import time
+        t0 = time.perf_counter()
+        kwargs = step.inputs(context)
+        status, reports = finish(context, step, kwargs, time.perf_counter() - t0)
+        self._report_all(reports)
+        return status
+
+    def invoke(self, context, event):
+        step = steps.STEPS[self.step]
+        if bpy.app.background or step.run is None or context.window is None:
+            return self.execute(context)
+        try:
+            step, job = start(context, self.step, blocking=False)
+        except (core("errors").BTFError, RuntimeError) as e:
+            self.report({"ERROR"}, f"{step.label}: {e}")
+            return {"CANCELLED"}
+        self._driver = ModalDriver(step, job)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(TIMER_S, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        status, reports = self._driver.tick(context, event.type)
+        self._report_all(reports)
+        if status & {"FINISHED", "CANCELLED"}:
+            context.window_manager.event_timer_remove(self._timer)
+            self._driver = None
+        return status
+
+    def cancel(self, context):  # Blender calls this when it ends a modal operator itself (file load, quit)
+        if getattr(self, "_driver", None) is not None:
+            self._driver.job.cancel()
+            context.window_manager.event_timer_remove(self._timer)
+            self._driver = None
+
+
+class BTF_OT_make_example(StepOperator, bpy.types.Operator):
+    """Write a small synthetic capture (sample BTF, four scans, ColorChecker) and use it as the inputs"""
+    bl_idname = "btf.make_example"
+    bl_label = "Make Example Data"
+    step = "synth"
+
+
+class BTF_OT_prepare_scans(StepOperator, bpy.types.Operator):
+    """Register, colour-correct and resample the four scans to the BTF's texel pitch"""
+    bl_idname = "btf.prepare_scans"
+    bl_label = "Prepare Scans"
+    step = "prepare"
+
+
+class BTF_OT_extrapolate(StepOperator, bpy.types.Operator):
+    """Make the BTF of the whole sample from the sample BTF and the prepared scans"""
+    bl_idname = "btf.extrapolate"
+    bl_label = "Extrapolate"
+    step = "extrapolate"
+
+
+class BTF_OT_build_material(StepOperator, bpy.types.Operator):
+    """Fit a texture set to the BTF and build a Principled BSDF material from it"""
+    bl_idname = "btf.build_material"
+    bl_label = "Build Material"
+    step = "material"
+
+
+class BTF_OT_create_scene(StepOperator, bpy.types.Operator):
+    """Add the cylinder test scene (the paper's kind of rendering) with the material, a light and a camera"""
+    bl_idname = "btf.create_scene"
+    bl_label = "Create Cylinder Test Scene"
+    step = "scene"
+
+
+class BTF_OT_render_preview(StepOperator, bpy.types.Operator):
+    """Render the test scene to the output folder and show it"""
+    bl_idname = "btf.render_preview"
+    bl_label = "Render Preview"
+    step = "render"
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        # in the UI Blender's own render job does the work: non-blocking, with its progress and Esc
+        try:
+            path = steps.STEPS["render"].inputs(context)["path"]
+        except core("errors").BTFError as e:
+            self.report({"ERROR"}, f"Render preview: {e}")
+            return {"CANCELLED"}
+        context.scene.render.filepath = path
+        context.scene.btf.render_path = path
+        return bpy.ops.render.render("INVOKE_DEFAULT", write_still=True)
+
+
+class BTF_OT_cancel(bpy.types.Operator):
+    """Stop the running step; it writes nothing"""
+    bl_idname = "btf.cancel"
+    bl_label = "Cancel"
+    bl_options = {"INTERNAL"}
+
+    step: bpy.props.StringProperty(name="Step", description="The step to stop (empty: all)")
+
+    @classmethod
+    def poll(cls, context):
+        return bool(jobs.running())
+
+    def execute(self, context):
+        for job in jobs.running():
+            if not self.step or job.name == self.step:
+                job.cancel()
+        return {"FINISHED"}
+
+
+classes = (BTF_OT_make_example, BTF_OT_prepare_scans, BTF_OT_extrapolate, BTF_OT_build_material,
+           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_cancel)
+
+
+def register():
+    for c in classes:
+        bpy.utils.register_class(c)
+
+
+def unregister():
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

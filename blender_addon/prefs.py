@@ -1,0 +1,86 @@
+"""Add-on preferences: the cache folder and the default parameters for new scenes."""
+
+import tempfile
+from pathlib import Path
+
+import bpy
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from .props import DESCRIPTORS
+
+# the add-on's package: bl_ext.<repo>.btf_extrapolation when installed, blender_addon in development
+PACKAGE = __package__
+
+
+def default_cache_dir() -> Path:
+    """Blender's per-extension user folder (kept across upgrades), else a temporary folder.
+
+    The extension folder itself is wiped on upgrade and may be read-only, so nothing is written there.
+    ``extension_path_user`` only knows installed extensions; in development (the add-on imported from a
+    checkout) there is none, and the system's temporary folder is used.
+    """
+    try:
+        return Path(bpy.utils.extension_path_user(PACKAGE, path="cache", create=True))
+    except (ValueError, KeyError, RuntimeError, AttributeError):
+        path = Path(tempfile.gettempdir()) / "btf_extrapolation" / "cache"
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+
+class BTFPreferences(bpy.types.AddonPreferences):
+    bl_idname = PACKAGE
+
+    cache_dir: StringProperty(name="Cache folder", subtype="DIR_PATH", default="",
+                              description="Where steps write their outputs when a scene names no output folder "
+                                          "(empty: the extension's user folder)")
+    ws: FloatProperty(name="w_s", default=1.0, min=0.0, description="Default weight of the surface descriptors")
+    wc: FloatProperty(name="w_c", default=10.0, min=0.0, description="Default weight of the colours")
+    R: IntProperty(name="R", default=1, min=0, max=4, description="Default neighbourhood radius")
+    theta: FloatProperty(name="θ", default=22.0, min=0.0, max=80.0, description="Default zenith angle of the BTF lights")
+    descriptor: EnumProperty(name="Descriptor", items=DESCRIPTORS, default="difference",
+                             description="Default surface descriptor")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.prop(self, "cache_dir")
+        row = layout.row()
+        for name in ("ws", "wc", "R", "theta", "descriptor"):
+            row.prop(self, name)
+
+
+def get(context=None):
+    """The preferences, or None when the add-on runs unregistered with Blender's add-on list (tests)."""
+    context = context or bpy.context
+    addon = context.preferences.addons.get(PACKAGE)
+    return addon.preferences if addon is not None else None
+
+
+def cache_dir(context=None) -> Path:
+    p = get(context)
+    if p is not None and p.cache_dir:
+        path = Path(bpy.path.abspath(p.cache_dir))
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    return default_cache_dir()
+
+
+def apply_defaults(settings, context=None):
+    """Copy the preferred default parameters into a scene's settings (new scenes, or the Reset button)."""
+    p = get(context)
+    if p is None:
+        return
+    for name in ("ws", "wc", "R", "theta", "descriptor"):
+        setattr(settings, name, getattr(p, name))
+
+
+classes = (BTFPreferences,)
+
+
+def register():
+    for c in classes:
+        bpy.utils.register_class(c)
+
+
+def unregister():
+    for c in reversed(classes):
+        bpy.utils.unregister_class(c)

@@ -1,0 +1,260 @@
+"""The panel's steps: what each needs, what it runs, and what it writes back into Blender.
+
+A step has three parts, so that the heavy work never touches ``bpy`` and Blender data is written once:
+
+* ``inputs(context)`` (main thread): reads ``scene.btf`` and returns plain keyword arguments (paths as
+  strings, numbers) for the core, or raises ``BTFValueError`` with a message for the user;
+* ``run`` (worker thread or blocking): a ``btf_core.workflow`` function of those arguments plus
+  ``progress`` and ``cancel``; it returns a ``StepResult``; steps that only build Blender data have none;
+* ``finish(context, result)`` (main thread, at the end, inside the operator's one undo step): stores
+  paths and figures in ``scene.btf`` and builds Blender data.
+
+``ready(settings)`` tells the panel whether a step's inputs are there (so its button can be enabled)
+and, if not, what is missing; it only looks at paths and names, never computes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+
+from . import prefs
+from ._core import core
+
+
+def abspath(path: str) -> str:
+    """A Blender path (``//`` = next to the .blend) as an absolute, normalised file-system path."""
+    return os.path.normpath(bpy.path.abspath(path)) if path else ""
+
+
+def output_dir(context) -> Path:
+    """The scene's output folder, else ``<cache>/<blend name>`` (created)."""
+    s = context.scene.btf
+    if s.output_dir:
+        out = Path(abspath(s.output_dir))
+    else:
+        stem = Path(bpy.data.filepath).stem if bpy.data.filepath else "untitled"
+        out = prefs.cache_dir(context) / stem
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def results(settings) -> dict:
+    try:
+        return json.loads(settings.results or "{}")
+    except ValueError:
+        return {}
+
+
+def store_result(settings, name: str, result: dict):
+    r = results(settings)
+    r[name] = result
+    settings.results = json.dumps(r)
+
+
+def _error(message):
+    return core("errors").BTFValueError(message)
+
+
+def _file(path: str, what: str) -> str:
+    p = abspath(path)
+    if not p:
+        raise _error(f"no {what} given")
+    if not os.path.isfile(p):
+        raise _error(f"{what} {p}: no such file")
+    return p
+
+
+def scan_inputs(settings) -> tuple:
+    """``(scans, colorchecker)``: a folder or four paths, and the ColorChecker path (or None)."""
+    cc = abspath(settings.colorchecker) or None
+    if cc and not os.path.isfile(cc):
+        raise _error(f"ColorChecker scan {cc}: no such file")
+    if settings.scan_source == "FOLDER":
+        d = abspath(settings.scans_dir)
+        if not d or not os.path.isdir(d):
+            raise _error(f"scan folder {d or '(none)'}: not a folder")
+        return d, cc
+    return [_file(getattr(settings, f"scan_{a}"), f"{a}° scan") for a in (0, 90, 180, 270)], cc
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str
+    label: str
+    operator: str
+    inputs: object
+    run: object  # None: the step only builds Blender data, in finish
+    finish: object
+    ready: object
+
+
+# ---- example data ------------------------------------------------------------------------------
+
+def _synth_inputs(context):
+    s = context.scene.btf
+    return {"output": str(output_dir(context) / f"example_{s.example_material}"), "material": s.example_material}
+
+
+def _synth_run(**kw):
+    return core("workflow").synth_example(**kw)
+
+
+def _synth_finish(context, result):
+    s = context.scene.btf
+    s.btf_path = result.outputs["btf"]
+    s.scan_source = "FOLDER"
+    s.scans_dir = result.outputs["folder"]
+    s.colorchecker = result.outputs["colorchecker"]
+    return result.lines
+
+
+# ---- prepare -----------------------------------------------------------------------------------
+
+def _prepare_ready(s):
+    if not os.path.isfile(abspath(s.btf_path)):
+        return False, "choose the sample BTF"
+    if s.scan_source == "FOLDER":
+        return (True, "") if os.path.isdir(abspath(s.scans_dir)) else (False, "choose the scan folder")
+    missing = [a for a in (0, 90, 180, 270) if not os.path.isfile(abspath(getattr(s, f"scan_{a}")))]
+    return (not missing, f"choose the {', '.join(f'{a}°' for a in missing)} scan(s)" if missing else "")
+
+
+def _prepare_inputs(context):
+    s = context.scene.btf
+    scans, cc = scan_inputs(s)
+    return {"scans": scans, "btf": _file(s.btf_path, "sample BTF"), "output": str(output_dir(context) / "prepared"),
+            "colorchecker": cc, "lamp_azimuth_deg": s.lamp_azimuth, "lamp_angle_deg": s.lamp_angle,
+            "nonrigid": s.nonrigid}
+
+
+def _prepare_run(**kw):
+    return core("workflow").prepare(**kw)
+
+
+def _prepare_finish(context, result):
+    context.scene.btf.prepared_dir = result.outputs["scans"]
+    return result.lines
+
+
+# ---- extrapolate -------------------------------------------------------------------------------
+
+def _extrapolate_ready(s):
+    if not os.path.isfile(abspath(s.btf_path)):
+        return False, "choose the sample BTF"
+    if not os.path.isfile(os.path.join(abspath(s.prepared_dir), "scanset.json")):
+        return False, "prepare the scans first"
+    return True, ""
+
+
+def _extrapolate_inputs(context):
+    s = context.scene.btf
+    prepared = abspath(s.prepared_dir)
+    if not os.path.isfile(os.path.join(prepared, "scanset.json")):
+        raise _error(f"prepared scans {prepared or '(none)'}: no scanset.json; run Prepare scans first")
+    return {"btf": _file(s.btf_path, "sample BTF"), "scans": prepared,
+            "output": str(output_dir(context) / "full.btf"),
+            "params": {"ws": s.ws, "wc": s.wc, "R": s.R, "theta_deg": s.theta, "descriptor": s.descriptor}}
+
+
+def _extrapolate_run(**kw):
+    return core("workflow").extrapolate(**kw)
+
+
+def _extrapolate_finish(context, result):
+    context.scene.btf.extrapolated_path = result.outputs["btf"]
+    return result.lines
+
+
+# ---- material ----------------------------------------------------------------------------------
+
+def material_source(s) -> str:
+    """The BTF the material is fitted to: the extrapolation when there is one, else the sample."""
+    full = abspath(s.extrapolated_path)
+    return full if os.path.isfile(full) else abspath(s.btf_path)
+
+
+def _material_ready(s):
+    return (True, "") if os.path.isfile(material_source(s)) else (False, "choose a BTF or extrapolate first")
+
+
+def _material_inputs(context):
+    s = context.scene.btf
+    src = _file(material_source(s), "BTF")
+    name = Path(src).stem if Path(src).stem not in ("full", "sample") else \
+        f"{Path(abspath(s.btf_path)).parent.name or 'btf'}_{Path(src).stem}"
+    return {"btf": src, "output": str(output_dir(context) / "textures"), "name": bpy.path.clean_name(name)}
+
+
+def _material_run(**kw):
+    return core("workflow").fit(**kw)
+
+
+def _material_finish(context, result):
+    from . import material
+    mat = material.build_material(result.outputs["textureset"])
+    s = context.scene.btf
+    s.textureset_path = result.outputs["textureset"]
+    s.material_name = mat.name
+    return result.lines + [f"material {mat.name}"]
+
+
+# ---- test scene and preview --------------------------------------------------------------------
+
+def _scene_ready(s):
+    return (True, "") if s.material_name in bpy.data.materials else (False, "build the material first")
+
+
+def _scene_inputs(context):
+    s = context.scene.btf
+    if s.material_name not in bpy.data.materials:
+        raise _error(f"material {s.material_name or '(none)'} not found; run Build material first")
+    return {"material": s.material_name, "textureset": abspath(s.textureset_path)}
+
+
+def _scene_finish(context, result):
+    from . import scene
+    obj = scene.create_cylinder_scene(context.scene, bpy.data.materials[result["material"]],
+                                      textureset=result["textureset"] or None)
+    context.scene.btf.object_name = obj.name
+    return [f"cylinder {obj.name} with {result['material']}, camera and one point light"]
+
+
+def _render_ready(s):
+    return (True, "") if s.object_name in bpy.data.objects and bpy.context.scene.camera is not None else \
+        (False, "create the test scene first")
+
+
+def _render_inputs(context):
+    if context.scene.camera is None:
+        raise _error("the scene has no camera; run Create cylinder test scene first")
+    return {"path": str(output_dir(context) / "preview.png")}
+
+
+def _render_finish(context, result):
+    from . import scene
+    path = scene.render(context.scene, result["path"])
+    context.scene.btf.render_path = str(path)
+    img = bpy.data.images.load(str(path), check_existing=True)
+    img.reload()
+    return [f"rendered {Path(path).name} ({context.scene.render.resolution_x} x "
+            f"{context.scene.render.resolution_y} px)"]
+
+
+STEPS = {st.name: st for st in (
+    Step("synth", "Example data", "btf.make_example", _synth_inputs, _synth_run, _synth_finish,
+         lambda s: (True, "")),
+    Step("prepare", "Prepare scans", "btf.prepare_scans", _prepare_inputs, _prepare_run, _prepare_finish,
+         _prepare_ready),
+    Step("extrapolate", "Extrapolate", "btf.extrapolate", _extrapolate_inputs, _extrapolate_run,
+         _extrapolate_finish, _extrapolate_ready),
+    Step("material", "Build material", "btf.build_material", _material_inputs, _material_run,
+         _material_finish, _material_ready),
+    Step("scene", "Create cylinder test scene", "btf.create_scene", _scene_inputs, None, _scene_finish,
+         _scene_ready),
+    Step("render", "Render preview", "btf.render_preview", _render_inputs, None, _render_finish, _render_ready),
+)}

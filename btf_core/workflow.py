@@ -1,0 +1,281 @@
+"""The pipeline's steps on files: what the Blender panel, headless scripts and batch jobs call.
+
+Each step takes paths and parameters, runs the core's array functions with a ``progress(done, total)``
+callback and a ``cancel()`` flag, writes its outputs atomically (a cancel or an error leaves no
+partial file) and returns a :class:`StepResult`: the paths it wrote, the figures worth showing (quality,
+time, size) and a few readable lines. The steps hold no state between calls, so a caller can run them
+in a worker thread and keep only the result.
+
+>>> import tempfile, pathlib
+>>> d = pathlib.Path(tempfile.mkdtemp())
+>>> r = synth_example(d / "capture", size=(48, 48), sample_size=(24, 24), sampling="small1", k=(4,))
+>>> sorted(r.outputs)
+['btf', 'colorchecker', 'folder', 'scans', 'truth']
+>>> find_scans(d / "capture")[1].name
+'colorchecker.tif'
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import BTFCancelled, BTFFormatError, BTFValueError
+
+#: the scan file names that ``btf synth`` writes, in the order taken
+SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
+SCAN_SUFFIXES = (".tif", ".tiff", ".png", ".exr")
+#: the capture manifest that ``btf capture`` writes (btf_core.capture); optional here
+CAPTURE_MANIFEST = "capture.json"
+
+
+@dataclass
+class StepResult:
+    """What a step wrote and how it went.
+
+    outputs : name -> path (str) of each file or folder written.
+    figures : name -> number or short string, for a panel or a report (units in the names).
+    lines : a few readable lines summarising the result.
+    seconds : wall time of the step.
+    """
+    outputs: dict = field(default_factory=dict)
+    figures: dict = field(default_factory=dict)
+    lines: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"outputs": dict(self.outputs), "figures": dict(self.figures), "lines": list(self.lines),
+                "seconds": round(self.seconds, 3)}
+
+
+def _size_bytes(path: Path) -> int:
+    path = Path(path)
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return path.stat().st_size if path.exists() else 0
+
+
+def human_size(n: int) -> str:
+    """``1536`` -> ``'1.5 KB'`` (powers of 1000, as file managers show them)."""
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000.0
+
+
+@contextmanager
+def atomic_folder(path):
+    """Yield a temporary folder beside ``path`` that replaces ``path`` when the block succeeds.
+
+    On an error or a cancel the temporary folder is removed and ``path`` (if it existed) is untouched.
+    """
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            old = out.with_name(f".{out.name}.old{os.getpid()}")
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+# ---- finding inputs ------------------------------------------------------------------------------
+
+def _angle_of(name: str):
+    """The turn angle a scan's file name states (``scan_90.tif``, ``leather-270.png``), or None."""
+    hits = [int(m) for m in re.findall(r"(?<!\d)(0|90|180|270)(?!\d)", Path(name).stem)]
+    return hits[-1] if hits else None
+
+
+def find_scans(folder) -> tuple[list[Path], Path | None]:
+    """The four scans (in the order 0, 90, 180, 270 degrees) and the ColorChecker scan in ``folder``.
+
+    Looks, in this order, for a capture manifest (``capture.json`` of ``btf capture``: its ``scans``
+    list and ``colorchecker`` entry), the names ``btf synth`` writes, and files whose names end in the
+    turn angle (``..._0``, ``..._90``, ``..._180``, ``..._270``). The ColorChecker is a file whose name
+    contains ``colorchecker`` or ``greys`` (None when there is none).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise BTFFormatError("not a folder of scans", folder)
+    manifest = folder / CAPTURE_MANIFEST
+    if manifest.is_file():
+        try:
+            rec = json.loads(manifest.read_text())
+            scans = [folder / s["file"] if isinstance(s, dict) else folder / s for s in rec["scans"]]
+            cc = rec.get("colorchecker")
+            cc = folder / (cc["file"] if isinstance(cc, dict) else cc) if cc else None
+        except (ValueError, KeyError, TypeError) as e:
+            raise BTFFormatError(f"not a capture manifest ({e})", manifest) from None
+        missing = [str(p) for p in scans + ([cc] if cc else []) if not p.is_file()]
+        if len(scans) != 4 or missing:
+            raise BTFFormatError(f"the manifest lists {len(scans)} scans; expected 4, all present"
+                                 + (f" (missing: {', '.join(missing)})" if missing else ""), manifest)
+        return scans, cc
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES)
+    cc = next((p for p in files if re.search(r"colou?r.?checker|greys?", p.name, re.I)), None)
+    if all((folder / n).is_file() for n in SYNTH_SCANS):
+        return [folder / n for n in SYNTH_SCANS], cc
+    by_angle = {}
+    for p in files:
+        a = _angle_of(p.name)
+        if p != cc and a is not None:
+            by_angle.setdefault(a, []).append(p)
+    if sorted(by_angle) == [0, 90, 180, 270] and all(len(v) == 1 for v in by_angle.values()):
+        return [by_angle[a][0] for a in (0, 90, 180, 270)], cc
+    found = ", ".join(p.name for p in files) or "no image files"
+    raise BTFFormatError(f"cannot tell which scans were taken at 0, 90, 180 and 270 degrees (found: {found}); "
+                         "expected a capture.json, the names scan_0.tif ... scan_270.tif, or names ending in "
+                         "the angle", folder)
+
+
+# ---- steps ---------------------------------------------------------------------------------------
+
+def synth_example(output, material: str = "leather", *, size=(160, 160), sample_size=(48, 48),
+                  sampling: str = "small2", k=(8,), dpi: float = 300.0, seed: int = 0, progress=None,
+                  cancel=None) -> StepResult:
+    """A small synthetic capture (``btf synth``): sample BTF, four scans, ColorChecker, ground truth."""
+    from .synth.generate import SynthOptions, synthesize
+    t0 = time.perf_counter()
+    opts = SynthOptions(size=tuple(size), sample_size=tuple(sample_size), sampling=sampling, k=tuple(k),
+                        dpi=dpi, seed=seed, supersample=1, lamp_samples=4)
+    opts.validate()
+
+    def prog(done, total):
+        if cancel is not None and cancel():
+            raise BTFCancelled("synthesis cancelled")
+        if progress is not None:
+            progress(done, total)
+
+    # into a temporary sibling, renamed at the end: a cancelled run leaves no half-written capture
+    with atomic_folder(output) as tmp:
+        synthesize(material, tmp, opts, progress=prog, log=lambda line: None)
+    out = Path(output)
+    scans, cc = find_scans(out)
+    return StepResult(outputs={"folder": str(out), "btf": str(out / "sample.btf"), "scans": [str(s) for s in scans],
+                               "colorchecker": str(cc), "truth": str(out / "truth.json")},
+                      figures={"material": material, "size_texels": f"{size[0]} x {size[1]}"},
+                      lines=[f"synthetic {material}: {size[0]} x {size[1]} texels, sample {sample_size[0]} x "
+                             f"{sample_size[1]}"],
+                      seconds=time.perf_counter() - t0)
+
+
+def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference: str = "paper",
+            lamp_azimuth_deg: float = 90.0, lamp_angle_deg: float = 30.0, dpi: float | None = None,
+            nonrigid: bool = False, mirror: bool = False, crop: str = "material", progress=None, cancel=None,
+            log=None) -> StepResult:
+    """``btf prepare`` on files: register, colour-correct and resample four scans to the BTF's pitch.
+
+    scans : four paths (0, 90, 180, 270 degrees) or one folder (see :func:`find_scans`, which also
+        supplies the ColorChecker when ``colorchecker`` is None).
+    btf : the sample BTF file (its pitch sets the output's).
+    output : the scan set folder to write (replaced atomically).
+    correction : ``(o, m, g)`` arrays or the CLI's text form, instead of a ColorChecker.
+    """
+    from .files import read
+    from .prepare import colour_fit
+    from .prepare.pipeline import prepare_scans, write_scanset
+    from .prepare.scans import load_scan
+    t0 = time.perf_counter()
+    if isinstance(scans, (str, os.PathLike)):
+        scans, found_cc = find_scans(scans)
+        colorchecker = colorchecker or found_cc
+    scans = [Path(s) for s in scans]
+    if len(scans) != 4:
+        raise BTFValueError(f"{len(scans)} scans given; expected four, in the order 0, 90, 180, 270 degrees")
+    if colorchecker and correction is not None:
+        raise BTFValueError("give either a ColorChecker scan or a correction, not both")
+    sample = read(btf)
+    if sample.pitch_mm is None:
+        raise BTFValueError(f"{btf}: the BTF has no pitch (ppmm = 0); cannot resample the scans to it")
+    images, dpis = [], []
+    for path in scans:
+        img, d, _ = load_scan(path, dpi)
+        images.append(img)
+        dpis.append(d)
+    cc = load_scan(colorchecker, dpi or 1.0)[0] if colorchecker else None  # the grey row needs no dpi
+    if isinstance(correction, str):
+        correction = colour_fit.parse_correction(correction)
+    ss = prepare_scans(images, dpis, sample.pitch_mm, colorchecker=cc,
+                       colorchecker_name=str(colorchecker) if colorchecker else "", correction=correction,
+                       reference=reference, lamp_azimuth_deg=lamp_azimuth_deg, lamp_angle_deg=lamp_angle_deg,
+                       nonrigid=nonrigid, allow_mirror=mirror, crop=crop, names=[str(s) for s in scans],
+                       progress=progress, cancel=cancel, log=log)
+    out = write_scanset(ss, output)
+    r = ss.record
+    regs = [g for g in r["registration"] if g.get("method") != "reference"]
+    figures = {"size_texels": f"{ss.shape[1]} x {ss.shape[0]}", "pitch_mm": float(ss.pitch_mm),
+               "registration_residual_px": max((float(g["residual_px"]) for g in regs), default=0.0),
+               "registration_correlation": min((float(g["correlation"]) for g in regs), default=1.0),
+               "colour_method": r["colour"]["method"],
+               "photometric_consistency_median": float(r["quality"]["photometric_consistency"]["median"]),
+               "output_bytes": _size_bytes(out)}
+    if "max_dL" in r["colour"]:
+        figures["colour_max_dL"] = float(r["colour"]["max_dL"])
+    lines = [f"{ss.shape[1]} x {ss.shape[0]} texels at {ss.pitch_mm:g} mm"]
+    lines += [f"{Path(n).name}: {g['method']}, residual {g['residual_px']:.3f} px, correlation "
+              f"{g['correlation']:.3f}" for n, g in zip(scans, r["registration"]) if g.get("method") != "reference"]
+    if "colour_max_dL" in figures:
+        lines.append(f"colour: {r['colour'].get('reference')} greys, max dL* {figures['colour_max_dL']:.2f}")
+    else:
+        lines.append(f"colour: {r['colour']['method']}")
+    return StepResult(outputs={"scans": str(out), "record": str(out / "scanset.json")}, figures=figures,
+                      lines=lines, seconds=time.perf_counter() - t0)
+
+
+def extrapolate(btf, scans, output, params=None, *, format: str | None = None, band_texels: int | None = None,
+                progress=None, cancel=None, log=None) -> StepResult:
+    """``btf extrapolate`` on files: the BTF of the whole sample from a sample BTF and a prepared scan set.
+
+    params : :class:`~btf_core.extrapolate.engine.ExtrapolationParams` or a dict of its fields.
+    band_texels : target texels per band (memory and progress granularity; the engine's default if None).
+    progress : reports the search and then the writing as one ``(done, total)`` sequence.
+    """
+    from .extrapolate.engine import ExtrapolationParams, extrapolate as run, write_extrapolation
+    from .files import read
+    from .prepare.pipeline import open_scanset
+    t0 = time.perf_counter()
+    if params is None:
+        params = ExtrapolationParams()
+    elif isinstance(params, dict):
+        params = ExtrapolationParams(**params)
+    params.validate()
+    sample = read(btf)
+
+    def part(offset):  # the search counts as 0.8 of the step, the writing as 0.2
+        if progress is None:
+            return None
+        return lambda done, total: progress(int(1000 * (offset + (0.8 if offset == 0 else 0.2) * done / max(total, 1))),
+                                            1000)
+
+    with open_scanset(scans) as s:
+        extra = {} if band_texels is None else {"band_texels": int(band_texels)}
+        result = run(sample, s, params, progress=part(0), cancel=cancel, log=log, **extra)
+    t1 = time.perf_counter()
+    paths = write_extrapolation(result, output, format=format, progress=part(0.8), cancel=cancel)
+    r = result.record
+    w, h = r["target"]["size_texels"]
+    figures = {"size_texels": f"{w} x {h}", "distance_median": r["distance"]["median"],
+               "distance_p95": r["distance"]["p95"], "distinct_sample_texels": r["distinct_sample_texels_used"],
+               "search": r["search"]["method"], "search_s": round(t1 - t0, 2),
+               "output_bytes": sum(_size_bytes(p) for p in paths.values())}
+    lines = [f"{w} x {h} texels from a {sample.width} x {sample.height} sample (R = {params.R}, ws = {params.ws:g}, "
+             f"wc = {params.wc:g}, {params.descriptor})",
+             f"match distance median {figures['distance_median']:.3f}, p95 {figures['distance_p95']:.3f}; "
+             f"{figures['distinct_sample_texels']} sample texels used"]
+    return StepResult(outputs={k: str(v) for k, v in paths.items()}, figures=figures, lines=lines,
+                      seconds=time.perf_counter() - t0)

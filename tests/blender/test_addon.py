@@ -1,0 +1,286 @@
+"""The add-on on the real bpy module: registration, the panel, the operators, the modal path, errors."""
+import json
+import os
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import bpy
+import pytest
+
+import blender_addon
+from blender_addon import jobs, operators, panel, steps
+
+OPERATORS = ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview",
+             "cancel")
+
+
+def registered() -> dict:
+    return {"scene_prop": hasattr(bpy.types.Scene, "btf"),
+            "operators": [n for n in OPERATORS if hasattr(bpy.types, f"BTF_OT_{n}")],
+            "panels": [p for p in ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps")
+                       if hasattr(bpy.types, p)]}
+
+
+@pytest.fixture
+def addon():
+    blender_addon.register()
+    yield
+    blender_addon.unregister()
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory):
+    """One synthetic capture for the module (btf synth data: 160 x 160 texels, a 48 x 48 sample)."""
+    from btf_core import workflow
+    return workflow.synth_example(tmp_path_factory.mktemp("capture") / "leather")
+
+
+def use_example(settings, example, out):
+    settings.btf_path = example.outputs["btf"]
+    settings.scan_source = "FOLDER"
+    settings.scans_dir = example.outputs["folder"]
+    settings.output_dir = str(out)
+
+
+def test_register_and_unregister_cleanly_twice():
+    for _ in range(2):
+        blender_addon.register()
+        r = registered()
+        assert r["scene_prop"] and len(r["operators"]) == len(OPERATORS) and len(r["panels"]) == 4
+        assert any(h.__name__ == "_cancel_jobs_on_load" for h in bpy.app.handlers.load_pre)
+        blender_addon.unregister()
+        assert registered() == {"scene_prop": False, "operators": [], "panels": []}
+        assert not any(h.__name__ == "_cancel_jobs_on_load" for h in bpy.app.handlers.load_pre)
+
+
+# ---- the panel ---------------------------------------------------------------------------------------
+
+class CheckedLayout:
+    """Stands in for ``bpy.types.UILayout``, which only exists while Blender draws a window (never in
+    background mode), and checks every call against the real one's RNA: the function exists, its keyword
+    arguments are real parameters, required ones are given, enum values (icons, types) are valid, the
+    properties drawn exist on their data, the operators drawn are registered. Records what was drawn."""
+
+    FUNCTIONS = bpy.types.UILayout.bl_rna.functions
+    ATTRIBUTES = {p.identifier for p in bpy.types.UILayout.bl_rna.properties}
+
+    def __init__(self, log):
+        object.__setattr__(self, "log", log)
+
+    def __setattr__(self, name, value):
+        assert name in self.ATTRIBUTES, f"UILayout has no attribute {name!r}"
+        object.__setattr__(self, name, value)
+
+    def __getattr__(self, name):
+        assert name in self.FUNCTIONS, f"UILayout has no function {name!r}"
+        fn = self.FUNCTIONS[name]
+        params = {p.identifier: p for p in fn.parameters}
+
+        def call(*args, **kwargs):
+            given = dict(zip([p.identifier for p in fn.parameters if not p.is_output], args), **kwargs)
+            for key, value in given.items():
+                assert key in params, f"UILayout.{name}() has no parameter {key!r}"
+                p = params[key]
+                if p.type == "ENUM" and not p.is_enum_flag:
+                    assert value in {e.identifier for e in p.enum_items}, f"{name}({key}={value!r}): not an item"
+            missing = {p.identifier for p in fn.parameters if p.is_required and not p.is_output} - set(given)
+            assert not missing, f"UILayout.{name}() misses {missing}"
+            if name in ("prop", "prop_enum", "props_enum", "prop_menu_enum"):
+                data, prop = given["data"], given["property"]
+                assert prop in data.bl_rna.properties, f"{type(data).__name__} has no property {prop!r}"
+            if name.startswith("operator"):
+                mod, _, op = given["operator"].partition(".")
+                assert hasattr(getattr(bpy.ops, mod), op) and getattr(getattr(bpy.ops, mod), op).idname(), \
+                    f"operator {given['operator']} is not registered"
+            self.log.append((name, given))
+            outputs = [p.identifier for p in fn.parameters if p.is_output]
+            if "layout" in outputs:
+                return CheckedLayout(self.log)
+            if "properties" in outputs:
+                return OperatorProperties(given["operator"])
+            return None
+        return call
+
+
+class OperatorProperties:
+    """The properties object ``layout.operator()`` returns: only the operator's real properties can be set."""
+
+    def __init__(self, idname):
+        mod, _, op = idname.partition(".")
+        object.__setattr__(self, "rna", getattr(getattr(bpy.ops, mod), op).get_rna_type())
+
+    def __setattr__(self, name, value):
+        assert name in self.rna.properties, f"{self.rna.identifier} has no property {name!r}"
+
+
+def draw_all(context, log):
+    for cls in (panel.BTF_PT_main, panel.BTF_PT_inputs, panel.BTF_PT_parameters, panel.BTF_PT_steps):
+        cls.draw(SimpleNamespace(layout=CheckedLayout(log)), context)  # draw() only uses self.layout
+
+
+def test_panel_draws_with_every_call_valid(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    log = []
+    draw_all(bpy.context, log)  # empty inputs: steps greyed, with the reason
+    labels = [kw.get("text") for name, kw in log if name == "label"]
+    assert "choose the sample BTF" in labels
+    ops = [kw["operator"] for name, kw in log if name == "operator"]
+    assert ops[:1] == ["btf.make_example"] and "btf.prepare_scans" in ops and "btf.render_preview" in ops
+    use_example(s, example, tmp_path)
+    s.scan_source = "FILES"
+    log.clear()
+    draw_all(bpy.context, log)
+    drawn = [kw["property"] for name, kw in log if name == "prop"]
+    assert {"scan_0", "scan_90", "scan_180", "scan_270", "ws", "wc", "R", "theta", "descriptor"} <= set(drawn)
+    assert "scans_dir" not in drawn
+
+
+def test_panel_shows_progress_and_results(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    bpy.ops.btf.prepare_scans()
+    log = []
+    draw_all(bpy.context, log)
+    labels = [kw.get("text", "") for name, kw in log if name == "label"]
+    assert any("residual" in t and "px" in t for t in labels)  # registration quality
+    assert any("dL*" in t for t in labels)  # colour-fit residual
+    assert any(t.endswith(" s") or " s, " in t for t in labels)  # time taken, output size
+    job = jobs.Job("extrapolate", lambda progress, cancel: time.sleep(0.01), label="Extrapolate")
+    job.fraction, job.message = 0.4, "Extrapolate: 40%"
+    jobs._jobs["extrapolate"] = job  # a job in the registry, as the panel sees it while it runs
+    try:
+        log.clear()
+        draw_all(bpy.context, log)
+        bars = [kw for name, kw in log if name == "progress"]
+        assert bars and bars[0]["factor"] == pytest.approx(0.4) and "40%" in bars[0]["text"]
+        assert any(kw.get("operator") == "btf.cancel" for name, kw in log if name == "operator")
+    finally:
+        job.status = jobs.DONE
+
+
+# ---- operators in background mode ----------------------------------------------------------------------
+
+def test_background_flow_prepare_and_extrapolate(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    assert not bpy.ops.btf.extrapolate.poll()  # not before the scans are prepared
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    assert (tmp_path / "prepared" / "scanset.json").is_file()
+    assert Path(s.prepared_dir) == tmp_path / "prepared"
+    s.R = 0
+    assert bpy.ops.btf.extrapolate.poll()
+    assert bpy.ops.btf.extrapolate() == {"FINISHED"}
+    full = Path(s.extrapolated_path)
+    assert full == tmp_path / "full.btf" and full.is_file() and (tmp_path / "full_index.png").is_file()
+    from btf_core.files import read
+    btf = read(full)
+    assert (btf.width, btf.height) == tuple(json.loads((tmp_path / "prepared" / "scanset.json").read_text())
+                                            ["size_texels"])
+    rec = json.loads((tmp_path / "full.json").read_text())
+    assert rec["params"]["R"] == 0 and rec["params"]["wc"] == pytest.approx(s.wc)
+    r = steps.results(s)
+    assert set(r) == {"prepare", "extrapolate"} and r["extrapolate"]["figures"]["output_bytes"] > 0
+
+
+def test_make_example_fills_the_inputs(addon, tmp_path):
+    s = bpy.context.scene.btf
+    s.output_dir = str(tmp_path)
+    s.example_material = "wallpaper"
+    assert bpy.ops.btf.make_example() == {"FINISHED"}
+    assert Path(s.btf_path).is_file() and Path(s.scans_dir).name == "example_wallpaper"
+    assert bpy.ops.btf.prepare_scans.poll()
+
+
+def test_invalid_input_is_a_blender_error_report(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path / "out")
+    bad = tmp_path / "not_a.btf"
+    bad.write_bytes(b"this is no BTF")
+    s.btf_path = str(bad)
+    with pytest.raises(RuntimeError) as e:  # bpy.ops turns an ERROR report into RuntimeError("Error: ...")
+        bpy.ops.btf.prepare_scans()
+    msg = str(e.value)  # the core's message: the file and what was expected
+    assert msg.startswith("Error:") and "Prepare scans" in msg and str(bad) in msg
+    assert not (tmp_path / "out" / "prepared").exists()
+    s.btf_path = example.outputs["btf"]
+    s.scans_dir = str(tmp_path / "nowhere")
+    with pytest.raises(RuntimeError, match="nowhere.*not a folder"):
+        bpy.ops.btf.prepare_scans()
+
+
+# ---- the modal path, driven tick by tick ------------------------------------------------------------------
+
+def test_modal_extrapolation_cancelled_halfway_leaves_no_output(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    before = sorted(os.listdir(tmp_path))
+    # one target row per band: many progress calls, so the job is still running when Esc comes
+    step, job = operators.start(bpy.context, "extrapolate", blocking=False, band_texels=160)
+    driver = operators.ModalDriver(step, job)
+    assert not bpy.ops.btf.extrapolate.poll()  # greyed while it runs
+    seen = []
+    deadline = time.monotonic() + 60
+    while job.fraction < 0.2 and time.monotonic() < deadline:
+        status, reports = driver.tick(bpy.context, "TIMER")
+        assert status == {"RUNNING_MODAL"} and reports == []
+        seen.append(job.fraction)
+        time.sleep(0.002)
+    assert 0.2 <= job.fraction < 1.0 and job.running, "the job ended before it could be cancelled"
+    assert driver.tick(bpy.context, "MOUSEMOVE")[0] == {"PASS_THROUGH"}
+    t0 = time.monotonic()
+    status, reports = driver.tick(bpy.context, "ESC")
+    assert status == {"CANCELLED"} and reports[0][0] == {"WARNING"} and "cancelled" in reports[0][1]
+    assert job.join(timeout=5.0)
+    stopped_s = time.monotonic() - t0
+    assert job.status == jobs.CANCELLED
+    assert sorted(os.listdir(tmp_path)) == before  # no BTF, no index map, no temporary file
+    assert s.extrapolated_path == "" and "extrapolate" not in steps.results(s)
+    print(f"stopped {stopped_s:.3f} s after Esc")
+
+
+def test_modal_job_runs_to_completion_and_finishes_on_the_main_thread(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    s.R = 0
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    step, job = operators.start(bpy.context, "extrapolate", blocking=False)
+    driver = operators.ModalDriver(step, job)
+    ticks = 0
+    while True:
+        status, reports = driver.tick(bpy.context, "TIMER")
+        ticks += 1
+        if status != {"RUNNING_MODAL"}:
+            break
+        assert s.extrapolated_path == ""  # nothing written into Blender data while it runs
+        time.sleep(0.01)
+    assert status == {"FINISHED"} and reports[0][0] == {"INFO"} and "Extrapolate" in reports[0][1]
+    assert Path(s.extrapolated_path).is_file() and "extrapolate" in steps.results(s)
+
+
+def test_cancel_operator_and_unregister_stop_running_jobs(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    step, job = operators.start(bpy.context, "extrapolate", blocking=False, band_texels=160)
+    assert bpy.ops.btf.cancel.poll()
+    bpy.ops.btf.cancel()
+    assert job.join(timeout=5.0) and job.status == jobs.CANCELLED
+    assert not (tmp_path / "full.btf").exists()
+    step, job = operators.start(bpy.context, "extrapolate", blocking=False, band_texels=160)
+    blender_addon.unregister()  # must stop the worker: a thread must not outlive the add-on
+    try:
+        assert not job.running and job.status in (jobs.CANCELLED, jobs.DONE)
+    finally:
+        blender_addon.register()
+
+
+def test_file_load_cancels_running_jobs(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    step, job = operators.start(bpy.context, "extrapolate", blocking=False, band_texels=160)
+    bpy.ops.wm.read_factory_settings(use_empty=True)  # load_pre runs
+    assert job.join(timeout=5.0) and job.status == jobs.CANCELLED
+    assert not (tmp_path / "full.btf").exists()
