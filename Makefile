@@ -3,15 +3,17 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup setup-blender demo test test-core test-blender bench lock clean
+.PHONY: setup setup-blender demo test test-core test-blender extension bench lock clean
 
 PIP    := $(VENV)/bin/python -m pip install --quiet --disable-pip-version-check
 
-$(STAMP): requirements.lock requirements-oracle.lock tools/btf-extractor.lock pyproject.toml
+$(STAMP): requirements.lock requirements-oracle.lock tools/btf-extractor.lock tools/python-sane.lock pyproject.toml
+	sh tools/install-system-packages.sh
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) --require-hashes -r requirements.lock
 	$(PIP) --require-hashes -r requirements-oracle.lock
 	$(PIP) --require-hashes --no-deps --no-build-isolation --no-binary btf-extractor -r tools/btf-extractor.lock
+	$(PIP) --require-hashes --no-deps --no-build-isolation --no-binary python-sane -r tools/python-sane.lock
 	$(PIP) --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
@@ -36,6 +38,10 @@ setup-blender: $(BLENDER_STAMPS)
 test: $(STAMP) $(BLENDER_STAMPS)
 	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests --ignore=tests/blender
 	for b in $(BLENDERS); do $(VENV)-blender$$b/bin/python -m pytest -q tests/blender || exit 1; done
+
+# The Blender extension: one zip per platform and Blender range in dist/, validated by Blender's own tool.
+extension: $(VENV)-blender50/.installed
+	$(VENV)-blender50/bin/python tools/build_extension.py -o dist
 
 test-core: $(STAMP)
 	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests --ignore=tests/blender

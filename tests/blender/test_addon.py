@@ -205,7 +205,7 @@ def test_invalid_input_is_a_blender_error_report(addon, example, tmp_path):
     assert not (tmp_path / "out" / "prepared").exists()
     s.btf_path = example.outputs["btf"]
     s.scans_dir = str(tmp_path / "nowhere")
-    with pytest.raises(RuntimeError, match="nowhere.*not a folder"):
+    with pytest.raises(RuntimeError, match="choose the scan folder"):  # the poll message says why
         bpy.ops.btf.prepare_scans()
 
 

@@ -1,0 +1,429 @@
+"""Build a Blender material from a fitted texture set (``btf fit``) or any folder of Node-Wrangler-named maps.
+
+Node setup (one Principled BSDF, Cycles and EEVEE, Blender 4.2 to 5.x)::
+
+    UV Map -> Mapping -> Image Textures -> Principled BSDF -> Material Output
+                                       \\-> Normal Map --/           /
+                                        \\-> Displacement ----------/
+                                         (AO loaded, not connected, as Node Wrangler does)
+
+with frames "Texture coordinates", "Texture maps" and "Surface".
+
+UV convention: metric UVs
+-------------------------
+The material expects **UVs in metres of surface**: ``u`` along the texture's columns, ``v`` up the
+texture, and the texture's **top-left corner at the UV origin** (the texture then lies at
+``v <= 0``; it repeats in every direction). The Mapping node turns them into image coordinates::
+
+    image (s, t) = (u * 1000 / width_mm, 1 + v * 1000 / height_mm)
+
+so a 20 cm sample is 20 cm on the object whatever its size. :func:`uv_unwrap_cylinder` writes such
+UVs for a cylinder (``u = r phi`` counter-clockwise from +x seen from above, ``v = z - z_top``: the
+reference renderer's mapping, btf_core/render.py); :func:`ensure_metric_uvs` rescales an object's
+existing unwrap to metres (uniformly, from the ratio of surface area to UV area) and moves the top
+left of its UV bounds to the origin.
+
+Images: 8/16-bit base colour is sRGB, every other map is data (``colorspace_settings.is_data``,
+robust to renamed OCIO colour spaces); normal maps are OpenGL (+Y), as ``btf fit`` writes them and
+Node Wrangler expects. With ``relative=True`` and a saved .blend, maps outside the .blend's folder
+are copied to ``//textures/<name>/`` beside it and referenced relatively, so the folder travels with
+the file; an unsaved .blend gets absolute paths (as Node Wrangler and Import Images as Planes do);
+``pack=True`` packs them into the .blend instead.
+
+Height: the Displacement node scales the height map from mm to metres (``Scale 0.001``, midlevel
+0). The material's displacement method is *Displacement only*: the normal map already holds the
+fitted slopes, and the default *Bump* would apply them a second time. True displacement needs
+geometry (subdivision); on a plain mesh it has no visible effect.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ._core import core
+
+__all__ = ["TEXTURESET_FORMAT", "load_textureset", "build_material", "uv_unwrap_cylinder", "ensure_metric_uvs",
+           "principled_input"]
+
+TEXTURESET_FORMAT = "btf-textureset"
+_KEY_TO_SOCKET = {"basecolor": "Base Color", "normal": "Normal", "roughness": "Roughness",
+                  "specular": "Specular IOR Level", "height": "Displacement", "ao": "Ambient Occlusion",
+                  "sheen": "Sheen Weight", "metallic": "Metallic"}
+_REQUIRED_MAPS = ("basecolor", "normal", "roughness", "specular", "height", "ao")
+
+
+def _errors():
+    return core("errors")
+
+
+# ---- texture sets ------------------------------------------------------------------------
+
+def load_textureset(textureset, *, size_mm=None) -> dict:
+    """Read a texture set: a ``<name>_textureset.json`` or a folder (with one such json, else
+    Node-Wrangler-named maps).
+
+    Returns a dict with ``name``, ``maps`` (socket name -> absolute Path), ``data`` (socket ->
+    True for Non-Color maps), ``size_mm`` (w, h) of one texture repeat, ``constants`` (dict) and
+    ``json`` (the json path or None). ``size_mm`` overrides the json's; a folder without a json
+    gets ``size_mm`` or 1000 x 1000 (one repeat per metre).
+    """
+    E = _errors()
+    path = Path(bpy.path.abspath(str(textureset)))
+    if path.is_dir():
+        found = sorted(path.glob("*_textureset.json"))
+        if len(found) > 1:
+            raise E.BTFFormatError(f"{len(found)} *_textureset.json files ({', '.join(p.name for p in found)}); "
+                                   "expected one, or pass the json itself", path)
+        if found:
+            path = found[0]
+        else:
+            names = core("texture_names")
+            maps = {s: Path(p).resolve() for s, p in names.texture_set_from_folder(path).items()}
+            data = {s: s in names.DATA_SOCKETS for s in maps}
+            gloss = {s for s, p in maps.items() if s == "Roughness" and names.is_gloss_map(p.name)}
+            return {"name": path.name, "maps": maps, "data": data, "gloss": gloss,
+                    "size_mm": tuple(float(x) for x in (size_mm or (1000.0, 1000.0))), "constants": {},
+                    "json": None, "normal_convention": "OpenGL", "height_unit": None}
+    if not path.is_file():
+        raise E.BTFFormatError("no such file or folder; expected a *_textureset.json or a folder of maps", path)
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise E.BTFFormatError(f"not valid JSON ({e})", path) from None
+    if not isinstance(doc, dict) or doc.get("format") != TEXTURESET_FORMAT:
+        raise E.BTFFormatError(f"format {doc.get('format') if isinstance(doc, dict) else None!r}; expected "
+                               f"{TEXTURESET_FORMAT!r}", path, "format")
+    if doc.get("version") != 1:
+        raise E.BTFFormatError(f"version {doc.get('version')!r}; expected 1", path, "version")
+    maps_doc = doc.get("maps")
+    if not isinstance(maps_doc, dict):
+        raise E.BTFFormatError("expected an object of map files", path, "maps")
+    missing = [k for k in _REQUIRED_MAPS if k not in maps_doc]
+    if missing:
+        raise E.BTFFormatError(f"missing maps {missing}; expected {list(_REQUIRED_MAPS)} (and optionally sheen)",
+                               path, "maps")
+    unknown = sorted(set(maps_doc) - set(_KEY_TO_SOCKET))
+    if unknown:
+        raise E.BTFFormatError(f"unknown maps {unknown}; expected {sorted(_KEY_TO_SOCKET)}", path, "maps")
+    if doc.get("normal_convention", "OpenGL") != "OpenGL":
+        raise E.BTFFormatError(f"normal convention {doc.get('normal_convention')!r}; expected 'OpenGL' (+Y up)",
+                               path, "normal_convention")
+    size = size_mm or doc.get("size_mm")
+    try:
+        size = tuple(float(x) for x in size)
+        ok = len(size) == 2 and all(math.isfinite(x) and x > 0 for x in size)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise E.BTFFormatError(f"size_mm {doc.get('size_mm')!r}; expected two positive sizes in mm", path, "size_mm")
+    spaces = doc.get("colour_space") or {}
+    maps, data = {}, {}
+    for key, fn in maps_doc.items():
+        p = (path.parent / str(fn)).resolve()
+        if not p.is_file():
+            raise E.BTFFormatError(f"map {key!r}: file {fn!r} is missing", path, "maps")
+        sock = _KEY_TO_SOCKET[key]
+        maps[sock] = p
+        space = spaces.get(key, "sRGB" if key == "basecolor" else "Non-Color")
+        if space not in ("sRGB", "Non-Color"):
+            raise E.BTFFormatError(f"colour space {space!r} of map {key!r}; expected 'sRGB' or 'Non-Color'",
+                                   path, "colour_space")
+        data[sock] = space == "Non-Color"
+    return {"name": str(doc.get("name") or path.stem.replace("_textureset", "")), "maps": maps, "data": data,
+            "gloss": set(), "size_mm": size, "constants": dict(doc.get("constants") or {}), "json": path,
+            "normal_convention": "OpenGL", "height_unit": doc.get("height_unit", "mm")}
+
+
+# ---- images ------------------------------------------------------------------------------
+
+def _image(path: Path, *, is_data: bool, pack: bool, relative: bool, folder_name: str):
+    """Load (or reuse) an image, with its colour space, stored relatively / absolutely / packed."""
+    target = path
+    if relative and bpy.data.is_saved and not pack:
+        blend_dir = Path(bpy.path.abspath("//")).resolve()
+        try:
+            target.relative_to(blend_dir)
+        except ValueError:  # outside the .blend's folder: copy it beside the .blend
+            dest = blend_dir / "textures" / folder_name
+            dest.mkdir(parents=True, exist_ok=True)
+            target = dest / path.name
+            if not target.exists() or target.stat().st_mtime < path.stat().st_mtime:
+                tmp = target.with_name(f".{target.name}.tmp")
+                shutil.copy2(path, tmp)
+                tmp.replace(target)
+    img = bpy.data.images.load(str(target), check_existing=True)
+    img.colorspace_settings.is_data = bool(is_data)
+    if not is_data:
+        # 8/16-bit colour maps are sRGB; the default name on stock OCIO configs, kept if renamed.
+        try:
+            img.colorspace_settings.name = "sRGB"
+        except TypeError:
+            pass
+    if pack:
+        img.pack()
+    elif relative and bpy.data.is_saved:
+        try:
+            img.filepath = bpy.path.relpath(str(target))
+        except ValueError:  # another drive (Windows): stay absolute
+            pass
+    return img
+
+
+def principled_input(node, name: str):
+    """The Principled BSDF input ``name`` or None (sockets differ between versions, e.g. 'Diffuse
+    Roughness' is 5.0+)."""
+    return node.inputs.get(name)
+
+
+# ---- the material ------------------------------------------------------------------------
+
+def build_material(textureset, name=None, *, pack: bool = False, relative: bool = True, displacement: bool = True,
+                   uv_map: str | None = None, size_mm=None):
+    """A Principled BSDF material of a texture set.
+
+    Parameters
+    ----------
+    textureset : ``<name>_textureset.json`` (btf fit), or a folder holding one, or a folder of maps
+        named as Node Wrangler expects (``_diff``, ``_nor_gl``, ``_rough``, ...).
+    name : material name (default: the texture set's name).
+    pack : pack the images into the .blend.
+    relative : relative image paths (maps copied beside a saved .blend; absolute when unsaved).
+    displacement : add the Displacement node (height mm -> m) and connect it to the output.
+    uv_map : UV map of the metric UVs (default: the object's active one).
+    size_mm : (w, h) of one texture repeat in mm, overriding the json's ``size_mm`` (a folder without
+        a json defaults to 1 m).
+
+    Returns
+    -------
+    bpy.types.Material with custom properties ``btf_textureset`` (the source) and ``btf_size_mm``.
+    """
+    ts = load_textureset(textureset, size_mm=size_mm)
+    mat = bpy.data.materials.new(name or ts["name"])
+    if mat.node_tree is None:  # 4.2: no tree until use_nodes; 5.0: always a tree, use_nodes deprecated
+        mat.use_nodes = True
+    tree = mat.node_tree
+    tree.nodes.clear()
+    nodes, links = tree.nodes, tree.links
+
+    def frame(label, loc):
+        f = nodes.new("NodeFrame")
+        f.label = f.name = label
+        f.location = loc
+        f.label_size = 20
+        f.shrink = True
+        return f
+
+    f_coord = frame("Texture coordinates", (0, 0))
+    f_maps = frame("Texture maps", (0, 0))
+    f_surf = frame("Surface", (0, 0))
+
+    uv = nodes.new("ShaderNodeUVMap")
+    uv.location = (-1100, 0)
+    uv.parent = f_coord
+    if uv_map:
+        uv.uv_map = uv_map
+    mapping = nodes.new("ShaderNodeMapping")
+    mapping.vector_type = "POINT"
+    mapping.location = (-900, 0)
+    mapping.parent = f_coord
+    w_mm, h_mm = ts["size_mm"]
+    mapping.inputs["Scale"].default_value = (1000.0 / w_mm, 1000.0 / h_mm, 1.0)
+    mapping.inputs["Location"].default_value = (0.0, 1.0, 0.0)  # top-left corner at the UV origin
+    mapping.label = f"metric UV -> {w_mm:g} x {h_mm:g} mm"
+    links.new(uv.outputs["UV"], mapping.inputs["Vector"])
+
+    bsdf = nodes.new("ShaderNodeBsdfPrincipled")
+    bsdf.location = (300, 0)
+    bsdf.parent = f_surf
+    out = nodes.new("ShaderNodeOutputMaterial")
+    out.location = (700, 0)
+    out.parent = f_surf
+    links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+
+    order = ["Base Color", "Metallic", "Roughness", "Specular IOR Level", "Sheen Weight", "Normal", "Bump",
+             "Displacement", "Transmission Weight", "Emission Color", "Alpha", "Ambient Occlusion"]
+    y = 300
+    texs = {}
+    for sock in [s for s in order if s in ts["maps"]]:
+        img = _image(ts["maps"][sock], is_data=ts["data"][sock], pack=pack, relative=relative,
+                     folder_name=ts["name"])
+        tex = nodes.new("ShaderNodeTexImage")
+        tex.image = img
+        tex.label = sock
+        tex.name = f"map: {sock}"
+        tex.interpolation = "Linear"
+        tex.extension = "REPEAT"
+        tex.location = (-600, y)
+        tex.parent = f_maps
+        tex.hide = False
+        links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+        texs[sock] = tex
+        y -= 280
+
+    for sock, tex in texs.items():
+        if sock in ("Normal", "Bump", "Displacement", "Ambient Occlusion"):
+            continue
+        target = principled_input(bsdf, sock)
+        if target is None:
+            continue
+        src = tex.outputs["Color"]
+        if sock == "Roughness" and sock in ts["gloss"]:
+            inv = nodes.new("ShaderNodeInvert")
+            inv.location = (0, tex.location.y)
+            inv.parent = f_surf
+            links.new(src, inv.inputs["Color"])
+            src = inv.outputs["Color"]
+        if sock == "Alpha":
+            src = tex.outputs["Color"]
+        links.new(src, target)
+        if sock == "Emission Color" and principled_input(bsdf, "Emission Strength") is not None:
+            bsdf.inputs["Emission Strength"].default_value = 1.0
+
+    normal_out = None
+    if "Normal" in texs:
+        nm = nodes.new("ShaderNodeNormalMap")
+        nm.space = "TANGENT"
+        if uv_map:
+            nm.uv_map = uv_map
+        nm.location = (0, texs["Normal"].location.y)
+        nm.parent = f_surf
+        links.new(texs["Normal"].outputs["Color"], nm.inputs["Color"])
+        normal_out = nm.outputs["Normal"]
+    if "Bump" in texs:
+        bump = nodes.new("ShaderNodeBump")
+        bump.location = (100, texs["Bump"].location.y)
+        bump.parent = f_surf
+        links.new(texs["Bump"].outputs["Color"], bump.inputs["Height"])
+        if normal_out is not None:
+            links.new(normal_out, bump.inputs["Normal"])
+        normal_out = bump.outputs["Normal"]
+    if normal_out is not None:
+        links.new(normal_out, bsdf.inputs["Normal"])
+    if "Displacement" in texs and displacement:
+        disp = nodes.new("ShaderNodeDisplacement")
+        disp.location = (300, -650)
+        disp.parent = f_surf
+        mm = ts["height_unit"] == "mm"
+        disp.inputs["Scale"].default_value = 0.001 if mm else 0.1
+        disp.inputs["Midlevel"].default_value = 0.0 if mm else 0.5
+        links.new(texs["Displacement"].outputs["Color"], disp.inputs["Height"])
+        links.new(disp.outputs["Displacement"], out.inputs["Displacement"])
+        # The normal map carries the slopes already; bump from the height would double them.
+        if hasattr(mat, "displacement_method"):
+            mat.displacement_method = "DISPLACEMENT"
+        elif hasattr(mat, "cycles") and hasattr(mat.cycles, "displacement_method"):
+            mat.cycles.displacement_method = "DISPLACEMENT"
+
+    c = ts["constants"]
+    for key, sock in (("ior", "IOR"), ("sheen_roughness", "Sheen Roughness"), ("metallic", "Metallic"),
+                      ("sheen_weight", "Sheen Weight"), ("coat_weight", "Coat Weight")):
+        if key in c and principled_input(bsdf, sock) is not None and not bsdf.inputs[sock].is_linked:
+            bsdf.inputs[sock].default_value = float(c[key])
+    if "sheen_tint" in c and principled_input(bsdf, "Sheen Tint") is not None:
+        tint = c["sheen_tint"]
+        tint = [float(tint)] * 3 if np.ndim(tint) == 0 else [float(x) for x in tint][:3]
+        bsdf.inputs["Sheen Tint"].default_value = (*tint, 1.0)
+    if "Diffuse Roughness" in bsdf.inputs:  # 5.0+: Lambert, as the fit's forward model
+        bsdf.inputs["Diffuse Roughness"].default_value = float(c.get("diffuse_roughness", 0.0))
+
+    mat["btf_textureset"] = str(ts["json"] or Path(bpy.path.abspath(str(textureset))))
+    mat["btf_size_mm"] = list(ts["size_mm"])
+    return mat
+
+
+# ---- metric UVs --------------------------------------------------------------------------
+
+def _uv_layer(mesh, uv_map):
+    if uv_map is None:
+        layer = mesh.uv_layers.active or mesh.uv_layers.new(name="UVMap")
+    else:
+        layer = mesh.uv_layers.get(uv_map) or mesh.uv_layers.new(name=uv_map)
+    return layer
+
+
+def uv_unwrap_cylinder(obj, *, uv_map: str | None = "UVMap", texture_scale: float = 1.0):
+    """Metric UVs of a cylinder round the object's local z axis, the reference renderer's mapping:
+    ``u = r phi`` (``phi = atan2(y, x)`` in [0, 2 pi), counter-clockwise seen from above, so the
+    seam is at +x) and ``v = z - z_top`` (metres; the top edge at v = 0), both divided by
+    ``texture_scale`` (surface mm per texture mm). ``r`` is each vertex's distance from the axis.
+    Faces across the seam are unwrapped continuously. Returns the UV layer."""
+    E = _errors()
+    me = obj.data
+    if not hasattr(me, "loops") or len(me.polygons) == 0:
+        raise E.BTFValueError(f"object {obj.name!r}: not a mesh with faces; expected a cylinder mesh")
+    if not (texture_scale > 0 and math.isfinite(texture_scale)):
+        raise E.BTFValueError(f"texture_scale {texture_scale!r}: expected a positive number")
+    n_loops = len(me.loops)
+    co = np.empty(len(me.vertices) * 3, np.float64)
+    me.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    lv = np.empty(n_loops, np.int64)
+    me.loops.foreach_get("vertex_index", lv)
+    start = np.empty(len(me.polygons), np.int64)
+    total = np.empty(len(me.polygons), np.int64)
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", total)
+    p = co[lv]
+    phi = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2 * math.pi)
+    r = np.hypot(p[:, 0], p[:, 1])
+    # A face across the seam has corners near 0 and near 2 pi: lift the small ones by 2 pi.
+    order = np.argsort(start)  # a face's loops are contiguous: [loop_start, loop_start + loop_total)
+    face_of_loop = np.repeat(order, total[order])
+    s_sorted = start[order]
+    across = np.empty(len(order), bool)
+    across[order] = (np.maximum.reduceat(phi, s_sorted) - np.minimum.reduceat(phi, s_sorted)) > math.pi
+    phi = phi + 2 * math.pi * (across[face_of_loop] & (phi < math.pi))
+    z_top = co[:, 2].max()
+    uv = np.stack([r * phi, p[:, 2] - z_top], axis=1) / float(texture_scale)
+    layer = _uv_layer(me, uv_map)
+    layer.data.foreach_set("uv", uv.astype(np.float32).ravel())
+    me.uv_layers.active = layer
+    me.update()
+    return layer
+
+
+def ensure_metric_uvs(obj, uv_map: str | None = None) -> float:
+    """Rescale an object's existing UVs to metres of surface (uniformly: the square root of world
+    surface area over UV area) and move the top left of their bounds to the origin; returns the
+    scale applied. Assumes a roughly area-preserving unwrap (as Blender's unwrappers make)."""
+    E = _errors()
+    me = obj.data
+    if not hasattr(me, "uv_layers") or len(me.polygons) == 0:
+        raise E.BTFValueError(f"object {obj.name!r}: not a mesh with faces")
+    layer = me.uv_layers.get(uv_map) if uv_map else me.uv_layers.active
+    if layer is None:
+        raise E.BTFValueError(f"object {obj.name!r}: no UV map {uv_map!r}; unwrap it first (or use "
+                              "uv_unwrap_cylinder)" if uv_map else f"object {obj.name!r}: no UV map; unwrap it first")
+    me.calc_loop_triangles()
+    n_t = len(me.loop_triangles)
+    tv = np.empty(n_t * 3, np.int64)
+    tl = np.empty(n_t * 3, np.int64)
+    me.loop_triangles.foreach_get("vertices", tv)
+    me.loop_triangles.foreach_get("loops", tl)
+    co = np.empty(len(me.vertices) * 3, np.float64)
+    me.vertices.foreach_get("co", co)
+    M = np.array(obj.matrix_world)
+    co = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+    uv = np.empty(len(me.loops) * 2, np.float64)
+    layer.data.foreach_get("uv", uv)
+    uv = uv.reshape(-1, 2)
+    P = co[tv].reshape(-1, 3, 3)
+    Q = uv[tl].reshape(-1, 3, 2)
+    a3 = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1).sum()
+    d1, d2 = Q[:, 1] - Q[:, 0], Q[:, 2] - Q[:, 0]
+    a2 = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]).sum()
+    if not (a2 > 0 and a3 > 0):
+        raise E.BTFValueError(f"object {obj.name!r}: UV area {a2:g} and surface area {a3:g} m^2; expected both "
+                              "positive (unwrap the mesh first)")
+    s = math.sqrt(a3 / a2)
+    uv = uv * s
+    uv -= [uv[:, 0].min(), uv[:, 1].max()]
+    layer.data.foreach_set("uv", uv.astype(np.float32).ravel())
+    me.update()
+    return s
