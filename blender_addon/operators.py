@@ -55,10 +55,14 @@ def complete(context, step, job) -> tuple[set, list]:
 
 
 def finish(context, step, result, seconds: float) -> tuple[set, list]:
+    """Run the step's main-thread part; ``seconds`` is the time its job took (added to the total)."""
+    import time
+    t0 = time.perf_counter()
     try:
         lines = step.finish(context, result)
     except core("errors").BTFError as e:
         return {"CANCELLED"}, [({"ERROR"}, f"{step.label} failed: {e}")]
+    seconds += time.perf_counter() - t0
     record = result.to_json() if hasattr(result, "to_json") else {}
     record.update(lines=list(lines), seconds=round(float(seconds), 3))
     steps.store_result(context.scene.btf, step.name, record)

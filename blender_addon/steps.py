@@ -213,15 +213,32 @@ def _scene_inputs(context):
     s = context.scene.btf
     if s.material_name not in bpy.data.materials:
         raise _error(f"material {s.material_name or '(none)'} not found; run Build material first")
-    return {"material": s.material_name, "textureset": abspath(s.textureset_path)}
+    textureset = abspath(s.textureset_path)
+    if not os.path.isfile(textureset):
+        raise _error(f"texture set {textureset or '(none)'}: no such file; run Build material first")
+    return {"material": s.material_name, "textureset": textureset}
+
+
+def scene_params(textureset: str, height_px: int = 320):
+    """The core's reference scene (``btf_core.render.Scene``) for a texture set: the texture wraps the
+    cylinder once at its physical size, so Blender's render and ``btf render`` can be compared. The
+    image is ``height_px`` high and as wide as the cylinder's outline needs (96 to 640 px)."""
+    import math
+    w_mm, h_mm = (float(v) for v in json.loads(Path(textureset).read_text())["size_mm"])
+    aspect = (w_mm / math.pi) / h_mm  # diameter / height
+    width_px = int(min(640, max(96, round(height_px * aspect * 1.4))))
+    return core("render").Scene.default_for(w_mm, h_mm, size=(width_px, int(height_px)))
 
 
 def _scene_finish(context, result):
     from . import scene
-    obj = scene.create_cylinder_scene(context.scene, bpy.data.materials[result["material"]],
-                                      textureset=result["textureset"] or None)
+    params = scene_params(result["textureset"])
+    scene.create_cylinder_scene(params, bpy.data.materials[result["material"]], scene=context.scene)
+    obj = next(o for o in context.scene.objects if o.type == "MESH" and o.active_material is not None
+               and o.active_material.name == result["material"])
     context.scene.btf.object_name = obj.name
-    return [f"cylinder {obj.name} with {result['material']}, camera and one point light"]
+    return [f"cylinder {obj.name}: radius {params.radius_mm:.1f} mm, height {params.height_mm:.1f} mm, "
+            f"material {result['material']}, one point light"]
 
 
 def _render_ready(s):
@@ -232,17 +249,17 @@ def _render_ready(s):
 def _render_inputs(context):
     if context.scene.camera is None:
         raise _error("the scene has no camera; run Create cylinder test scene first")
-    return {"path": str(output_dir(context) / "preview.png")}
+    return {"path": str(output_dir(context) / "preview.exr")}
 
 
 def _render_finish(context, result):
     from . import scene
-    path = scene.render(context.scene, result["path"])
-    context.scene.btf.render_path = str(path)
-    img = bpy.data.images.load(str(path), check_existing=True)
+    image = scene.render(context.scene, result["path"])
+    context.scene.btf.render_path = result["path"]
+    img = bpy.data.images.load(result["path"], check_existing=True)
     img.reload()
-    return [f"rendered {Path(path).name} ({context.scene.render.resolution_x} x "
-            f"{context.scene.render.resolution_y} px)"]
+    return [f"rendered {Path(result['path']).name}: {image.shape[1]} x {image.shape[0]} px, "
+            f"largest value {float(image.max()):.3g}"]
 
 
 STEPS = {st.name: st for st in (

@@ -279,3 +279,35 @@ def extrapolate(btf, scans, output, params=None, *, format: str | None = None, b
              f"{figures['distinct_sample_texels']} sample texels used"]
     return StepResult(outputs={k: str(v) for k, v in paths.items()}, figures=figures, lines=lines,
                       seconds=time.perf_counter() - t0)
+
+
+def fit(btf, output, name: str | None = None, *, sheen: str = "off", format: str = "png", options=None,
+        progress=None, cancel=None, log=None) -> StepResult:
+    """``btf fit`` on files: a Principled-BSDF texture set fitted to a BTF, written into ``output``.
+
+    btf : the BTF file (an extrapolation is fitted on its sample's texels and gathered through its
+        index map, so the cost does not grow with the target size).
+    name : the texture set's name (file prefix; default: the BTF's file name).
+    sheen : "off", "on" or "auto" (cloth).
+    options : a :class:`~btf_core.fit.fit.FitOptions` (overrides ``sheen``).
+    """
+    from .files import read
+    from .fit.fit import FitOptions, fit_btf
+    from .fit.textureset import write_texture_set
+    t0 = time.perf_counter()
+    path = Path(btf)
+    opts = options or FitOptions(sheen=sheen)
+    result = fit_btf(read(path), opts, path=path, progress=progress, cancel=cancel, log=log)
+    if cancel is not None and cancel():
+        raise BTFCancelled("fit cancelled")
+    rec = write_texture_set(result, output, name or path.stem, fmt=format, source=path)
+    st = result.stats
+    hold = st["holdout"] if st["holdout"]["values"] else st["train"]
+    files = [Path(output) / f for f in rec["maps"].values()] + [Path(rec["json"])]
+    figures = {"size_texels": f"{result.width} x {result.height}", "texels_fitted": st["texels_fitted"],
+               "holdout_rmse": float(hold["rmse"]), "holdout_log_rmse": float(hold["log_rmse"]),
+               "sheen": result.sheen is not None, "output_bytes": sum(_size_bytes(f) for f in files)}
+    lines = [f"texture set {rec['name']}: {result.width} x {result.height} texels ({st['texels_fitted']} fitted)",
+             f"held-out ABRDF RMSE {hold['rmse']:.4g}, log RMSE {hold['log_rmse']:.3f}"]
+    return StepResult(outputs={"textureset": rec["json"], "folder": str(output)}, figures=figures, lines=lines,
+                      seconds=time.perf_counter() - t0)

@@ -284,3 +284,32 @@ def test_file_load_cancels_running_jobs(addon, example, tmp_path):
     bpy.ops.wm.read_factory_settings(use_empty=True)  # load_pre runs
     assert job.join(timeout=5.0) and job.status == jobs.CANCELLED
     assert not (tmp_path / "full.btf").exists()
+
+
+def test_background_material_scene_and_render(addon, example, tmp_path):
+    from btf_core.fit.fit import FitOptions
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    s.R = 0
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"} and bpy.ops.btf.extrapolate() == {"FINISHED"}
+    assert bpy.ops.btf.build_material.poll() and not bpy.ops.btf.create_scene.poll()
+    # the operator's own path (start + complete), with a quicker fit than the panel's default
+    step, job = operators.start(bpy.context, "material", blocking=True,
+                                options=FitOptions(pairs=96, holdout=48, iterations=4))
+    status, reports = operators.complete(bpy.context, step, job)
+    assert status == {"FINISHED"}, reports
+    mat = bpy.data.materials[s.material_name]
+    ts = json.loads(Path(s.textureset_path).read_text())
+    assert (ts["width"], ts["height"]) == (159, 155)  # the extrapolation's size, gathered from the sample
+    images = [n.image for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeTexImage"]
+    assert images and all(im.has_data or im.size[0] > 0 for im in images)
+    assert bpy.ops.btf.create_scene() == {"FINISHED"}
+    obj = bpy.data.objects[s.object_name]
+    assert obj.active_material == mat and bpy.context.scene.camera is not None
+    bpy.context.scene.cycles.samples = 4
+    assert bpy.ops.btf.render_preview() == {"FINISHED"}
+    from btf_core.imageio import read_image
+    img, _ = read_image(s.render_path)
+    assert img.shape[2] >= 3 and float(img[..., :3].max()) > 0.05  # lit, not black
+    lines = steps.results(s)["render"]["lines"]
+    assert "preview.exr" in lines[0]

@@ -1,0 +1,120 @@
+"""The whole flow headless: scans + sample BTF -> prepared scans -> extrapolated BTF -> material ->
+cylinder test scene -> .blend and a render.
+
+    blender --background --python scenes/run_flow.py -- [ARGS]
+    python scenes/run_flow.py [ARGS]            # with the bpy module (make setup-blender)
+
+With no inputs it makes a small synthetic capture first (``btf synth`` data, ``--material``). It drives the
+add-on's own operators, which run blocking in background mode, so the script and the panel run the same
+code. ``--installed`` uses the extension installed in Blender (``bl_ext.user_default.btf_extrapolation``)
+instead of the checkout's ``blender_addon``.
+
+Examples::
+
+    python scenes/run_flow.py -o build/flow                         # synthetic leather
+    python scenes/run_flow.py --material cloth -o build/flow_cloth
+    python scenes/run_flow.py --btf sample.btf --scans scans/ --colorchecker greys.tif -o out/
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def parse(argv):
+    ap = argparse.ArgumentParser(prog="run_flow.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--btf", help="sample BTF (default: make synthetic data)")
+    ap.add_argument("--scans", nargs="+", help="a folder with the four scans, or the four files (0, 90, 180, 270)")
+    ap.add_argument("--colorchecker", help="scan of the grey ColorChecker row")
+    ap.add_argument("--material", default="leather", help="synthetic family when no inputs are given")
+    ap.add_argument("--ws", type=float, default=1.0)
+    ap.add_argument("--wc", type=float, default=10.0)
+    ap.add_argument("-R", type=int, default=1)
+    ap.add_argument("--theta", type=float, default=22.0)
+    ap.add_argument("--descriptor", choices=("difference", "normals"), default="difference")
+    ap.add_argument("--lamp-azimuth", type=float, default=90.0)
+    ap.add_argument("--lamp-angle", type=float, default=30.0)
+    ap.add_argument("--no-render", action="store_true", help="stop after saving the .blend")
+    ap.add_argument("--installed", action="store_true", help="use the installed extension, not the checkout")
+    ap.add_argument("-o", "--output", required=True, help="output folder")
+    return ap.parse_args(argv)
+
+
+def load_addon(installed: bool):
+    import addon_utils
+    if installed:
+        name = "bl_ext.user_default.btf_extrapolation"
+        addon_utils.enable(name, default_set=True)
+        return sys.modules[name]
+    sys.path.insert(0, str(ROOT))
+    import blender_addon
+    blender_addon.register()
+    return blender_addon
+
+
+def main(argv) -> int:
+    a = parse(argv)
+    import bpy
+    load_addon(a.installed)
+    out = Path(a.output).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    s = bpy.context.scene.btf
+    s.output_dir = str(out)
+    for name in ("ws", "wc", "R", "theta", "descriptor"):
+        setattr(s, name, getattr(a, name))
+    s.lamp_azimuth, s.lamp_angle = a.lamp_azimuth, a.lamp_angle
+    ops = []
+    if a.btf is None:
+        s.example_material = a.material
+        ops.append("make_example")
+    else:
+        s.btf_path = str(Path(a.btf).resolve())
+        if not a.scans:
+            print("run_flow.py: --btf needs --scans", file=sys.stderr)
+            return 2
+        if len(a.scans) == 1:
+            s.scan_source, s.scans_dir = "FOLDER", str(Path(a.scans[0]).resolve())
+        elif len(a.scans) == 4:
+            s.scan_source = "FILES"
+            for angle, path in zip((0, 90, 180, 270), a.scans):
+                setattr(s, f"scan_{angle}", str(Path(path).resolve()))
+        else:
+            print(f"run_flow.py: --scans takes a folder or four files, not {len(a.scans)}", file=sys.stderr)
+            return 2
+        if a.colorchecker:
+            s.colorchecker = str(Path(a.colorchecker).resolve())
+    ops += ["prepare_scans", "extrapolate", "build_material", "create_scene"]
+    t0 = time.perf_counter()
+    for op in ops:
+        try:
+            getattr(bpy.ops.btf, op)()
+        except RuntimeError as e:  # an ERROR report of the operator: the core's message
+            print(f"run_flow.py: {op}: {e}", file=sys.stderr)
+            return 1
+    blend = out / "flow.blend"
+    bpy.context.preferences.filepaths.save_version = 0  # no flow.blend1 backups in the output
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    if not a.no_render:
+        try:
+            bpy.ops.btf.render_preview()
+        except RuntimeError as e:
+            print(f"run_flow.py: render_preview: {e}", file=sys.stderr)
+            return 1
+        bpy.ops.wm.save_mainfile()
+    summary = {"blend": str(blend), "render": s.render_path or None, "extrapolated": s.extrapolated_path,
+               "textureset": s.textureset_path, "material": s.material_name, "seconds": round(time.perf_counter() - t0, 1),
+               "steps": json.loads(s.results)}
+    (out / "flow.json").write_text(json.dumps(summary, indent=1))
+    print(f"wrote {blend}" + (f" and {s.render_path}" if s.render_path else "") + f" in {summary['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    code = main(argv)
+    if code:
+        sys.exit(code)
