@@ -27,9 +27,11 @@ demo: $(STAMP)
 BLENDERS := 42 50
 BLENDER_STAMPS := $(foreach b,$(BLENDERS),$(VENV)-blender$(b)/.installed)
 
-$(VENV)-blender%/.installed: requirements-blender%.lock pyproject.toml
+$(VENV)-blender%/.installed: requirements-blender%.lock tools/python-sane.lock pyproject.toml
+	sh tools/install-system-packages.sh
 	$(PYTHON) -m venv $(VENV)-blender$*
 	$(VENV)-blender$*/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes -r requirements-blender$*.lock
+	$(VENV)-blender$*/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps --no-build-isolation --no-binary python-sane -r tools/python-sane.lock
 	$(VENV)-blender$*/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $@
 

@@ -110,6 +110,10 @@ class StepOperator:
     bl_options = {"REGISTER", "UNDO"}
     step = ""
 
+    def overrides(self) -> dict:
+        """Keyword arguments of the core call that come from the operator's own properties."""
+        return {}
+
     @classmethod
     def poll(cls, context):
         s = getattr(context.scene, "btf", None)
@@ -133,7 +137,7 @@ class StepOperator:
         try:
             if step.run is None:
                 return self._main_thread(context, step)
-            step, job = start(context, self.step, blocking=True)
+            step, job = start(context, self.step, blocking=True, **self.overrides())
         except (core("errors").BTFError, RuntimeError) as e:
             self.report({"ERROR"}, f"{step.label}: {e}")
             return {"CANCELLED"}
@@ -154,7 +158,7 @@ class StepOperator:
         if bpy.app.background or step.run is None or context.window is None:
             return self.execute(context)
         try:
-            step, job = start(context, self.step, blocking=False)
+            step, job = start(context, self.step, blocking=False, **self.overrides())
         except (core("errors").BTFError, RuntimeError) as e:
             self.report({"ERROR"}, f"{step.label}: {e}")
             return {"CANCELLED"}
@@ -234,6 +238,45 @@ class BTF_OT_render_preview(StepOperator, bpy.types.Operator):
         return bpy.ops.render.render("INVOKE_DEFAULT", write_still=True)
 
 
+class BTF_OT_find_scanners(StepOperator, bpy.types.Operator):
+    """List the scanners SANE sees, and USB scanners that are plugged in but have no working SANE backend"""
+    bl_idname = "btf.find_scanners"
+    bl_label = "Find Scanners"
+    bl_options = {"REGISTER"}
+    step = "scanners"
+
+
+class BTF_OT_capture_scan(StepOperator, bpy.types.Operator):
+    """Scan one step of the guided capture (the sample at 0, 90, 180, 270 degrees, then the ColorChecker)"""
+    bl_idname = "btf.capture_scan"
+    bl_label = "Scan"
+    bl_options = {"REGISTER"}  # writes files, not Blender data worth an undo step
+    step = "capture"
+
+    scan: bpy.props.EnumProperty(name="Step", items=[
+        ("scan_000", "0°", "The sample as placed first"), ("scan_090", "90°", "Turned 90° clockwise"),
+        ("scan_180", "180°", "Turned 180°"), ("scan_270", "270°", "Turned 270°"),
+        ("colorchecker", "ColorChecker", "The grey row of the ColorChecker")], default="scan_000")
+
+    def overrides(self):
+        return {"step": self.scan}
+
+
+class BTF_OT_use_default_parameters(bpy.types.Operator):
+    """Set this scene's parameters to the defaults of the add-on preferences"""
+    bl_idname = "btf.use_default_parameters"
+    bl_label = "Use Default Parameters"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from . import prefs
+        if prefs.get(context) is None:
+            self.report({"WARNING"}, "the add-on's preferences are not available (it is not enabled as an add-on)")
+            return {"CANCELLED"}
+        prefs.apply_defaults(context.scene.btf, context)
+        return {"FINISHED"}
+
+
 class BTF_OT_cancel(bpy.types.Operator):
     """Stop the running step; it writes nothing"""
     bl_idname = "btf.cancel"
@@ -254,7 +297,8 @@ class BTF_OT_cancel(bpy.types.Operator):
 
 
 classes = (BTF_OT_make_example, BTF_OT_prepare_scans, BTF_OT_extrapolate, BTF_OT_build_material,
-           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_cancel)
+           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan,
+           BTF_OT_use_default_parameters, BTF_OT_cancel)
 
 
 def register():

@@ -95,6 +95,8 @@ class BTF_PT_parameters(bpy.types.Panel):
         col = layout.column(align=True)
         for name in ("lamp_azimuth", "lamp_angle", "nonrigid"):
             col.prop(s, name)
+        layout.prop(s, "fit_quality")
+        layout.operator("btf.use_default_parameters", icon="LOOP_BACK")
 
 
 class BTF_PT_steps(bpy.types.Panel):
@@ -130,7 +132,81 @@ class BTF_PT_steps(bpy.types.Panel):
                 box.label(text=", ".join(extra), icon="TIME")
 
 
-classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps)
+class BTF_PT_capture(bpy.types.Panel):
+    """The guided scanner capture: one button per scan, each scan's thumbnail as it arrives."""
+    bl_idname = "BTF_PT_capture"
+    bl_label = "Scanner Capture"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "BTF"
+    bl_parent_id = "BTF_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.btf
+        row = layout.row(align=True)
+        row.prop(s, "capture_device", text="")
+        row.operator("btf.find_scanners", text="", icon="VIEWZOOM")
+        report = CaptureData.scanners(s)
+        for line in report.get("lines", [])[:4]:
+            layout.label(text=line)
+        layout.prop(s, "capture_dir")
+        layout.prop(s, "capture_dpi")
+        layout.prop(s, "capture_area")
+        ok, why = steps.STEPS["capture"].ready(s)
+        if not ok:
+            layout.label(text=why, icon="INFO")
+        nxt = next((st for st in CaptureData.state(s) if not st["captured"]), None)
+        for st in CaptureData.state(s):
+            box = layout.box()
+            row = box.row()
+            row.enabled = ok
+            op = row.operator("btf.capture_scan", text=("Scan again: " if st["captured"] else "Scan: ") + st["title"],
+                              icon="CHECKMARK" if st["captured"] else "BLANK1", depress=st is nxt)
+            op.scan = st["name"]
+            if st is nxt:
+                for line in _wrap(st["instruction"], 60):
+                    box.label(text=line)
+            img = bpy.data.images.get(f"BTF capture {st['name']}")
+            if img is not None and img.preview is not None:
+                box.template_icon(icon_value=img.preview.icon_id, scale=5.0)
+
+
+def _wrap(text: str, width: int) -> list:
+    import textwrap
+    return textwrap.wrap(text, width)
+
+
+class CaptureData:
+    """The capture's state and the scanner report, parsed once per change of their JSON."""
+    _cache = {}
+
+    @classmethod
+    def _load(cls, key, text, default):
+        import json
+        if cls._cache.get(key, (None,))[0] != text:
+            try:
+                cls._cache[key] = (text, json.loads(text) if text else default)
+            except ValueError:
+                cls._cache[key] = (text, default)
+        return cls._cache[key][1]
+
+    @classmethod
+    def state(cls, settings) -> list:
+        state = cls._load("state", settings.capture_state, [])
+        if not state:  # nothing scanned yet: the sequence itself
+            from ._core import core
+            state = [{"name": st.name, "title": st.title, "instruction": st.instruction, "captured": False}
+                     for st in core("capture.session").STEPS]
+        return state
+
+    @classmethod
+    def scanners(cls, settings) -> dict:
+        return cls._load("scanners", settings.scanners, {})
+
+
+classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture)
 
 
 def register():

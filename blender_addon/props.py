@@ -27,6 +27,11 @@ EXAMPLE_MATERIALS = [
 ]
 
 
+def _capture_dir_changed(self, context):
+    from . import steps  # what is captured there already (reads its capture.json only)
+    steps.refresh_capture_state(context)
+
+
 class BTFSettings(bpy.types.PropertyGroup):
     # ---- inputs
     btf_path: StringProperty(name="Sample BTF", subtype="FILE_PATH",
@@ -64,8 +69,29 @@ class BTFSettings(bpy.types.PropertyGroup):
                               description="Angle of the scanner lamp from the glass normal (degrees)")
     nonrigid: BoolProperty(name="Non-rigid", default=False,
                            description="Also fit a smooth non-rigid residual in the registration (cloth, leather)")
+    fit_quality: EnumProperty(name="Fit", default="FULL", items=[
+        ("PREVIEW", "Preview", "A quick fit of the texture set: fewer light and view pairs and iterations"),
+        ("FULL", "Full", "The full fit of the texture set (btf fit's defaults)"),
+    ], description="How thoroughly Build material fits the texture set to the BTF")
     example_material: EnumProperty(name="Example", items=EXAMPLE_MATERIALS, default="leather",
                                    description="Material of the built-in synthetic capture")
+    # ---- scanner capture
+    capture_device: StringProperty(name="Scanner", description="SANE device name (Find Scanners lists them, "
+                                                               "e.g. epkowa:interpreter:001:005)")
+    capture_dir: StringProperty(name="Capture folder", subtype="DIR_PATH", update=_capture_dir_changed,
+                                description="Where the four scans and the ColorChecker are written (a capture "
+                                            "folder that Prepare scans accepts directly; an unfinished capture "
+                                            "resumes)")
+    capture_dpi: IntProperty(name="Resolution", default=1200, min=50, max=4800, subtype="NONE",
+                             description="Scan resolution in dots per inch (the method: 1200)")
+    capture_area: bpy.props.FloatVectorProperty(
+        name="Scan area", size=4, default=(0.0, 0.0, 0.0, 0.0), min=0.0, soft_max=300.0, subtype="NONE",
+        description="Left, top, width and height of the scanned area on the glass in mm (width 0: the whole "
+                    "bed). A smaller area gives smaller files and faster scans")
+    scanners: StringProperty(name="Scanners", default="", options={"HIDDEN"},
+                             description="JSON: the last scanner report")
+    capture_state: StringProperty(name="Capture state", default="[]", options={"HIDDEN"},
+                                  description="JSON: the capture's steps and which are captured")
     # ---- results (set by the operators on the main thread at the end of each step)
     prepared_dir: StringProperty(name="Prepared scans", subtype="DIR_PATH", options={"HIDDEN"})
     extrapolated_path: StringProperty(name="Extrapolated BTF", subtype="FILE_PATH", options={"HIDDEN"})

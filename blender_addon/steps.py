@@ -187,7 +187,10 @@ def _material_inputs(context):
     src = _file(material_source(s), "BTF")
     name = Path(src).stem if Path(src).stem not in ("full", "sample") else \
         f"{Path(abspath(s.btf_path)).parent.name or 'btf'}_{Path(src).stem}"
-    return {"btf": src, "output": str(output_dir(context) / "textures"), "name": bpy.path.clean_name(name)}
+    kwargs = {"btf": src, "output": str(output_dir(context) / "textures"), "name": bpy.path.clean_name(name)}
+    if s.fit_quality == "PREVIEW":
+        kwargs["options"] = core("fit.fit").FitOptions(pairs=128, holdout=64, iterations=6)
+    return kwargs
 
 
 def _material_run(**kw):
@@ -262,6 +265,83 @@ def _render_finish(context, result):
             f"largest value {float(image.max()):.3g}"]
 
 
+# ---- scanner capture ----------------------------------------------------------------------------
+
+def _scanners_inputs(context):
+    return {}
+
+
+def _scanners_run(**kw):
+    return core("workflow").list_scanners(**kw)
+
+
+def _scanners_finish(context, result):
+    s = context.scene.btf
+    s.scanners = json.dumps({"devices": result.figures["devices"], "lines": result.lines})
+    if not s.capture_device and len(result.figures["devices"]) == 1:
+        s.capture_device = result.figures["devices"][0]
+    return result.lines
+
+
+def capture_folder(context) -> str:
+    s = context.scene.btf
+    return abspath(s.capture_dir) or str(output_dir(context) / "capture")
+
+
+def refresh_capture_state(context):
+    """Re-read the capture folder's manifest into ``scene.btf.capture_state`` (for the panel)."""
+    state = core("workflow").capture_status(capture_folder(context))
+    context.scene.btf.capture_state = json.dumps(state)
+    return state
+
+
+def _capture_ready(s):
+    return (True, "") if s.capture_device else (False, "find or name a scanner first")
+
+
+def _capture_inputs(context):
+    s = context.scene.btf
+    if not s.capture_device:
+        raise _error("no scanner given; run Find scanners or type the SANE device name")
+    area = tuple(float(v) for v in s.capture_area)
+    return {"device": s.capture_device, "output": capture_folder(context), "dpi": float(s.capture_dpi),
+            "area_mm": area if area[2] > 0 and area[3] > 0 else None,
+            "lamp_azimuth_deg": s.lamp_azimuth, "lamp_angle_deg": s.lamp_angle}
+
+
+def _capture_run(**kw):
+    return core("workflow").capture_scan(**kw)
+
+
+def preview_image(name: str, rgb):
+    """A Blender image ``name`` holding ``rgb`` ((H, W, 3) float, row 0 at the top), replaced if present."""
+    import numpy as np
+    h, w = rgb.shape[:2]
+    img = bpy.data.images.get(name)
+    if img is not None and tuple(img.size) != (w, h):
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.new(name, w, h, float_buffer=True)
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb[::-1]  # Blender's rows go bottom up
+    img.pixels.foreach_set(rgba.reshape(-1))
+    img.update()
+    return img
+
+
+def _capture_finish(context, result):
+    step = result.figures["step"]
+    preview_image(f"BTF capture {step}", result.data["preview"]).preview_ensure()  # the panel's thumbnail
+    state = refresh_capture_state(context)
+    if all(st["captured"] for st in state if st["name"] != "colorchecker"):
+        s = context.scene.btf  # a complete capture is the input of Prepare scans
+        s.scan_source, s.scans_dir = "FOLDER", result.outputs["folder"]
+        cc = next(st for st in state if st["name"] == "colorchecker")
+        s.colorchecker = cc["file"] if cc["captured"] else ""
+    return result.lines
+
+
 STEPS = {st.name: st for st in (
     Step("synth", "Example data", "btf.make_example", _synth_inputs, _synth_run, _synth_finish,
          lambda s: (True, "")),
@@ -274,4 +354,7 @@ STEPS = {st.name: st for st in (
     Step("scene", "Create cylinder test scene", "btf.create_scene", _scene_inputs, None, _scene_finish,
          _scene_ready),
     Step("render", "Render preview", "btf.render_preview", _render_inputs, None, _render_finish, _render_ready),
+    Step("scanners", "Find scanners", "btf.find_scanners", _scanners_inputs, _scanners_run, _scanners_finish,
+         lambda s: (True, "")),
+    Step("capture", "Scan", "btf.capture_scan", _capture_inputs, _capture_run, _capture_finish, _capture_ready),
 )}

@@ -44,11 +44,13 @@ class StepResult:
     figures : name -> number or short string, for a panel or a report (units in the names).
     lines : a few readable lines summarising the result.
     seconds : wall time of the step.
+    data : arrays for the caller (e.g. a scan's thumbnail); not part of :meth:`to_json`.
     """
     outputs: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
     lines: list = field(default_factory=list)
     seconds: float = 0.0
+    data: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"outputs": dict(self.outputs), "figures": dict(self.figures), "lines": list(self.lines),
@@ -104,28 +106,18 @@ def _angle_of(name: str):
 def find_scans(folder) -> tuple[list[Path], Path | None]:
     """The four scans (in the order 0, 90, 180, 270 degrees) and the ColorChecker scan in ``folder``.
 
-    Looks, in this order, for a capture manifest (``capture.json`` of ``btf capture``: its ``scans``
-    list and ``colorchecker`` entry), the names ``btf synth`` writes, and files whose names end in the
+    Looks, in this order, for a capture manifest (``capture.json`` of ``btf capture``, read by
+    :func:`btf_core.capture.session.read_capture`), the names ``btf synth`` writes, and files whose names end in the
     turn angle (``..._0``, ``..._90``, ``..._180``, ``..._270``). The ColorChecker is a file whose name
     contains ``colorchecker`` or ``greys`` (None when there is none).
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise BTFFormatError("not a folder of scans", folder)
-    manifest = folder / CAPTURE_MANIFEST
-    if manifest.is_file():
-        try:
-            rec = json.loads(manifest.read_text())
-            scans = [folder / s["file"] if isinstance(s, dict) else folder / s for s in rec["scans"]]
-            cc = rec.get("colorchecker")
-            cc = folder / (cc["file"] if isinstance(cc, dict) else cc) if cc else None
-        except (ValueError, KeyError, TypeError) as e:
-            raise BTFFormatError(f"not a capture manifest ({e})", manifest) from None
-        missing = [str(p) for p in scans + ([cc] if cc else []) if not p.is_file()]
-        if len(scans) != 4 or missing:
-            raise BTFFormatError(f"the manifest lists {len(scans)} scans; expected 4, all present"
-                                 + (f" (missing: {', '.join(missing)})" if missing else ""), manifest)
-        return scans, cc
+    if (folder / CAPTURE_MANIFEST).is_file():  # checked and explained by the capture module
+        from .capture.session import read_capture
+        cap = read_capture(folder)
+        return list(cap.scans), cap.colorchecker
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES)
     cc = next((p for p in files if re.search(r"colou?r.?checker|greys?", p.name, re.I)), None)
     if all((folder / n).is_file() for n in SYNTH_SCANS):
@@ -311,3 +303,52 @@ def fit(btf, output, name: str | None = None, *, sheen: str = "off", format: str
              f"held-out ABRDF RMSE {hold['rmse']:.4g}, log RMSE {hold['log_rmse']:.3f}"]
     return StepResult(outputs={"textureset": rec["json"], "folder": str(output)}, figures=figures, lines=lines,
                       seconds=time.perf_counter() - t0)
+
+
+# ---- scanner capture (btf capture, one scan per call: the panel's buttons) ---------------------------
+
+def list_scanners(progress=None, cancel=None) -> StepResult:
+    """``btf scanners``: SANE's devices and plugged-in USB scanners without a working backend."""
+    from .capture.devices import list_scanners as scan_bus
+    t0 = time.perf_counter()
+    report = scan_bus()
+    return StepResult(outputs={}, figures={"devices": [d.name for d in report.sane],
+                                           "report": report.to_json()},
+                      lines=report.lines(), seconds=time.perf_counter() - t0)
+
+
+def capture_status(folder) -> list[dict]:
+    """The guided capture's steps for ``folder``: name, title, instruction, file, and whether captured.
+
+    Reads only ``capture.json`` (no scanner is opened).
+    """
+    from .capture.session import MANIFEST, STEPS, read_manifest
+    folder = Path(folder)
+    done = {}
+    if (folder / MANIFEST).is_file():
+        done = read_manifest(folder).get("scans", {})
+    return [{"name": s.name, "title": s.title, "instruction": s.instruction, "file": str(folder / s.filename),
+             "captured": isinstance(done.get(s.name), dict) and (folder / s.filename).is_file()} for s in STEPS]
+
+
+def capture_scan(device: str, output, step: str, *, dpi: float = 1200.0, area_mm=None, lamp_azimuth_deg: float | None = None, lamp_angle_deg: float | None = None, progress=None,
+                 cancel=None) -> StepResult:
+    """Scan one step (``scan_000`` ... ``scan_270``, ``colorchecker``) of a guided capture into ``output``.
+
+    The capture resumes from the folder's ``capture.json``; scanning a step again replaces its file. The
+    scan is written atomically (a failure or a cancel leaves the earlier scans as they were, and the
+    error says which scan to repeat).
+    """
+    from .capture.session import CaptureSession
+    t0 = time.perf_counter()
+    with CaptureSession(device, output, dpi, area_mm=area_mm, lamp_azimuth_deg=lamp_azimuth_deg,
+                        lamp_angle_deg=lamp_angle_deg) as session:
+        path = session.scan(step, progress=progress, cancel=cancel)
+        remaining = [s.name for s in session.pending]
+        s = session.step(step)
+        thumb = session.preview(step)
+    return StepResult(outputs={"file": str(path), "folder": str(output)},
+                      figures={"step": step, "remaining": remaining, "output_bytes": _size_bytes(path)},
+                      lines=[f"{s.title}: {Path(path).name}" + (f"; next: {remaining[0]}" if remaining else
+                                                                "; capture complete")],
+                      seconds=time.perf_counter() - t0, data={"preview": thumb})

@@ -12,7 +12,7 @@ import blender_addon
 from blender_addon import jobs, operators, panel, steps
 
 OPERATORS = ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview",
-             "cancel")
+             "use_default_parameters", "cancel")
 
 
 def registered() -> dict:
@@ -287,17 +287,13 @@ def test_file_load_cancels_running_jobs(addon, example, tmp_path):
 
 
 def test_background_material_scene_and_render(addon, example, tmp_path):
-    from btf_core.fit.fit import FitOptions
     s = bpy.context.scene.btf
     use_example(s, example, tmp_path)
     s.R = 0
     assert bpy.ops.btf.prepare_scans() == {"FINISHED"} and bpy.ops.btf.extrapolate() == {"FINISHED"}
     assert bpy.ops.btf.build_material.poll() and not bpy.ops.btf.create_scene.poll()
-    # the operator's own path (start + complete), with a quicker fit than the panel's default
-    step, job = operators.start(bpy.context, "material", blocking=True,
-                                options=FitOptions(pairs=96, holdout=48, iterations=4))
-    status, reports = operators.complete(bpy.context, step, job)
-    assert status == {"FINISHED"}, reports
+    s.fit_quality = "PREVIEW"
+    assert bpy.ops.btf.build_material() == {"FINISHED"}
     mat = bpy.data.materials[s.material_name]
     ts = json.loads(Path(s.textureset_path).read_text())
     assert (ts["width"], ts["height"]) == (159, 155)  # the extrapolation's size, gathered from the sample

@@ -52,6 +52,7 @@ def test_install_with_blenders_operator_and_run_the_flow(extension_zip, tmp_path
     for name, file in out["bundled"].items():  # the add-on's dependencies come from its own wheels
         assert Path(file).is_relative_to(tmp_path / "user" / "extensions" / ".local"), (name, file)
     assert all(status == ["FINISHED"] for _, status in out["steps"]), out["steps"]
-    assert Path(out["extrapolated"]).is_file()
+    assert Path(out["extrapolated"]).is_file() and Path(out["render"]).is_file() and out["material"]
+    assert out["wc_from_prefs"] == 20.0
     assert Path(out["cache_dir"]).is_relative_to(tmp_path / "user")  # the extension's user folder
     assert out["disabled"]

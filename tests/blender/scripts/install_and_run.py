@@ -36,11 +36,18 @@ out["prefs"] = bpy.context.preferences.addons[module].preferences is not None
 
 s = bpy.context.scene.btf
 s.output_dir = str(work)
+s.R, s.fit_quality = 0, "PREVIEW"
+bpy.context.preferences.addons[module].preferences.wc = 20.0
+bpy.ops.btf.use_default_parameters()  # the preferences' defaults reach the scene
+out["wc_from_prefs"] = s.wc
+s.R = 0
 steps = []
-for op in ("make_example", "prepare_scans", "extrapolate"):
+for op in ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview"):
     steps.append([op, sorted(getattr(bpy.ops.btf, op)())])
 out["steps"] = steps
 out["extrapolated"] = s.extrapolated_path
+out["render"] = s.render_path
+out["material"] = s.material_name
 out["cache_dir"] = str(sys.modules[f"{module}.prefs"].default_cache_dir())
 addon_utils.disable(module, default_set=True)
 out["disabled"] = module not in bpy.context.preferences.addons and not hasattr(bpy.types.Scene, "btf")
