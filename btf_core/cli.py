@@ -215,39 +215,23 @@ def cmd_synth(args) -> int:
 # ---- prepare ---------------------------------------------------------------------------------
 
 def cmd_prepare(args) -> int:
-    from .files import read
-    from .prepare import colour_fit
-    from .prepare.pipeline import prepare_scans, write_scanset
-    from .prepare.scans import load_scan
-    if len(args.scans) != 4:
-        raise BTFValueError(f"{len(args.scans)} scans given ({', '.join(args.scans) or 'none'}); expected four, "
-                            "in the order SCAN_0 SCAN_90 SCAN_180 SCAN_270")
-    if args.colorchecker and args.correction:
-        raise BTFValueError("give either --colorchecker or --correction, not both")
-    btf = read(args.btf)
-    if btf.pitch_mm is None:
-        raise BTFValueError(f"{args.btf}: the BTF has no pitch (ppmm = 0); cannot resample the scans to it")
-    images, dpis = [], []
-    for path in args.scans:
-        img, dpi, _ = load_scan(path, args.dpi)
-        images.append(img)
-        dpis.append(dpi)
-    cc = None
-    if args.colorchecker:
-        cc, _, _ = load_scan(args.colorchecker, args.dpi or 1.0)  # the grey row needs no dpi
-    correction = colour_fit.parse_correction(args.correction) if args.correction else None
-    t0 = time.perf_counter()
+    from . import workflow
+    scans = args.scans[0] if len(args.scans) == 1 and Path(args.scans[0]).is_dir() else list(args.scans)
+    if isinstance(scans, list) and len(scans) != 4:
+        raise BTFValueError(f"{len(scans)} scans given ({', '.join(scans) or 'none'}); expected four, "
+                            "in the order SCAN_0 SCAN_90 SCAN_180 SCAN_270, or one btf capture folder")
+    if isinstance(scans, str):
+        used, cc, _, _ = workflow.resolve_scans(scans, args.colorchecker, args.correction)
+        print(f"folder {scans}: {', '.join(q.name for q in used)}" + (f", {cc.name}" if cc else ""))
     with Progress("preparing") as bar:
-        ss = prepare_scans(images, dpis, btf.pitch_mm, colorchecker=cc,
-                           colorchecker_name=str(args.colorchecker) if args.colorchecker else "",
-                           correction=correction, reference=args.reference, lamp_azimuth_deg=args.lamp_azimuth,
-                           lamp_angle_deg=args.lamp_angle, nonrigid=args.nonrigid, allow_mirror=args.mirror,
-                           crop=args.crop, names=args.scans, progress=bar)
-    write_scanset(ss, args.output)
-    r = ss.record
-    print(f"wrote {args.output}: 4 x {ss.shape[1]} x {ss.shape[0]} texels at {ss.pitch_mm:g} mm "
-          f"({time.perf_counter() - t0:.1f} s)")
-    for name, reg, az in zip(args.scans, r["registration"], ss.lamp_azimuths_deg):
+        res = workflow.prepare(scans, args.btf, args.output, colorchecker=args.colorchecker,
+                               correction=args.correction, reference=args.reference,
+                               lamp_azimuth_deg=args.lamp_azimuth, lamp_angle_deg=args.lamp_angle, dpi=args.dpi,
+                               nonrigid=args.nonrigid, mirror=args.mirror, crop=args.crop, progress=bar)
+    r, used = res.data["record"], res.data["scans"]
+    print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "
+          f"({res.seconds:.1f} s)")
+    for name, reg, az in zip(used, r["registration"], res.data["lamp_azimuths_deg"]):
         if reg.get("method") == "reference":
             print(f"  {name}: reference, lamp azimuth {az:.1f} deg")
         else:
@@ -268,13 +252,19 @@ def cmd_extrapolate(args) -> int:
     from .files import read
     from .prepare.pipeline import open_scanset
     params = ExtrapolationParams(ws=args.ws, wc=args.wc, R=args.R, theta_deg=args.theta, descriptor=args.descriptor,
-                                 search=args.search, nprobe=args.nprobe, seed=args.seed)
+                                 search=args.search, nprobe=args.nprobe, seed=args.seed, blend=args.blend,
+                                 blend_bandwidth=args.blend_bandwidth)
     params.validate()
     t0 = time.perf_counter()
     btf = read(args.btf)
     with open_scanset(args.scans) as scans:
-        with Progress("extrapolating") as bar:
-            result = extrapolate(btf, scans, params, progress=bar)
+        with Progress("extrapolating (auto)" if args.auto else "extrapolating") as bar:
+            if args.auto:
+                from .extrapolate.autoparams import auto_extrapolate
+                result = auto_extrapolate(btf, scans, params, blend=args.blend, progress=bar)
+                params = ExtrapolationParams(**result.record["auto"]["params"])
+            else:
+                result = extrapolate(btf, scans, params, progress=bar)
     t1 = time.perf_counter()
     with Progress("writing") as bar:
         paths = write_extrapolation(result, args.output, format=args.format, progress=bar)
@@ -290,6 +280,30 @@ def cmd_extrapolate(args) -> int:
     print(f"  search: {s['method']} ({', '.join(f'{k} {v}' for k, v in s.items() if k != 'method')}); "
           f"{r['distinct_sample_texels_used']} distinct sample texels used; distance median "
           f"{r['distance']['median']:.3f}, p95 {r['distance']['p95']:.3f}")
+    if params.blend is not None:
+        print(f"  blend: the {params.blend} nearest combined (bandwidth {params.blend_bandwidth:g}); the output holds "
+              "materialised eigentextures, the index map the nearest of each")
+    if args.auto:
+        a = r["auto"]
+        loc = a["location"]
+        if a.get("fallback"):
+            print(f"  auto: sample not found in the scans ({loc['reason']}); the paper's method with the parameters "
+                  "given")
+        else:
+            c = a["chosen"]
+            cal = r["calibration"]
+            print(f"  auto: sample found at ({loc['matrix'][0][2]:.2f}, {loc['matrix'][1][2]:.2f}), turned "
+                  f"{loc['rotation_deg']:.2f} deg, NCC {loc['score']:.3f}; calibration: blur "
+                  f"{cal['blur']['sigma_texels']:g} texels, colour model {cal['colour']['model']} (held-out RMSE "
+                  f"{cal['colour']['residuals']['models'][cal['colour']['model']]['held_out_rmse']:.4f}, paper's "
+                  f"ratio {cal['colour']['residuals']['models']['paper']['held_out_rmse']:.4f}), descriptors "
+                  f"{cal['descriptors'][c['descriptor']]['model']}")
+            print(f"  auto: chosen ws = {c['ws']:g}, wc = {c['wc']:g}, R = {c['R']}, descriptor {c['descriptor']}"
+                  + (f", blend bandwidth {c['blend_bandwidth']:g}" if "blend_bandwidth" in c else "")
+                  + f"; held-out score (log RMSE) {a['held_out_log_rmse']:.4f} (the paper's defaults "
+                  f"{a['paper_defaults_held_out_log_rmse']:.4f}) over {a['queries']} overlap texels, exclusion "
+                  f"{a['exclusion_texels']} texels")
+        print(f"  auto: {', '.join(f'{k} {v:.1f} s' for k, v in a['timing_s'].items())}")
     print(f"  index map {paths['index']}, distance {paths['distance']}, record {paths['record']}")
     return 0
 
@@ -515,15 +529,18 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Turn four raw flatbed scans (the sample turned 90 degrees clockwise between "
                                    "scans) into an aligned, colour-corrected scan set at the BTF's texel pitch, "
                                    "with scanset.json describing transforms, lamp azimuths, colour fit and quality.")
-    s.add_argument("scans", nargs="*", metavar="SCAN", help="SCAN_0 SCAN_90 SCAN_180 SCAN_270 (TIFF, PNG or EXR)")
+    s.add_argument("scans", nargs="*", metavar="SCAN", help="SCAN_0 SCAN_90 SCAN_180 SCAN_270 (TIFF, PNG or EXR), or "
+                   "one capture folder written by btf capture (its four scans, colorchecker.tif and lamp geometry)")
     s.add_argument("--btf", required=True, help="the sample BTF (its pitch sets the output's)")
     s.add_argument("--colorchecker", help="scan of the six grey ColorChecker patches in a row")
     s.add_argument("--correction", metavar="O,M,G", help="given response instead: o,m,g for all channels or "
                    "o_r,o_g,o_b:m_r,m_g,m_b:g_r,g_g,g_b")
     s.add_argument("--reference", default="paper", help="grey reflectances: paper (default) or colour-science-2014")
-    s.add_argument("--lamp-azimuth", type=float, default=90.0,
-                   help="azimuth of the lamp in the first scan's image (degrees, x right, y up; default 90 = top)")
-    s.add_argument("--lamp-angle", type=float, default=30.0, help="lamp angle from the normal, degrees (default 30)")
+    s.add_argument("--lamp-azimuth", type=float, default=None,
+                   help="azimuth of the lamp in the first scan's image (degrees, x right, y up; default: the capture "
+                        "folder's, else 90 = top)")
+    s.add_argument("--lamp-angle", type=float, default=None,
+                   help="lamp angle from the normal, degrees (default: the capture folder's, else 30)")
     s.add_argument("--dpi", type=float, default=None, help="scan resolution, overriding the files' metadata")
     s.add_argument("--nonrigid", action="store_true", help="also fit a smooth non-rigid residual (cloth, leather)")
     s.add_argument("--mirror", action="store_true", help="also consider mirrored scans")
@@ -552,6 +569,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "ivf (approximate, recall >= 0.99 measured), exact (brute force)")
     s.add_argument("--nprobe", type=int, default=None, help="ivf: lists scanned per query (more: slower, better)")
     s.add_argument("--seed", type=int, default=0, help="seed of the ivf index's k-means")
+    s.add_argument("--auto", action="store_true",
+                   help="beyond the paper: find the sample in the scans, calibrate colours, resolution and "
+                        "descriptors on the overlap, and choose ws, wc, R and the descriptor by held-out retrieval "
+                        "there (overrides --ws, --wc, -R, --descriptor); falls back to the paper's method, with the "
+                        "values given, when the sample is not in the scans")
+    s.add_argument("--blend", type=int, default=None, metavar="K",
+                   help="combine the coefficients of the K nearest sample texels, weighted by constraint distance, "
+                        "instead of copying the nearest (the output stores materialised eigentextures); "
+                        "--blend 1 equals plain copying")
+    s.add_argument("--blend-bandwidth", type=float, default=1.0, metavar="BETA",
+                   help="relative kernel width of --blend (weights exp(-(d_j^2/d_1^2 - 1)/BETA); default 1; "
+                        "--auto chooses it)")
     s.add_argument("--format", choices=("dfmf", "fmf", "native"), default=None,
                    help="output container (default: native for .btfn, else the sample's layout)")
     s.add_argument("-o", "--output", required=True, help="output BTF file")
@@ -579,6 +608,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from . import render
     render.add_parser(sub)
+    __import__("btf_core.library_cli", fromlist=["add_parser"]).add_parser(sub)
+    __import__("btf_core.fit.cli", fromlist=["add_parser"]).add_parser(sub)
+    from .capture import cli as capture_cli
+    capture_cli.add_parser(sub)
 
     s = sub.add_parser("demo", help="run the main job on built-in data",
                        description="Make a synthetic capture of a material (sample BTF, four scans, ColorChecker, "

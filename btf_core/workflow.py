@@ -166,31 +166,60 @@ def synth_example(output, material: str = "leather", *, size=(160, 160), sample_
                       seconds=time.perf_counter() - t0)
 
 
+def resolve_scans(scans, colorchecker=None, correction=None, lamp_azimuth_deg=None, lamp_angle_deg=None):
+    """What :func:`prepare` will use: ``(four scan paths, ColorChecker path or None, lamp azimuth, lamp
+    angle)`` from four paths or a folder (see :func:`prepare`)."""
+    if colorchecker and correction is not None:
+        raise BTFValueError("give either a ColorChecker scan or a correction, not both")
+    if isinstance(scans, (str, os.PathLike)) and (Path(scans) / CAPTURE_MANIFEST).is_file():
+        from .capture.session import read_capture
+        cap = read_capture(scans)
+        scans = list(cap.scans)
+        if colorchecker is None and correction is None:
+            if cap.colorchecker is None:
+                raise BTFValueError(f"{cap.folder}: the capture has no colorchecker.tif yet; scan it (btf capture "
+                                    f"-d DEVICE -o {cap.folder} --only colorchecker), or give a ColorChecker "
+                                    "scan or a correction (o, m, g)")
+            colorchecker = cap.colorchecker
+        lamp_azimuth_deg = cap.lamp_azimuth_deg if lamp_azimuth_deg is None else lamp_azimuth_deg
+        lamp_angle_deg = cap.lamp_angle_deg if lamp_angle_deg is None else lamp_angle_deg
+    elif isinstance(scans, (str, os.PathLike)):
+        scans, found_cc = find_scans(scans)
+        if correction is None:
+            colorchecker = colorchecker or found_cc
+    lamp_azimuth_deg = 90.0 if lamp_azimuth_deg is None else float(lamp_azimuth_deg)
+    lamp_angle_deg = 30.0 if lamp_angle_deg is None else float(lamp_angle_deg)
+    scans = [Path(s) for s in scans]
+    if len(scans) != 4:
+        raise BTFValueError(f"{len(scans)} scans given ({', '.join(map(str, scans)) or 'none'}); expected four, "
+                            "in the order SCAN_0 SCAN_90 SCAN_180 SCAN_270, or one folder")
+    return scans, (Path(colorchecker) if colorchecker else None), lamp_azimuth_deg, lamp_angle_deg
+
+
 def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference: str = "paper",
-            lamp_azimuth_deg: float = 90.0, lamp_angle_deg: float = 30.0, dpi: float | None = None,
+            lamp_azimuth_deg: float | None = None, lamp_angle_deg: float | None = None, dpi: float | None = None,
             nonrigid: bool = False, mirror: bool = False, crop: str = "material", progress=None, cancel=None,
             log=None) -> StepResult:
     """``btf prepare`` on files: register, colour-correct and resample four scans to the BTF's pitch.
 
-    scans : four paths (0, 90, 180, 270 degrees) or one folder (see :func:`find_scans`, which also
-        supplies the ColorChecker when ``colorchecker`` is None).
+    scans : four paths (0, 90, 180, 270 degrees) or one folder: a ``btf capture`` folder (its scans,
+        ColorChecker and recorded lamp geometry are used unless given here) or any folder
+        :func:`find_scans` understands (which also supplies the ColorChecker when none is given).
     btf : the sample BTF file (its pitch sets the output's).
     output : the scan set folder to write (replaced atomically).
     correction : ``(o, m, g)`` arrays or the CLI's text form, instead of a ColorChecker.
+    lamp_azimuth_deg, lamp_angle_deg : the lamp in the first scan (None: the capture's record, else 90
+        and 30 degrees).
+
+    ``data["record"]`` holds the scan set's record, ``data["lamp_azimuths_deg"]`` the derived azimuths.
     """
     from .files import read
     from .prepare import colour_fit
     from .prepare.pipeline import prepare_scans, write_scanset
     from .prepare.scans import load_scan
     t0 = time.perf_counter()
-    if isinstance(scans, (str, os.PathLike)):
-        scans, found_cc = find_scans(scans)
-        colorchecker = colorchecker or found_cc
-    scans = [Path(s) for s in scans]
-    if len(scans) != 4:
-        raise BTFValueError(f"{len(scans)} scans given; expected four, in the order 0, 90, 180, 270 degrees")
-    if colorchecker and correction is not None:
-        raise BTFValueError("give either a ColorChecker scan or a correction, not both")
+    scans, colorchecker, lamp_azimuth_deg, lamp_angle_deg = resolve_scans(
+        scans, colorchecker, correction, lamp_azimuth_deg, lamp_angle_deg)
     sample = read(btf)
     if sample.pitch_mm is None:
         raise BTFValueError(f"{btf}: the BTF has no pitch (ppmm = 0); cannot resample the scans to it")
@@ -209,6 +238,8 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                        progress=progress, cancel=cancel, log=log)
     out = write_scanset(ss, output)
     r = ss.record
+    data = {"record": r, "lamp_azimuths_deg": list(ss.lamp_azimuths_deg), "scans": scans,
+            "colorchecker": colorchecker}
     regs = [g for g in r["registration"] if g.get("method") != "reference"]
     figures = {"size_texels": f"{ss.shape[1]} x {ss.shape[0]}", "pitch_mm": float(ss.pitch_mm),
                "registration_residual_px": max((float(g["residual_px"]) for g in regs), default=0.0),
@@ -226,7 +257,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     else:
         lines.append(f"colour: {r['colour']['method']}")
     return StepResult(outputs={"scans": str(out), "record": str(out / "scanset.json")}, figures=figures,
-                      lines=lines, seconds=time.perf_counter() - t0)
+                      lines=lines, seconds=time.perf_counter() - t0, data=data)
 
 
 def extrapolate(btf, scans, output, params=None, *, format: str | None = None, band_texels: int | None = None,

@@ -1,7 +1,6 @@
 """btf_core.workflow: the file-level steps the Blender panel and the headless scripts call."""
 import json
 import os
-import shutil
 
 import numpy as np
 import pytest
@@ -78,8 +77,7 @@ def test_prepare_and_extrapolate_report_what_they_wrote(small_capture, tmp_path)
                              progress=lambda d, t: seen.append(d / t))
     assert e.outputs["btf"] == str(tmp_path / "full.btf") and (tmp_path / "full_index.png").is_file()
     assert seen == sorted(seen) and seen[-1] == pytest.approx(1.0)  # one monotone sequence for both parts
-    assert e.figures["size_texels"] == "x".join(f"{v} " for v in rec["size_texels"]).strip().replace("  ", " ") \
-        or e.figures["size_texels"] == f"{rec['size_texels'][0]} x {rec['size_texels'][1]}"
+    assert e.figures["size_texels"] == f"{rec['size_texels'][0]} x {rec['size_texels'][1]}"
     assert e.to_json()["figures"]["output_bytes"] == sum(os.path.getsize(v) for v in e.outputs.values())
 
 
