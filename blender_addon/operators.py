@@ -262,6 +262,14 @@ class BTF_OT_capture_scan(StepOperator, bpy.types.Operator):
         return {"step": self.scan}
 
 
+class BTF_OT_build_library(StepOperator, bpy.types.Operator):
+    """Build or update an asset library from a catalog: only new or changed materials are rebuilt"""
+    bl_idname = "btf.build_library"
+    bl_label = "Build Library"
+    bl_options = {"REGISTER"}  # writes .blend files of the library, not this file's data
+    step = "library"
+
+
 class BTF_OT_use_default_parameters(bpy.types.Operator):
     """Set this scene's parameters to the defaults of the add-on preferences"""
     bl_idname = "btf.use_default_parameters"
@@ -297,7 +305,7 @@ class BTF_OT_cancel(bpy.types.Operator):
 
 
 classes = (BTF_OT_make_example, BTF_OT_prepare_scans, BTF_OT_extrapolate, BTF_OT_build_material,
-           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan,
+           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan, BTF_OT_build_library,
            BTF_OT_use_default_parameters, BTF_OT_cancel)
 
 

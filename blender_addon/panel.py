@@ -173,6 +173,35 @@ class BTF_PT_capture(bpy.types.Panel):
                 box.template_icon(icon_value=img.preview.icon_id, scale=5.0)
 
 
+class BTF_PT_library(bpy.types.Panel):
+    """Batch processing of a catalog of materials into an asset library."""
+    bl_idname = "BTF_PT_library"
+    bl_label = "Asset Library"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "BTF"
+    bl_parent_id = "BTF_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.btf
+        for name in ("library_catalog", "library_dir", "library_pack", "library_register"):
+            layout.prop(s, name)
+        ok, why = steps.STEPS["library"].ready(s)
+        row = layout.row()
+        row.enabled = ok
+        row.operator("btf.build_library", icon="ASSET_MANAGER")
+        r = PanelData.load(s).get("library")
+        if not ok:
+            layout.label(text=why, icon="INFO")
+        elif r:
+            box = layout.box()
+            for line in r.get("lines", [])[:8]:
+                box.label(text=line)
+            box.label(text=f"{r.get('seconds', 0):.1f} s", icon="TIME")
+
+
 def _wrap(text: str, width: int) -> list:
     import textwrap
     return textwrap.wrap(text, width)
@@ -206,7 +235,7 @@ class CaptureData:
         return cls._load("scanners", settings.scanners, {})
 
 
-classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture)
+classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture, BTF_PT_library)
 
 
 def register():

@@ -92,6 +92,16 @@ class BTFSettings(bpy.types.PropertyGroup):
                              description="JSON: the last scanner report")
     capture_state: StringProperty(name="Capture state", default="[]", options={"HIDDEN"},
                                   description="JSON: the capture's steps and which are captured")
+    # ---- asset library
+    library_catalog: StringProperty(name="Catalog", subtype="FILE_PATH",
+                                    description="CATALOG.toml listing the materials of the library (see "
+                                                "docs/library.md)")
+    library_dir: StringProperty(name="Library folder", subtype="DIR_PATH",
+                                description="Where the library's .blend files, images and catalogs go")
+    library_pack: BoolProperty(name="Pack images", default=False,
+                               description="Pack the images into the .blend files instead of relative paths")
+    library_register: BoolProperty(name="Register in Preferences", default=False,
+                                   description="Add the folder to Blender's asset libraries (File Paths)")
     # ---- results (set by the operators on the main thread at the end of each step)
     prepared_dir: StringProperty(name="Prepared scans", subtype="DIR_PATH", options={"HIDDEN"})
     extrapolated_path: StringProperty(name="Extrapolated BTF", subtype="FILE_PATH", options={"HIDDEN"})

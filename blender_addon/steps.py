@@ -342,6 +342,38 @@ def _capture_finish(context, result):
     return result.lines
 
 
+# ---- asset library --------------------------------------------------------------------------------
+
+def _library_ready(s):
+    if not os.path.isfile(abspath(s.library_catalog)):
+        return False, "choose a catalog file"
+    return (True, "") if abspath(s.library_dir) else (False, "choose the library folder")
+
+
+def _library_inputs(context):
+    s = context.scene.btf
+    if not abspath(s.library_dir):
+        raise _error("no library folder given")
+    return {"catalog": _file(s.library_catalog, "catalog"), "output": abspath(s.library_dir),
+            "pack": s.library_pack}
+
+
+def _library_run(**kw):
+    return core("workflow").library_core(**kw)
+
+
+def _library_finish(context, result):
+    from . import library
+    report = result.data["report"]
+    # the Blender part needs bpy: materials, previews and .blend files, here on the main thread
+    assets = library.build_assets(report.library_dir, report.pending, pack=context.scene.btf.library_pack)
+    report.merge_assets(assets, core("library").read_manifest(report.library_dir))
+    if context.scene.btf.library_register:
+        library.register_library(report.library_dir, save=False)
+    return [f"{r.name}: {r.status}" + (f" ({r.note})" if r.note else "") for r in report.rows] or \
+        ["the catalog lists no material"]
+
+
 STEPS = {st.name: st for st in (
     Step("synth", "Example data", "btf.make_example", _synth_inputs, _synth_run, _synth_finish,
          lambda s: (True, "")),
@@ -357,4 +389,6 @@ STEPS = {st.name: st for st in (
     Step("scanners", "Find scanners", "btf.find_scanners", _scanners_inputs, _scanners_run, _scanners_finish,
          lambda s: (True, "")),
     Step("capture", "Scan", "btf.capture_scan", _capture_inputs, _capture_run, _capture_finish, _capture_ready),
+    Step("library", "Build library", "btf.build_library", _library_inputs, _library_run, _library_finish,
+         _library_ready),
 )}

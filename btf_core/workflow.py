@@ -383,3 +383,22 @@ def capture_scan(device: str, output, step: str, *, dpi: float = 1200.0, area_mm
                       lines=[f"{s.title}: {Path(path).name}" + (f"; next: {remaining[0]}" if remaining else
                                                                 "; capture complete")],
                       seconds=time.perf_counter() - t0, data={"preview": thumb})
+
+
+# ---- asset libraries (btf library build) ----------------------------------------------------------
+
+def library_core(catalog, output, *, pack: bool = False, progress=None, cancel=None, log=None) -> StepResult:
+    """The core part of ``btf library build``: prepare, extrapolate and fit every material that is new
+    or changed. The Blender part (materials, previews, .blend files) is due for ``data["report"].pending``.
+    """
+    from . import library
+    t0 = time.perf_counter()
+    report = library.build(catalog, output, pack=pack, cancel=cancel, log=log,
+                           progress=None if progress is None else (lambda d, t, name: progress(d, max(t, 1))))
+    counts = {}
+    for row in report.rows:
+        counts[row.status] = counts.get(row.status, 0) + 1
+    return StepResult(outputs={"library": str(report.library_dir)},
+                      figures={**counts, "pending": len(report.pending)},
+                      lines=[f"{r.name}: {r.status}" + (f" ({r.note})" if r.note else "") for r in report.rows],
+                      seconds=time.perf_counter() - t0, data={"report": report})

@@ -12,14 +12,16 @@ import blender_addon
 from blender_addon import jobs, operators, panel, steps
 
 OPERATORS = ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview",
-             "use_default_parameters", "cancel")
+             "find_scanners", "capture_scan", "build_library", "use_default_parameters", "cancel")
+
+
+PANELS = ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps", "BTF_PT_capture", "BTF_PT_library")
 
 
 def registered() -> dict:
     return {"scene_prop": hasattr(bpy.types.Scene, "btf"),
             "operators": [n for n in OPERATORS if hasattr(bpy.types, f"BTF_OT_{n}")],
-            "panels": [p for p in ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps")
-                       if hasattr(bpy.types, p)]}
+            "panels": [p for p in PANELS if hasattr(bpy.types, p)]}
 
 
 @pytest.fixture
@@ -47,7 +49,7 @@ def test_register_and_unregister_cleanly_twice():
     for _ in range(2):
         blender_addon.register()
         r = registered()
-        assert r["scene_prop"] and len(r["operators"]) == len(OPERATORS) and len(r["panels"]) == 4
+        assert r["scene_prop"] and len(r["operators"]) == len(OPERATORS) and len(r["panels"]) == len(PANELS)
         assert any(h.__name__ == "_cancel_jobs_on_load" for h in bpy.app.handlers.load_pre)
         blender_addon.unregister()
         assert registered() == {"scene_prop": False, "operators": [], "panels": []}
@@ -115,7 +117,7 @@ class OperatorProperties:
 
 
 def draw_all(context, log):
-    for cls in (panel.BTF_PT_main, panel.BTF_PT_inputs, panel.BTF_PT_parameters, panel.BTF_PT_steps):
+    for cls in panel.classes:
         cls.draw(SimpleNamespace(layout=CheckedLayout(log)), context)  # draw() only uses self.layout
 
 
@@ -309,3 +311,24 @@ def test_background_material_scene_and_render(addon, example, tmp_path):
     assert img.shape[2] >= 3 and float(img[..., :3].max()) > 0.05  # lit, not black
     lines = steps.results(s)["render"]["lines"]
     assert "preview.exr" in lines[0]
+
+
+def test_build_library_button(addon, example, tmp_path):
+    from btf_core import library, workflow
+    workflow.prepare(example.outputs["folder"], example.outputs["btf"], tmp_path / "prepared")
+    workflow.extrapolate(example.outputs["btf"], tmp_path / "prepared", tmp_path / "full.btf", {"R": 0})
+    catalog = tmp_path / "CATALOG.toml"
+    catalog.write_text('[[material]]\nname = "Leather"\ncategory = "Leather/Synthetic"\ntags = ["test"]\n'
+                       'extrapolated = "full.btf"\n[material.fit]\npairs = 96\nholdout = 48\niterations = 4\n')
+    s = bpy.context.scene.btf
+    assert not bpy.ops.btf.build_library.poll()
+    s.library_catalog, s.library_dir = str(catalog), str(tmp_path / "lib")
+    assert bpy.ops.btf.build_library() == {"FINISHED"}
+    m = library.read_manifest(tmp_path / "lib")["materials"]
+    blend = tmp_path / "lib" / next(iter(m.values()))["blend"]
+    with bpy.data.libraries.load(str(blend), assets_only=True) as (src, _):
+        assert list(src.materials) == ["Leather"]
+    assert (tmp_path / "lib" / "blender_assets.cats.txt").is_file()
+    assert steps.results(s)["library"]["lines"] == ["Leather: built (new)"]
+    assert bpy.ops.btf.build_library() == {"FINISHED"}  # nothing changed: nothing rebuilt
+    assert steps.results(s)["library"]["lines"][0].startswith("Leather: skipped")

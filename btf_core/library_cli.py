@@ -1,0 +1,98 @@
+"""``btf library build CATALOG.toml -o LIBRARY_DIR [--pack] [--register] [--blender PATH]``.
+
+The core part (prepare, extrapolate, fit) runs in this process; the Blender part (materials, asset
+marks, previews, .blend files) runs in a subprocess, ``scenes/library_build.py``, under the Blender
+named by ``--blender``: a ``blender`` binary (run ``--background``) or a Python with the ``bpy`` module.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .errors import BTFError, BTFValueError
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scenes" / "library_build.py"
+
+
+def blender_command(blender: str | None, args: list, *, factory: bool = True) -> list:
+    """The command line that runs ``scenes/library_build.py ARGS`` under ``blender``.
+
+    blender : a Blender binary or a Python with ``bpy``; None: ``$BTF_BLENDER``, else ``blender`` on PATH.
+    factory : start Blender with factory settings (user add-ons off); off when the user preferences
+        are to be changed (``--register``).
+    """
+    exe = blender or os.environ.get("BTF_BLENDER") or shutil.which("blender")
+    if not exe:
+        raise BTFValueError("no Blender found: pass --blender PATH (a blender binary or a Python with the bpy "
+                            "module) or set BTF_BLENDER")
+    found = shutil.which(exe) or (exe if Path(exe).is_file() else None)
+    if not found:
+        raise BTFValueError(f"--blender {exe}: no such program; expected a blender binary or a Python with bpy")
+    if not SCRIPT.is_file():
+        raise BTFError(f"{SCRIPT}: the Blender-side script is missing (run from a checkout of the tool)")
+    if re.match(r"python[0-9.]*(\.exe)?$", Path(found).name, re.I):
+        return [found, str(SCRIPT), *args]
+    return [found, "--background", *(["--factory-startup"] if factory else []), "--python-exit-code", "1",
+            "--python", str(SCRIPT), "--", *args]
+
+
+def cmd_build(args) -> int:
+    from . import library
+    t0 = time.perf_counter()
+    report = library.build(args.catalog, args.output, pack=args.pack,
+                           progress=lambda done, total, name: name and print(f"[{done + 1}/{total}] {name}",
+                                                                            flush=True),
+                           log=lambda line: line.startswith(("failed", "skipped")) and print(line, file=sys.stderr))
+    slugs = list(report.pending)
+    if slugs or args.register:
+        with tempfile.TemporaryDirectory() as d:
+            out = Path(d) / "assets.json"
+            cmd = blender_command(args.blender, [str(report.library_dir), "--report", str(out), "--only", *slugs]
+                                  + (["--register"] if args.register else []), factory=not args.register)
+            proc = subprocess.run(cmd)
+            results = json.loads(out.read_text()) if out.is_file() else {}
+        manifest = library.read_manifest(report.library_dir)
+        missing = {s: {"status": "failed", "error": f"Blender exited with status {proc.returncode} and no result"}
+                   for s in slugs if s not in results.get("materials", {})}
+        report.merge_assets({**results.get("materials", {}), **missing}, manifest)
+        if args.register and not results.get("registered"):
+            print(f"btf library: could not register {report.library_dir} as an asset library", file=sys.stderr)
+            report.seconds = time.perf_counter() - t0
+            print(library.summary_table(report))
+            return 1
+    report.seconds = time.perf_counter() - t0
+    print(library.summary_table(report))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report.to_json(), indent=1))
+    return 1 if report.failed else 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("library", help="batch-process a catalog of captures into a Blender asset library",
+                       description="Material libraries for artists: see the README's 'Asset libraries'.")
+    lsub = p.add_subparsers(dest="library_command", required=True)
+    s = lsub.add_parser("build", help="build (or update) an asset library from CATALOG.toml",
+                        description="For each material of the catalog that is new or whose inputs or parameters "
+                                    "changed (a content hash in LIBRARY_DIR/library.json), run prepare, extrapolate "
+                                    "and fit, then in Blender build the material, mark it as an asset (catalog, tags, "
+                                    "author, licence, description, preview of the cylinder test scene) and save "
+                                    "LIBRARY_DIR/<material>/<material>.blend with blender_assets.cats.txt at the top. "
+                                    "A failing or invalid entry is reported by name and the others go on; the exit "
+                                    "status is 1 when any failed.")
+    s.add_argument("catalog", help="the catalog (TOML; paths relative to it)")
+    s.add_argument("-o", "--output", required=True, help="the library folder (LIBRARY_DIR)")
+    s.add_argument("--pack", action="store_true", help="pack the images into the .blend files")
+    s.add_argument("--register", action="store_true",
+                   help="register LIBRARY_DIR as an asset library in Blender's preferences and save them")
+    s.add_argument("--blender", default=None,
+                   help="a blender binary or a Python with bpy (default: $BTF_BLENDER, else blender on PATH)")
+    s.add_argument("--json", default=None, help="also write the summary to this JSON file")
+    s.set_defaults(func=cmd_build)
