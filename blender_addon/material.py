@@ -56,6 +56,9 @@ _KEY_TO_SOCKET = {"basecolor": "Base Color", "normal": "Normal", "roughness": "R
                   "specular": "Specular IOR Level", "height": "Displacement", "ao": "Ambient Occlusion",
                   "sheen": "Sheen Weight", "metallic": "Metallic"}
 _REQUIRED_MAPS = ("basecolor", "normal", "roughness", "specular", "height", "ao")
+# Colour spaces a texture set may name -> Blender colour-space names to try (4.2 and 5.x configs).
+_SPACES = {"sRGB": ("sRGB",), "Linear Rec.709": ("Linear Rec.709", "Linear"), "Linear": ("Linear Rec.709", "Linear"),
+           "Non-Color": ()}
 
 
 def _errors():
@@ -69,7 +72,7 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
     Node-Wrangler-named maps).
 
     Returns a dict with ``name``, ``maps`` (socket name -> absolute Path), ``data`` (socket ->
-    True for Non-Color maps), ``size_mm`` (w, h) of one texture repeat, ``constants`` (dict) and
+    True for Non-Color maps, else the colour-space name: "sRGB" or "Linear Rec.709"), ``size_mm`` (w, h) of one texture repeat, ``constants`` (dict) and
     ``json`` (the json path or None). ``size_mm`` overrides the json's; a folder without a json
     gets ``size_mm`` or 1000 x 1000 (one repeat per metre).
     """
@@ -85,7 +88,7 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
         else:
             names = core("texture_names")
             maps = {s: Path(p).resolve() for s, p in names.texture_set_from_folder(path).items()}
-            data = {s: s in names.DATA_SOCKETS for s in maps}
+            data = {s: True if s in names.DATA_SOCKETS else "sRGB" for s in maps}
             gloss = {s for s, p in maps.items() if s == "Roughness" and names.is_gloss_map(p.name)}
             return {"name": path.name, "maps": maps, "data": data, "gloss": gloss,
                     "size_mm": tuple(float(x) for x in (size_mm or (1000.0, 1000.0))), "constants": {},
@@ -131,10 +134,10 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
         sock = _KEY_TO_SOCKET[key]
         maps[sock] = p
         space = spaces.get(key, "sRGB" if key == "basecolor" else "Non-Color")
-        if space not in ("sRGB", "Non-Color"):
-            raise E.BTFFormatError(f"colour space {space!r} of map {key!r}; expected 'sRGB' or 'Non-Color'",
+        if space not in _SPACES:
+            raise E.BTFFormatError(f"colour space {space!r} of map {key!r}; expected one of {sorted(_SPACES)}",
                                    path, "colour_space")
-        data[sock] = space == "Non-Color"
+        data[sock] = space if space != "Non-Color" else True
     return {"name": str(doc.get("name") or path.stem.replace("_textureset", "")), "maps": maps, "data": data,
             "gloss": set(), "size_mm": size, "constants": dict(doc.get("constants") or {}), "json": path,
             "normal_convention": "OpenGL", "height_unit": doc.get("height_unit", "mm")}
@@ -142,7 +145,7 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
 
 # ---- images ------------------------------------------------------------------------------
 
-def _image(path: Path, *, is_data: bool, pack: bool, relative: bool, folder_name: str):
+def _image(path: Path, *, is_data, pack: bool, relative: bool, folder_name: str):
     """Load (or reuse) an image, with its colour space, stored relatively / absolutely / packed."""
     target = path
     if relative and bpy.data.is_saved and not pack:
@@ -158,13 +161,17 @@ def _image(path: Path, *, is_data: bool, pack: bool, relative: bool, folder_name
                 shutil.copy2(path, tmp)
                 tmp.replace(target)
     img = bpy.data.images.load(str(target), check_existing=True)
-    img.colorspace_settings.is_data = bool(is_data)
-    if not is_data:
-        # 8/16-bit colour maps are sRGB; the default name on stock OCIO configs, kept if renamed.
-        try:
-            img.colorspace_settings.name = "sRGB"
-        except TypeError:
-            pass
+    if is_data is True:
+        img.colorspace_settings.is_data = True
+    else:
+        img.colorspace_settings.is_data = False
+        # Names of the stock OCIO configs; a renamed space (custom config) keeps Blender's guess.
+        for cs in _SPACES.get(is_data, ("sRGB",)):
+            try:
+                img.colorspace_settings.name = cs
+                break
+            except TypeError:
+                continue
     if pack:
         img.pack()
     elif relative and bpy.data.is_saved:

@@ -30,6 +30,8 @@ Public functions: :func:`export_for_preview`, :func:`build_preview_material`,
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 
 import bpy
@@ -78,27 +80,89 @@ def _text_block():
     return text
 
 
+_OSO_PARAM = re.compile(r"^(o?param)\t(closure color|\w+)\t(\w+)\t([^\t%]*)(.*)$")
+_SOCKET_TYPES = {"float": "NodeSocketFloat", "int": "NodeSocketInt", "string": "NodeSocketString",
+                 "color": "NodeSocketColor", "point": "NodeSocketVector", "vector": "NodeSocketVector",
+                 "normal": "NodeSocketVector", "closure color": "NodeSocketShader"}
+
+
+def _oso_parameters(bytecode: str):
+    """(is_output, type, name, default values, is_bool) of every parameter of compiled OSL (.oso)."""
+    out = []
+    for line in bytecode.splitlines():
+        m = _OSO_PARAM.match(line)
+        if m:
+            kind, typ, name, default, rest = m.groups()
+            is_bool = typ == "int" and ('widget,"checkBox"' in rest or 'widget,"boolean"' in rest)
+            out.append((kind == "oparam", typ, name, default.split(), is_bool))
+    return out
+
+
+def _sockets_from_oso(node, bytecode: str) -> None:
+    """Create the Script node's sockets from the compiled shader's parameters, as Cycles'
+    ``shader_param_ensure`` does from oslquery (same socket types, names and defaults)."""
+    wanted = {False: [], True: []}
+    for is_out, typ, name, default, is_bool in _oso_parameters(bytecode):
+        stype = "NodeSocketBool" if is_bool else _SOCKET_TYPES.get(typ)
+        if stype is None:
+            continue
+        socks = node.outputs if is_out else node.inputs
+        sock = socks.get(name)
+        if sock is not None and sock.bl_idname != stype:
+            socks.remove(sock)
+            sock = None
+        if sock is None:
+            sock = socks.new(type=stype, name=name, identifier=name)
+            if not is_out and default:
+                if stype == "NodeSocketBool":
+                    sock.default_value = bool(int(default[0]))
+                elif stype == "NodeSocketInt":
+                    sock.default_value = int(default[0])
+                elif stype == "NodeSocketFloat":
+                    sock.default_value = float(default[0])
+                elif stype == "NodeSocketString":
+                    sock.default_value = default[0].strip('"')
+                elif stype == "NodeSocketColor":
+                    sock.default_value = (*[float(x) for x in default[:3]], 1.0)
+                elif stype == "NodeSocketVector":
+                    sock.default_value = [float(x) for x in default[:3]]
+        wanted[is_out].append(name)
+    for is_out, socks in ((False, node.inputs), (True, node.outputs)):
+        for sock in [x for x in socks if x.identifier not in wanted[is_out]]:
+            socks.remove(sock)
+
+
 def compile_script_node(node) -> None:
-    """Compile the node's OSL source and create its sockets (``cycles.osl.update_script_node``).
+    """Compile the node's internal OSL text and create its sockets.
+
+    Blender 4.2 does it all in C++ (``cycles.osl.update_script_node``). From 4.4 that function reads
+    the parameters through the ``oslquery`` Python module, whose types belong to Blender's own
+    OpenImageIO bindings and fail when another OpenImageIO module is already loaded in the process
+    (the pip one, in the ``bpy``-module environments); so there the text is compiled with Cycles'
+    ``update_internal_script`` and the sockets are made from the compiled parameters here, the way
+    Cycles makes them.
 
     Raises :class:`btf_core.errors.BTFError` with Cycles' messages when compilation fails.
     """
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        # Blender-as-a-module 4.4+: oslquery (used by update_script_node) is a bundled module.
-        bpy.utils.expose_bundled_modules()
     import cycles.osl
 
     messages = []
-    cycles.osl.update_script_node(node, lambda kind, msg: messages.append((set(kind), msg)))
+    report = lambda kind, msg: messages.append((set(kind), msg))
+    name = node.script.name if node.script else node.filepath
+    if hasattr(cycles.osl, "update_internal_script") and node.mode == "INTERNAL":
+        ok, oso_path, bytecode, bytecode_hash = cycles.osl.update_internal_script(report, node.script)
+        if ok and bytecode:
+            node.bytecode = bytecode
+            node.bytecode_hash = bytecode_hash
+            _sockets_from_oso(node, bytecode)
+        if oso_path and os.path.exists(oso_path):
+            os.remove(oso_path)
+    else:
+        cycles.osl.update_script_node(node, report)
     errors = [m for k, m in messages if "ERROR" in k]
     if errors or "UV" not in node.inputs or "Emission" not in node.outputs:
-        name = node.script.name if node.script else node.filepath
         raise _errors().BTFError(f"{name}: OSL compilation failed ({'; '.join(errors) or 'no sockets'}); "
                                  "oslc's messages are on the console")
-
-
-def _abs(path) -> str:
-    return str(Path(bpy.path.abspath(str(path))).resolve())
 
 
 def _stored_path(path: Path) -> str:

@@ -245,11 +245,15 @@ def create_cylinder_scene(scene_params, material, *, scene=None, segments: int =
 
     _world(scene, params.background)
     configure_render(scene, params, samples=samples, exact_pixels=exact_pixels)
+    if scene == bpy.context.scene:
+        bpy.context.view_layer.update()  # world matrices of the new objects
     if material is not None and "btf_osl_export" in material:
         from . import preview
         preview.enable_osl(scene)
-        bpy.context.view_layer.update()
         preview.update_preview_light(material, light)
+        # Past the neighbouring facets, which shadow grazing rays on a tessellated cylinder.
+        material.node_tree.nodes[preview.SCRIPT_NODE].inputs["ShadowOffset"].default_value = \
+            4.0 * 2.0 * math.pi * params.radius_mm * MM / int(segments)
     scene["btf_scene"] = params.to_json()
     return scene
 
