@@ -262,6 +262,21 @@ class BTF_OT_capture_scan(StepOperator, bpy.types.Operator):
         return {"step": self.scan}
 
 
+class BTF_OT_capture_refresh(bpy.types.Operator):
+    """Read which scans the capture folder already holds (an unfinished capture resumes)"""
+    bl_idname = "btf.capture_refresh"
+    bl_label = "Refresh Capture"
+    bl_options = {"REGISTER"}
+
+    def execute(self, context):
+        try:
+            steps.refresh_capture_state(context)
+        except core("errors").BTFError as e:
+            self.report({"ERROR"}, f"Capture folder: {e}")
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
 class BTF_OT_build_library(StepOperator, bpy.types.Operator):
     """Build or update an asset library from a catalog: only new or changed materials are rebuilt"""
     bl_idname = "btf.build_library"
@@ -305,7 +320,8 @@ class BTF_OT_cancel(bpy.types.Operator):
 
 
 classes = (BTF_OT_make_example, BTF_OT_prepare_scans, BTF_OT_extrapolate, BTF_OT_build_material,
-           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan, BTF_OT_build_library,
+           BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan, BTF_OT_capture_refresh,
+           BTF_OT_build_library,
            BTF_OT_use_default_parameters, BTF_OT_cancel)
 
 

@@ -5,6 +5,8 @@ and from the job registry (progress of a running step). The parsed results are c
 (:class:`PanelData`), so a redraw parses nothing unless a step has finished since.
 """
 
+import json
+
 import bpy
 
 from . import jobs, steps
@@ -13,16 +15,36 @@ STEP_ORDER = ("prepare", "extrapolate", "material", "scene", "render")
 
 
 class PanelData:
-    """Parsed step results, reloaded only when the stored JSON changes (Bonsai's data-class pattern)."""
-    _text = None
-    results = {}
+    """What the panels show, parsed from the JSON the operators store in ``scene.btf``; each text is
+    parsed again only when it has changed (Bonsai's data-class pattern), so a redraw computes nothing."""
+    _cache = {}
+
+    @classmethod
+    def _parsed(cls, key, text, default):
+        if cls._cache.get(key, (None,))[0] != text:
+            try:
+                cls._cache[key] = (text, json.loads(text) if text else default)
+            except ValueError:
+                cls._cache[key] = (text, default)
+        return cls._cache[key][1]
 
     @classmethod
     def load(cls, settings) -> dict:
-        if settings.results != cls._text:
-            cls._text = settings.results
-            cls.results = steps.results(settings)
-        return cls.results
+        """The step results: step name -> lines, figures, seconds."""
+        return cls._parsed("results", settings.results, {})
+
+    @classmethod
+    def capture_state(cls, settings) -> list:
+        state = cls._parsed("capture", settings.capture_state, [])
+        if not state:  # nothing scanned yet: the sequence itself
+            from ._core import core
+            state = [{"name": st.name, "title": st.title, "instruction": st.instruction, "captured": False}
+                     for st in core("capture.session").STEPS]
+        return state
+
+    @classmethod
+    def scanners(cls, settings) -> dict:
+        return cls._parsed("scanners", settings.scanners, {})
 
 
 def _size(n) -> str:
@@ -30,12 +52,16 @@ def _size(n) -> str:
     return core("workflow").human_size(int(n))
 
 
-class BTF_PT_main(bpy.types.Panel):
-    bl_idname = "BTF_PT_main"
-    bl_label = "BTF Extrapolation"
+class SidebarPanel:
+    """Where every panel of the add-on lives: the 3D viewport's sidebar, tab BTF."""
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "BTF"
+
+
+class BTF_PT_main(SidebarPanel, bpy.types.Panel):
+    bl_idname = "BTF_PT_main"
+    bl_label = "BTF Extrapolation"
 
     def draw(self, context):
         layout = self.layout
@@ -50,12 +76,9 @@ class BTF_PT_main(bpy.types.Panel):
             layout.prop(s, "example_material")
 
 
-class BTF_PT_inputs(bpy.types.Panel):
+class BTF_PT_inputs(SidebarPanel, bpy.types.Panel):
     bl_idname = "BTF_PT_inputs"
     bl_label = "Inputs"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "BTF"
     bl_parent_id = "BTF_PT_main"
 
     def draw(self, context):
@@ -75,12 +98,9 @@ class BTF_PT_inputs(bpy.types.Panel):
         layout.prop(s, "output_dir")
 
 
-class BTF_PT_parameters(bpy.types.Panel):
+class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
     bl_idname = "BTF_PT_parameters"
     bl_label = "Parameters"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "BTF"
     bl_parent_id = "BTF_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
@@ -99,12 +119,9 @@ class BTF_PT_parameters(bpy.types.Panel):
         layout.operator("btf.use_default_parameters", icon="LOOP_BACK")
 
 
-class BTF_PT_steps(bpy.types.Panel):
+class BTF_PT_steps(SidebarPanel, bpy.types.Panel):
     bl_idname = "BTF_PT_steps"
     bl_label = "Steps"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "BTF"
     bl_parent_id = "BTF_PT_main"
 
     def draw(self, context):
@@ -132,13 +149,10 @@ class BTF_PT_steps(bpy.types.Panel):
                 box.label(text=", ".join(extra), icon="TIME")
 
 
-class BTF_PT_capture(bpy.types.Panel):
+class BTF_PT_capture(SidebarPanel, bpy.types.Panel):
     """The guided scanner capture: one button per scan, each scan's thumbnail as it arrives."""
     bl_idname = "BTF_PT_capture"
     bl_label = "Scanner Capture"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "BTF"
     bl_parent_id = "BTF_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
@@ -148,17 +162,19 @@ class BTF_PT_capture(bpy.types.Panel):
         row = layout.row(align=True)
         row.prop(s, "capture_device", text="")
         row.operator("btf.find_scanners", text="", icon="VIEWZOOM")
-        report = CaptureData.scanners(s)
+        report = PanelData.scanners(s)
         for line in report.get("lines", [])[:4]:
             layout.label(text=line)
-        layout.prop(s, "capture_dir")
+        row = layout.row(align=True)
+        row.prop(s, "capture_dir")
+        row.operator("btf.capture_refresh", text="", icon="FILE_REFRESH")
         layout.prop(s, "capture_dpi")
         layout.prop(s, "capture_area")
         ok, why = steps.STEPS["capture"].ready(s)
         if not ok:
             layout.label(text=why, icon="INFO")
-        nxt = next((st for st in CaptureData.state(s) if not st["captured"]), None)
-        for st in CaptureData.state(s):
+        nxt = next((st for st in PanelData.capture_state(s) if not st["captured"]), None)
+        for st in PanelData.capture_state(s):
             box = layout.box()
             row = box.row()
             row.enabled = ok
@@ -173,13 +189,10 @@ class BTF_PT_capture(bpy.types.Panel):
                 box.template_icon(icon_value=img.preview.icon_id, scale=5.0)
 
 
-class BTF_PT_library(bpy.types.Panel):
+class BTF_PT_library(SidebarPanel, bpy.types.Panel):
     """Batch processing of a catalog of materials into an asset library."""
     bl_idname = "BTF_PT_library"
     bl_label = "Asset Library"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "BTF"
     bl_parent_id = "BTF_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
@@ -205,34 +218,6 @@ class BTF_PT_library(bpy.types.Panel):
 def _wrap(text: str, width: int) -> list:
     import textwrap
     return textwrap.wrap(text, width)
-
-
-class CaptureData:
-    """The capture's state and the scanner report, parsed once per change of their JSON."""
-    _cache = {}
-
-    @classmethod
-    def _load(cls, key, text, default):
-        import json
-        if cls._cache.get(key, (None,))[0] != text:
-            try:
-                cls._cache[key] = (text, json.loads(text) if text else default)
-            except ValueError:
-                cls._cache[key] = (text, default)
-        return cls._cache[key][1]
-
-    @classmethod
-    def state(cls, settings) -> list:
-        state = cls._load("state", settings.capture_state, [])
-        if not state:  # nothing scanned yet: the sequence itself
-            from ._core import core
-            state = [{"name": st.name, "title": st.title, "instruction": st.instruction, "captured": False}
-                     for st in core("capture.session").STEPS]
-        return state
-
-    @classmethod
-    def scanners(cls, settings) -> dict:
-        return cls._load("scanners", settings.scanners, {})
 
 
 classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture, BTF_PT_library)

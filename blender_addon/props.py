@@ -27,11 +27,6 @@ EXAMPLE_MATERIALS = [
 ]
 
 
-def _capture_dir_changed(self, context):
-    from . import steps  # what is captured there already (reads its capture.json only)
-    steps.refresh_capture_state(context)
-
-
 class BTFSettings(bpy.types.PropertyGroup):
     # ---- inputs
     btf_path: StringProperty(name="Sample BTF", subtype="FILE_PATH",
@@ -78,7 +73,9 @@ class BTFSettings(bpy.types.PropertyGroup):
     # ---- scanner capture
     capture_device: StringProperty(name="Scanner", description="SANE device name (Find Scanners lists them, "
                                                                "e.g. epkowa:interpreter:001:005)")
-    capture_dir: StringProperty(name="Capture folder", subtype="DIR_PATH", update=_capture_dir_changed,
+    # no update callback here: a Python update function makes the bpy 4.2.0 module crash at exit (measured);
+    # the Refresh button next to the field re-reads the folder instead
+    capture_dir: StringProperty(name="Capture folder", subtype="DIR_PATH",
                                 description="Where the four scans and the ColorChecker are written (a capture "
                                             "folder that Prepare scans accepts directly; an unfinished capture "
                                             "resumes)")

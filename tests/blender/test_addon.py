@@ -12,7 +12,7 @@ import blender_addon
 from blender_addon import jobs, operators, panel, steps
 
 OPERATORS = ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview",
-             "find_scanners", "capture_scan", "build_library", "use_default_parameters", "cancel")
+             "find_scanners", "capture_scan", "capture_refresh", "build_library", "use_default_parameters", "cancel")
 
 
 PANELS = ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps", "BTF_PT_capture", "BTF_PT_library")

@@ -52,6 +52,7 @@ def test_find_scanners_and_a_guided_capture(addon, tmp_path):
     report = json.loads(s.scanners)
     assert "test:0" in report["devices"] and any("test:0" in line for line in report["lines"])
     s.capture_device = "test:0"
+    assert bpy.ops.btf.capture_refresh() == {"FINISHED"}
     state = json.loads(s.capture_state)
     assert [st["name"] for st in state] == ["scan_000", "scan_090", "scan_180", "scan_270", "colorchecker"]
     for i, name in enumerate(["scan_000", "scan_090", "scan_180", "scan_270"]):

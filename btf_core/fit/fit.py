@@ -1,0 +1,544 @@
+"""Per-texel fit of Blender's Principled BSDF to a BTF's ABRDFs (``btf fit``).
+
+For every texel, the parameters of :mod:`.principled` (base colour, tangent-space normal,
+roughness, Specular IOR Level, optionally sheen weight) that best reproduce its ABRDF over a seeded
+subset of the BTF's sampled (light, view) pairs, in log space (``log(value + eps)``), so that dark
+texels and the dim diffuse pairs count as much as highlights. All texels of a block are fitted at
+once by a Levenberg-Marquardt iteration with one damping factor per texel: the base colour enters
+the model linearly (analytic derivatives), the four other parameters by forward differences.
+
+Start values: the normal and the base colour from a photometric-stereo solve over the pairs whose
+view is near the normal and whose light is far from the mirror direction (one pseudo-inverse for
+all texels); roughness and specular level from a small grid, each point with the base colour
+re-solved in closed form.
+
+Maps the fit cannot give directly: the **height** (mm, mean zero) by integrating the fitted normal
+field (Frankot-Chellappa, FFT, periodic) at the BTF's physical pitch, and an **ambient-occlusion**
+map from that height (horizon-based: ``1 - mean over azimuths of sin^2(horizon elevation)``, the
+cosine-weighted visible fraction of the hemisphere).
+
+Extrapolated BTFs: only the sample texels that the index map uses are fitted and the maps are
+gathered through it (the copies share the sample's ABRDFs), so the cost of the fit does not grow
+with the target size; the index map is the BTF's own (native files) or ``<stem>_index.png`` beside
+a Bonn file written by ``btf extrapolate``.
+
+Example
+-------
+>>> from btf_core.fit.fit import fit_btf, FitOptions   # doctest: +SKIP
+>>> result = fit_btf(read("full.btf"), FitOptions(sheen="auto"))   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BTFCancelled, BTFFormatError, BTFValueError
+from . import principled as pm
+
+__all__ = ["FitOptions", "FitResult", "fit_btf", "texel_plan", "decode_block", "integrate_normals",
+           "ambient_occlusion", "SHEEN_MODES"]
+
+SHEEN_MODES = ("auto", "on", "off")
+
+# bounds of the fitted parameters: slopes of the normal (|tan| <= 2, 63 deg), roughness,
+# Specular IOR Level (what a 16-bit map in [0, 1] holds), sheen weight
+_SLOPE = 2.0
+_R_MIN, _R_MAX = 0.05, 1.0
+_SHEEN_ROUGHNESS_GRID = (0.3, 0.5, 0.8)
+
+
+@dataclass
+class FitOptions:
+    """Parameters of the fit.
+
+    pairs : training (light, view) pairs per texel (a seeded subset of all sampled pairs).
+    holdout : further pairs, disjoint from the training ones, for the residual statistics.
+    iterations : Levenberg-Marquardt iterations.
+    eps : offset of the log residuals, ``log(value + eps)`` (the ABRDF's units, 1/sr).
+    sheen : "off", "on" (fit a sheen weight per texel) or "auto" (on when it lowers the held-out
+        log RMSE of a subset of texels by at least 3 %).
+    sheen_roughness : the material's constant Sheen Roughness; None: chosen from a grid.
+    block : texels per block (memory is about 200 bytes x pairs x block).
+    ao_radius_mm : reach of the horizon search of the AO map; None: 16 texels.
+    seed : seeds the choice of pairs and texels.
+    """
+
+    pairs: int = 768
+    holdout: int = 512
+    iterations: int = 12
+    eps: float = 0.01
+    sheen: str = "off"
+    sheen_roughness: float | None = None
+    block: int = 512
+    ao_radius_mm: float | None = None
+    seed: int = 0
+
+    def validate(self) -> None:
+        if int(self.pairs) < 16:
+            raise BTFValueError(f"pairs = {self.pairs}; expected at least 16 training pairs per texel")
+        if int(self.holdout) < 0:
+            raise BTFValueError(f"holdout = {self.holdout}; expected >= 0")
+        if int(self.iterations) < 0:
+            raise BTFValueError(f"iterations = {self.iterations}; expected >= 0")
+        if not (np.isfinite(self.eps) and self.eps > 0):
+            raise BTFValueError(f"eps = {self.eps}; expected a positive log offset")
+        if self.sheen not in SHEEN_MODES:
+            raise BTFValueError(f"sheen {self.sheen!r}; expected one of {', '.join(SHEEN_MODES)}")
+        if self.sheen_roughness is not None and not (0.0 < self.sheen_roughness <= 1.0):
+            raise BTFValueError(f"sheen roughness {self.sheen_roughness}; expected 0 < r <= 1")
+        if int(self.block) < 1:
+            raise BTFValueError(f"block = {self.block}; expected >= 1")
+        if self.ao_radius_mm is not None and not (self.ao_radius_mm > 0):
+            raise BTFValueError(f"AO radius {self.ao_radius_mm} mm; expected > 0")
+
+
+@dataclass
+class FitResult:
+    """Fitted maps at the BTF's size (rows top to bottom) and the record of the fit.
+
+    base_color : (H, W, 3) linear RGB in [0, 1]; normal : (H, W, 3) unit tangent-space normals
+    (x right, y up, z out: OpenGL); roughness, specular : (H, W) Roughness and Specular IOR Level;
+    sheen : (H, W) Sheen Weight or None; height_mm : (H, W) mm, mean zero; ao : (H, W) in [0, 1];
+    texel_mm : (du, dv) mm per texel; constants : per-material scalars (ior, sheen_roughness,
+    sheen_tint); stats : residuals, counts, timings.
+    """
+
+    base_color: np.ndarray
+    normal: np.ndarray
+    roughness: np.ndarray
+    specular: np.ndarray
+    sheen: np.ndarray | None
+    height_mm: np.ndarray
+    ao: np.ndarray
+    texel_mm: tuple
+    constants: dict
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def width(self) -> int:
+        return int(self.roughness.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.roughness.shape[0])
+
+
+# ---- which texels to fit ---------------------------------------------------------------------
+
+def texel_plan(btf, path=None):
+    """The SxV rows to fit and how to gather the results to the BTF's texels.
+
+    Returns ``(rows, gather, how)``: ``rows`` (n,) int64 rows of SxV (each fitted once),
+    ``gather`` (H * W,) int64 indices into ``rows`` for every texel (row-major), and a short
+    description. A BTF with an index map fits the sample texels it uses; a Bonn file with
+    ``<stem>_index.png`` and ``<stem>.json`` beside it (``btf extrapolate``'s outputs) fits one
+    representative target texel per sample texel, after checking that the copies are exact.
+    """
+    n = btf.n_texels
+    if btf.index_map is not None:
+        rows, gather = np.unique(np.asarray(btf.index_map, np.int64), return_inverse=True)
+        return rows, gather.reshape(-1), f"index map of the BTF ({rows.size} sample texels)"
+    if path is not None:
+        from ..extrapolate.engine import read_index_map, side_paths
+        sides = side_paths(path)
+        if sides["index"].is_file() and sides["record"].is_file():
+            try:
+                rec = json.loads(sides["record"].read_text())
+                sw, sh = (int(v) for v in rec["sample"]["size_texels"])
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise BTFFormatError(f"cannot read the sample size ({e}); expected btf extrapolate's record",
+                                     sides["record"], "sample.size_texels") from None
+            im = read_index_map(sides["index"], sw)
+            if im.shape != (btf.height, btf.width):
+                raise BTFFormatError(f"index map of {im.shape[1]} x {im.shape[0]} texels; expected the BTF's "
+                                     f"{btf.width} x {btf.height}", sides["index"])
+            flat = im.reshape(-1)
+            if flat.min() < 0 or flat.max() >= sw * sh:
+                raise BTFFormatError(f"index map values in [{flat.min()}, {flat.max()}]; expected 0 to "
+                                     f"{sw * sh - 1} (a {sw} x {sh} sample)", sides["index"])
+            used, first, gather = np.unique(flat, return_index=True, return_inverse=True)
+            rows = first.astype(np.int64)
+            _check_copies(btf, rows, gather.reshape(-1), sides["index"])
+            return rows, gather.reshape(-1), f"{sides['index'].name} ({rows.size} sample texels)"
+    return np.arange(n, dtype=np.int64), np.arange(n, dtype=np.int64), "every texel"
+
+
+def _check_copies(btf, rows, gather, path, n_check: int = 256) -> None:
+    """The index map must describe the file: texels that map to one sample texel hold one SxV row."""
+    rng = np.random.default_rng(0)
+    t = rng.choice(gather.size, min(n_check, gather.size), replace=False)
+    for fi, _ in btf._distinct_factors():
+        sxv = btf.factors[fi].SxV
+        a = np.asarray(sxv[np.sort(t)], np.float32)
+        b = np.asarray(sxv[rows[gather[np.sort(t)]]], np.float32)
+        if not np.array_equal(a, b):
+            raise BTFFormatError("the index map does not match the BTF beside it (texels it maps to one sample "
+                                 "texel have different eigentexture rows); expected btf extrapolate's outputs of "
+                                 "this file", path)
+
+
+# ---- data ------------------------------------------------------------------------------------
+
+def _pair_dirs(btf, rows):
+    lights, views = rows % btf.n_lights, rows // btf.n_lights
+    return btf.lights.vectors[lights].astype(np.float64), btf.views.vectors[views].astype(np.float64), lights
+
+
+def decode_block(btf, sxv_rows, pair_rows) -> np.ndarray:
+    """ABRDF values including ``cos theta_light`` (n, m, 3) of SxV rows ``sxv_rows`` (n,) at BTF
+    rows ``pair_rows`` (m,): one matrix product per channel, then the file's colour model, dynamic
+    range and cosine convention (the core's decoding)."""
+    t = np.asarray(sxv_rows, np.int64)
+    r = np.asarray(pair_rows, np.int64)
+    raw = np.empty((t.size, r.size, btf.n_channels), np.float64)
+    for fi, chans in btf._distinct_factors():
+        sxv = np.asarray(btf.factors[fi].SxV[t], np.float32)
+        for c in chans:
+            raw[:, :, c] = sxv @ btf.channel_U(c)[r].T
+    lights = np.broadcast_to(r % btf.n_lights, raw.shape[:2])
+    v = btf._finish(raw, lights)
+    if btf.cosine_flag:  # decoding divided it out; the ABRDF convention here includes it
+        v = v * np.cos(btf.lights.theta)[lights][..., None]
+    return v
+
+
+def choose_pairs(btf, n_train: int, n_holdout: int, seed: int):
+    """Seeded disjoint training and held-out BTF rows (light fastest); when the BTF has fewer pairs
+    than asked for, 80 % train and the rest is held out."""
+    total = btf.n_rows
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(total)
+    if n_train + n_holdout <= total:
+        return np.sort(perm[:n_train]), np.sort(perm[n_train:n_train + n_holdout])
+    k = max(1, int(round(0.8 * total))) if n_holdout > 0 else total
+    return np.sort(perm[:k]), np.sort(perm[k:])
+
+
+# ---- the model on a block --------------------------------------------------------------------
+
+class _Model:
+    """The Principled model for one block of texels against fixed pair directions."""
+
+    def __init__(self, L, V, sheen_roughness=None):
+        self.L, self.V = L[None], V[None]  # (1, m, 3)
+        self.sheen_roughness = sheen_roughness
+
+    @staticmethod
+    def normal(slopes):
+        n = np.concatenate([slopes, np.ones(slopes.shape[:-1] + (1,))], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def dirs(self, slopes):
+        return pm.pair_cosines(self.normal(slopes), self.L[0], self.V[0], sheen=self.sheen_roughness is not None)
+
+    def pq(self, d, r, lev, sw):
+        kw = {}
+        if sw is not None:
+            kw = dict(sheen_weight=sw[:, None], sheen_roughness=self.sheen_roughness)
+        return pm.lobes(d["n_dot_l"], d["n_dot_v"], d["n_dot_h"], d["h_dot_v"], r[:, None], lev[:, None],
+                        l_dot_t=d["l_dot_t"], l_dot_b=d["l_dot_b"], s_dot_l=d["s_dot_l"], s_dot_v=d["s_dot_v"],
+                        s_dot_h=d["s_dot_h"], l_z=d["l_z"], n_z=d["n_z"], **kw)
+
+
+def _unpack(theta, sheen):
+    b, slopes, r, lev = theta[:, 0:3], theta[:, 3:5], theta[:, 5], theta[:, 6]
+    return b, slopes, r, lev, (theta[:, 7] if sheen else None)
+
+
+def _clip(theta, sheen):
+    theta[:, 0:3] = np.clip(theta[:, 0:3], 0.0, 1.0)
+    theta[:, 3:5] = np.clip(theta[:, 3:5], -_SLOPE, _SLOPE)
+    theta[:, 5] = np.clip(theta[:, 5], _R_MIN, _R_MAX)
+    theta[:, 6] = np.clip(theta[:, 6], 0.0, 1.0)
+    if sheen:
+        theta[:, 7] = np.clip(theta[:, 7], 0.0, 1.0)
+    return theta
+
+
+def _log_residual(P, Q, b, lobs, eps):
+    m = b[:, None, :] * P[..., None] + Q[..., None]
+    return np.log(np.maximum(m, 0.0) + eps) - lobs, m
+
+
+def _start(obs, L, V, model, sheen, eps):
+    """Robust start values (see the module docstring): (n, p) parameters."""
+    n = obs.shape[0]
+    lum = obs @ np.array([0.2126, 0.7152, 0.0722])
+    Hm = L + V
+    Hm /= np.linalg.norm(Hm, axis=1, keepdims=True)
+    diffuse = (V[:, 2] > np.cos(np.radians(35))) & (L[:, 2] > np.cos(np.radians(70))) & (Hm[:, 2] < np.cos(np.radians(12)))
+    if diffuse.sum() < 6:  # small samplings: any pair far from the mirror direction
+        diffuse = Hm[:, 2] < np.cos(np.radians(12))
+    if diffuse.sum() < 3:
+        diffuse = np.ones(L.shape[0], bool)
+    Ls = L[diffuse]
+    g = lum[:, diffuse] @ np.linalg.pinv(Ls).T  # (n, 3): lum ~ g . l
+    g[:, 2] = np.maximum(g[:, 2], 1e-6)
+    slopes = np.clip(g[:, :2] / g[:, 2:3], -_SLOPE, _SLOPE) * 0.7  # shading gradients overshoot
+    theta = np.zeros((n, 8 if sheen else 7))
+    theta[:, 3:5] = slopes
+    d = model.dirs(slopes)
+    lobs = np.log(np.maximum(obs, 0.0) + eps)
+    best = np.full(n, np.inf)
+    for r in (0.15, 0.3, 0.5, 0.7, 0.9):
+        for lev in (0.25, 0.5, 1.0):
+            rr, ll = np.full(n, r), np.full(n, lev)
+            sw = np.full(n, 0.3) if sheen else None
+            P, Q = model.pq(d, rr, ll, sw)
+            # base colour in closed form (linear least squares over the diffuse-dominated pairs)
+            w = diffuse[None, :]
+            num = np.einsum("nm,nmc->nc", P * w, obs - Q[..., None])
+            b = np.clip(num / np.maximum(np.sum(P * P * w, axis=1), 1e-12)[:, None], 0.0, 1.0)
+            res, _ = _log_residual(P, Q, b, lobs, eps)
+            cost = np.sum(res * res, axis=(1, 2))
+            better = cost < best
+            best[better] = cost[better]
+            theta[better, 0:3] = b[better]
+            theta[better, 5] = r
+            theta[better, 6] = lev
+            if sheen:
+                theta[better, 7] = 0.3
+    return theta
+
+
+def _lm(obs, L, V, theta, model, sheen, iterations, eps, cancel=None):
+    """Levenberg-Marquardt on log residuals for all texels at once; returns theta and costs."""
+    lobs = np.log(np.maximum(obs, 0.0) + eps)
+    n, m, _ = obs.shape
+    p = theta.shape[1]
+    lam = np.full(n, 1e-2)
+
+    def cost_of(th):
+        b, slopes, r, lev, sw = _unpack(th, sheen)
+        P, Q = model.pq(model.dirs(slopes), r, lev, sw)
+        res, _ = _log_residual(P, Q, b, lobs, eps)
+        return np.sum(res * res, axis=(1, 2))
+
+    cost = cost_of(theta)
+    h = {3: 1e-3, 4: 1e-3, 5: 1e-3, 6: 1e-3, 7: 1e-3}
+    for _ in range(int(iterations)):
+        if cancel is not None and cancel():
+            raise BTFCancelled("fit cancelled")
+        b, slopes, r, lev, sw = _unpack(theta, sheen)
+        d = model.dirs(slopes)
+        P, Q = model.pq(d, r, lev, sw)
+        res, mod = _log_residual(P, Q, b, lobs, eps)
+        inv = 1.0 / (np.maximum(mod, 0.0) + eps)  # d log(m + eps) / dm
+        J = np.zeros((n, m, 3, p))
+        for c in range(3):
+            J[:, :, c, c] = P * inv[:, :, c]
+        for j in range(3, p):
+            th = theta.copy()
+            step = h[j] * np.where(th[:, j] + h[j] > _bound_hi(j), -1.0, 1.0)
+            th[:, j] += step
+            b2, s2, r2, l2, sw2 = _unpack(th, sheen)
+            d2 = model.dirs(s2) if j in (3, 4) else d
+            P2, Q2 = model.pq(d2, r2, l2, sw2)
+            dm = (b[:, None, :] * (P2 - P)[..., None] + (Q2 - Q)[..., None]) / step[:, None, None]
+            J[:, :, :, j] = dm * inv
+        J = J.reshape(n, m * 3, p)
+        rr = res.reshape(n, m * 3)
+        Jt = J.transpose(0, 2, 1)
+        JTJ = Jt @ J
+        JTr = (Jt @ rr[..., None])[..., 0]
+        diag = np.einsum("npp->np", JTJ)
+        A = JTJ + (lam[:, None] * (diag + 1e-9))[:, :, None] * np.eye(p)[None]
+        delta = -np.linalg.solve(A, JTr[..., None])[..., 0]
+        trial = _clip(theta + delta, sheen)
+        new = cost_of(trial)
+        ok = new < cost
+        theta[ok] = trial[ok]
+        cost[ok] = new[ok]
+        lam = np.where(ok, np.maximum(lam / 3.0, 1e-7), np.minimum(lam * 4.0, 1e7))
+    return theta, cost
+
+
+def _bound_hi(j):
+    return {3: _SLOPE, 4: _SLOPE, 5: _R_MAX, 6: 1.0, 7: 1.0}[j]
+
+
+class _Residuals:
+    """Running sums of squared errors of the fitted model against the BTF (linear and log)."""
+
+    def __init__(self, eps):
+        self.eps = eps
+        self.lin = self.log = 0.0
+        self.count = 0
+
+    def add(self, obs, model_values):
+        self.lin += float(np.sum((model_values - obs) ** 2))
+        self.log += float(np.sum((np.log(np.maximum(model_values, 0) + self.eps)
+                                  - np.log(np.maximum(obs, 0) + self.eps)) ** 2))
+        self.count += obs.size
+
+    def to_json(self):
+        if self.count == 0:
+            return {"rmse": None, "log_rmse": None, "values": 0}
+        return {"rmse": float(np.sqrt(self.lin / self.count)), "log_rmse": float(np.sqrt(self.log / self.count)),
+                "values": int(self.count)}
+
+
+def _fit_rows(btf, rows, train, hold, opts, sheen, sheen_roughness, progress=None, cancel=None, done0=0, total=None):
+    """Fit SxV rows ``rows`` block by block: parameters (n, p) and residual accumulators."""
+    L, V, _ = _pair_dirs(btf, train)
+    Lh, Vh, _ = _pair_dirs(btf, hold)
+    model = _Model(L, V, sheen_roughness)
+    hmodel = _Model(Lh, Vh, sheen_roughness)
+    p = 8 if sheen else 7
+    out = np.empty((rows.size, p))
+    rtrain, rhold = _Residuals(opts.eps), _Residuals(opts.eps)
+    for s in range(0, rows.size, int(opts.block)):
+        if cancel is not None and cancel():
+            raise BTFCancelled("fit cancelled")
+        blk = rows[s:s + int(opts.block)]
+        obs = decode_block(btf, blk, train)
+        theta = _start(obs, L, V, model, sheen, opts.eps)
+        theta, _ = _lm(obs, L, V, theta, model, sheen, opts.iterations, opts.eps, cancel)
+        out[s:s + blk.size] = theta
+        b, slopes, r, lev, sw = _unpack(theta, sheen)
+        P, Q = model.pq(model.dirs(slopes), r, lev, sw)
+        rtrain.add(obs, b[:, None, :] * P[..., None] + Q[..., None])
+        if hold.size:
+            obs_h = decode_block(btf, blk, hold)
+            P, Q = hmodel.pq(hmodel.dirs(slopes), r, lev, sw)
+            rhold.add(obs_h, b[:, None, :] * P[..., None] + Q[..., None])
+        if progress is not None:
+            progress(done0 + s + blk.size, total if total is not None else rows.size)
+    return out, rtrain, rhold
+
+
+def _decide_sheen(btf, rows, train, hold, opts, log):
+    """Sheen on or off and its roughness, from a seeded subset of up to 256 texels."""
+    if opts.sheen == "off":
+        return False, None, None
+    rng = np.random.default_rng(opts.seed + 1)
+    sub = np.sort(rng.choice(rows, min(256, rows.size), replace=False))
+    grid = (opts.sheen_roughness,) if opts.sheen_roughness is not None else _SHEEN_ROUGHNESS_GRID
+    scored = {}
+    for sr in grid:
+        _, _, rh = _fit_rows(btf, sub, train, hold if hold.size else train, opts, True, sr)
+        scored[sr] = rh.to_json()["log_rmse"]
+    best = min(scored, key=scored.get)
+    record = {"subset_texels": int(sub.size), "log_rmse_by_sheen_roughness": {str(k): v for k, v in scored.items()}}
+    if opts.sheen == "auto":
+        _, _, rh0 = _fit_rows(btf, sub, train, hold if hold.size else train, opts, False, None)
+        off = rh0.to_json()["log_rmse"]
+        record["log_rmse_without_sheen"] = off
+        use = scored[best] < 0.97 * off
+        record["decision"] = "on" if use else "off"
+        if log:
+            log(f"sheen auto: held-out log RMSE {scored[best]:.4f} with sheen (roughness {best}) against "
+                f"{off:.4f} without: {'on' if use else 'off'}")
+        return use, (best if use else None), record
+    record["decision"] = "on"
+    return True, best, record
+
+
+# ---- height and AO ---------------------------------------------------------------------------
+
+def integrate_normals(normal, texel_mm) -> np.ndarray:
+    """Height (H, W) in mm, mean zero, whose gradient best matches the normal field (H, W, 3)
+    (x right, y up, z out) in the least-squares sense over a periodic domain (Frankot-Chellappa).
+
+    ``texel_mm`` : (du, dv) size of a texel along columns and rows, mm."""
+    n = np.asarray(normal, np.float64)
+    nz = np.maximum(n[..., 2], 1e-3)
+    du, dv = (float(v) for v in texel_mm)
+    p = -n[..., 0] / nz   # dz/du (u along columns)
+    q = n[..., 1] / nz    # dz/dv with v down the rows: y is up, so dz/dv = -dz/dy = +ny/nz
+    H, W = p.shape
+    wu = 2.0 * np.pi * np.fft.fftfreq(W, d=du)[None, :]
+    wv = 2.0 * np.pi * np.fft.fftfreq(H, d=dv)[:, None]
+    denom = wu * wu + wv * wv
+    denom[0, 0] = 1.0
+    Z = (-1j * wu * np.fft.fft2(p) - 1j * wv * np.fft.fft2(q)) / denom
+    Z[0, 0] = 0.0
+    return np.real(np.fft.ifft2(Z))
+
+
+def ambient_occlusion(height_mm, texel_mm, radius_mm: float | None = None, n_azimuths: int = 8) -> np.ndarray:
+    """Ambient occlusion (H, W) in [0, 1] of a periodic height field (mm): per azimuth the highest
+    horizon within ``radius_mm`` (default 16 texels), and ``1 - mean sin^2(elevation)``, the
+    cosine-weighted fraction of the hemisphere above it."""
+    h = np.asarray(height_mm, np.float64)
+    du, dv = (float(v) for v in texel_mm)
+    radius = 16.0 * min(du, dv) if radius_mm is None else float(radius_mm)
+    steps = sorted({int(round(s)) for s in np.geomspace(1, max(1.0, radius / min(du, dv)), 8)})
+    occl = np.zeros_like(h)
+    for k in range(n_azimuths):
+        a = 2.0 * np.pi * k / n_azimuths
+        ca, sa = np.cos(a), np.sin(a)
+        tan_h = np.zeros_like(h)
+        for s in steps:
+            dx, dy = int(round(s * ca)), int(round(s * sa))
+            if dx == 0 and dy == 0:
+                continue
+            dist = np.hypot(dx * du, dy * dv)
+            # y up: a step of +dy goes to the row above
+            shifted = np.roll(h, shift=(dy, -dx), axis=(0, 1))
+            np.maximum(tan_h, (shifted - h) / dist, out=tan_h)
+        occl += tan_h * tan_h / (1.0 + tan_h * tan_h)
+    return np.clip(1.0 - occl / n_azimuths, 0.0, 1.0)
+
+
+# ---- the whole fit ---------------------------------------------------------------------------
+
+def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None, cancel=None, log=None) -> FitResult:
+    """Fit the Principled BSDF to every texel of ``btf`` (a :class:`~btf_core.model.CompressedBTF`).
+
+    Parameters
+    ----------
+    btf : an RGB compressed BTF with a texel pitch.
+    options : :class:`FitOptions`.
+    path : the file ``btf`` was read from (default ``btf.source``): where ``<stem>_index.png`` is
+        looked for when the BTF itself has no index map.
+    progress : optional ``progress(done, total)`` callback (fitted texels).
+    cancel : optional callable; when it returns True the fit stops with :class:`BTFCancelled`.
+    log : optional callable taking one line of text.
+    """
+    o = options or FitOptions()
+    o.validate()
+    name = btf.source or "BTF"
+    if btf.n_channels != 3:
+        raise BTFValueError(f"{name}: {btf.n_channels} channels ({', '.join(btf.channel_names)}); the Principled "
+                            "fit expects RGB (3 channels)")
+    if btf.pitch_mm is None:
+        raise BTFValueError(f"{name}: no texel pitch (ppmm is 0); the height map needs the texels' physical size")
+    t0 = time.perf_counter()
+    rows, gather, how = texel_plan(btf, path if path is not None else btf.source)
+    train, hold = choose_pairs(btf, int(o.pairs), int(o.holdout), o.seed)
+    if log:
+        log(f"fitting {rows.size} texels ({how}) over {train.size} (light, view) pairs, {hold.size} held out")
+    sheen, sheen_r, sheen_rec = _decide_sheen(btf, rows, train, hold, o, log)
+    theta, rtrain, rhold = _fit_rows(btf, rows, train, hold, o, sheen, sheen_r, progress, cancel, 0, rows.size)
+    t_fit = time.perf_counter() - t0
+    if cancel is not None and cancel():
+        raise BTFCancelled("fit cancelled")
+
+    H, W = btf.height, btf.width
+    th = theta[gather]
+    base = th[:, 0:3].reshape(H, W, 3)
+    normal = _Model.normal(th[:, 3:5]).reshape(H, W, 3)
+    texel_mm = (float(btf.pitch_mm), float(btf.pitch_mm))
+    height = integrate_normals(normal, texel_mm)
+    ao = ambient_occlusion(height, texel_mm, o.ao_radius_mm)
+    constants = {"ior": 1.5}
+    if sheen:
+        constants.update(sheen_roughness=float(sheen_r), sheen_tint=[1.0, 1.0, 1.0])
+    stats = {
+        "texels_fitted": int(rows.size), "texels": int(H * W), "plan": how,
+        "pairs": {"train": int(train.size), "holdout": int(hold.size), "of": int(btf.n_rows)},
+        "residual_space": f"log(value + {o.eps:g}) for the fit; value = ABRDF including cos(theta_light), 1/sr",
+        "train": rtrain.to_json(), "holdout": rhold.to_json(),
+        "sheen": sheen_rec or {"decision": "off"},
+        "options": asdict(o),
+        "timing_s": {"fit": round(t_fit, 3), "per_texel_ms": round(1e3 * t_fit / max(rows.size, 1), 4),
+                     "maps": round(time.perf_counter() - t0 - t_fit, 3)},
+    }
+    return FitResult(base, normal, th[:, 5].reshape(H, W), th[:, 6].reshape(H, W),
+                     th[:, 7].reshape(H, W) if sheen else None, height, ao, texel_mm, constants, stats)
