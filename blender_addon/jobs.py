@@ -102,6 +102,10 @@ class Job:
     def cancel(self):
         self._cancel.set()
 
+    @property
+    def cancel_requested(self) -> bool:
+        return self._cancel.is_set()
+
     def join(self, timeout: float | None = None) -> bool:
         """Wait for the worker; True when it has ended."""
         if self._thread is not None:

@@ -62,6 +62,10 @@ def finish(context, step, result, seconds: float) -> tuple[set, list]:
         lines = step.finish(context, result)
     except core("errors").BTFError as e:
         return {"CANCELLED"}, [({"ERROR"}, f"{step.label} failed: {e}")]
+    except Exception as e:  # a bug on the Blender side: a report for the user, the traceback for us
+        import traceback
+        traceback.print_exc()
+        return {"CANCELLED"}, [({"ERROR"}, f"{step.label} failed: {type(e).__name__}: {e}")]
     seconds += time.perf_counter() - t0
     record = result.to_json() if hasattr(result, "to_json") else {}
     record.update(lines=list(lines), seconds=round(float(seconds), 3))
@@ -91,7 +95,7 @@ class ModalDriver:
         self.job = job
 
     def tick(self, context, event_type: str) -> tuple[set, list]:
-        if event_type == "ESC" or (self.job.running and self.job._cancelled()):
+        if self.job.running and (event_type == "ESC" or self.job.cancel_requested):
             self.job.cancel()
             _set_status(context, None)
             return {"CANCELLED"}, [({"WARNING"}, f"{self.step.label} cancelled; nothing was written")]

@@ -38,28 +38,42 @@ def parse(argv):
     ap.add_argument("--descriptor", choices=("difference", "normals"), default="difference")
     ap.add_argument("--lamp-azimuth", type=float, default=90.0)
     ap.add_argument("--lamp-angle", type=float, default=30.0)
+    ap.add_argument("--fit", choices=("full", "preview"), default="full",
+                    help="texture-set fit: full (btf fit's defaults) or a quick preview fit")
     ap.add_argument("--no-render", action="store_true", help="stop after saving the .blend")
     ap.add_argument("--installed", action="store_true", help="use the installed extension, not the checkout")
     ap.add_argument("-o", "--output", required=True, help="output folder")
     return ap.parse_args(argv)
 
 
+EXTENSION = "bl_ext.user_default.btf_extrapolation"
+
+
 def load_addon(installed: bool):
+    """Register the add-on; returns the function that unregisters it again."""
+    import bpy  # noqa: F401  (first: it puts Blender's script modules, addon_utils among them, on sys.path)
     import addon_utils
     if installed:
-        name = "bl_ext.user_default.btf_extrapolation"
-        addon_utils.enable(name, default_set=True)
-        return sys.modules[name]
+        addon_utils.enable(EXTENSION, default_set=True)
+        return lambda: addon_utils.disable(EXTENSION, default_set=True)
     sys.path.insert(0, str(ROOT))
     import blender_addon
     blender_addon.register()
-    return blender_addon
+    return blender_addon.unregister
 
 
 def main(argv) -> int:
     a = parse(argv)
+    unload = load_addon(a.installed)
+    try:
+        return run(a)
+    finally:
+        # the bpy 4.2 module crashes at exit while an operator or panel class is still registered
+        unload()
+
+
+def run(a) -> int:
     import bpy
-    load_addon(a.installed)
     out = Path(a.output).resolve()
     out.mkdir(parents=True, exist_ok=True)
     s = bpy.context.scene.btf
@@ -67,6 +81,7 @@ def main(argv) -> int:
     for name in ("ws", "wc", "R", "theta", "descriptor"):
         setattr(s, name, getattr(a, name))
     s.lamp_azimuth, s.lamp_angle = a.lamp_azimuth, a.lamp_angle
+    s.fit_quality = a.fit.upper()
     ops = []
     if a.btf is None:
         s.example_material = a.material
