@@ -48,6 +48,11 @@ class ExtrapolationParams:
     search : "auto", "kdtree", "ivf" or "exact" (see :mod:`.search`).
     nprobe : lists scanned per query by the "ivf" search (default: its own).
     seed : seeds the search's k-means (results are reproducible).
+    blend : None (the paper: copy the nearest sample texel; the output is the sample plus an index
+        map) or K >= 1: combine the eigentexture rows of the K nearest, weighted by constraint
+        distance (:mod:`.blend`); the output then holds materialised eigentextures. K = 1 equals
+        plain copying bit for bit.
+    blend_bandwidth : the relative kernel width beta of :func:`.blend.blend_weights`.
     """
 
     ws: float = 1.0
@@ -58,6 +63,8 @@ class ExtrapolationParams:
     search: str = "auto"
     nprobe: int | None = None
     seed: int = 0
+    blend: int | None = None
+    blend_bandwidth: float = 1.0
 
     def validate(self) -> None:
         for name in ("ws", "wc"):
@@ -76,6 +83,10 @@ class ExtrapolationParams:
             raise BTFValueError(f"search {self.search!r}; expected one of {', '.join(METHODS)}")
         if self.nprobe is not None and self.nprobe < 1:
             raise BTFValueError(f"nprobe = {self.nprobe}; expected >= 1")
+        if self.blend is not None and (int(self.blend) != self.blend or self.blend < 1):
+            raise BTFValueError(f"blend K = {self.blend}; expected an integer >= 1 (or None: copy one texel)")
+        if not (np.isfinite(self.blend_bandwidth) and self.blend_bandwidth > 0):
+            raise BTFValueError(f"blend bandwidth {self.blend_bandwidth}; expected a finite value > 0")
 
 
 @dataclass
@@ -119,11 +130,14 @@ def check_compatible(btf, scans, params: ExtrapolationParams) -> None:
         shapes = [np.shape(im) for im in images]
         if len(shapes) != 4 or any(len(sh) != 3 or sh[2] < 3 or sh[:2] != shapes[0][:2] for sh in shapes):
             raise BTFValueError(f"scan images of shapes {shapes}; expected four (H, W, 3) images of one size")
-    con.sample_candidates(btf.width, btf.height, int(params.R))
+    n_cand = len(con.sample_candidates(btf.width, btf.height, int(params.R)))
+    if params.blend is not None and params.blend > n_cand:
+        raise BTFValueError(f"blend K = {params.blend} but only {n_cand} sample texels are candidates at R = "
+                            f"{params.R}; expected K <= {n_cand}")
 
 
 def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progress=None, cancel=None,
-                log=None, band_texels: int = BAND_TEXELS) -> Extrapolation:
+                log=None, band_texels: int = BAND_TEXELS, calibration=None) -> Extrapolation:
     """Extrapolate ``btf`` (the sample) to the whole sample seen by ``scans``.
 
     Parameters
@@ -137,6 +151,11 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     cancel : optional callable; when it returns True the run stops with :class:`BTFCancelled`.
     log : optional callable taking one line of text.
     band_texels : target texels per band (memory per band is about 600 bytes per texel at R = 1).
+    calibration : optional :class:`~.calibrate.Calibration` fitted on the overlap: the sample's images
+        are blurred by its ``blur_sigma`` before the constraint vectors are built, each scan gets its
+        own colour transform instead of the mean ratio of eq. 3-5, and, where its descriptor model is
+        "affine", the scans' raw descriptors are mapped to the sample's and standardised with the
+        sample's statistics. None: the paper's method, exactly.
     """
     p = params or ExtrapolationParams()
     p.validate()
@@ -162,6 +181,8 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     match = matching_lights(btf, scans.lamp_azimuths_deg, p.theta_deg)
     B = btf_images(btf, match)
     btf_means = np.mean([b.reshape(-1, 3).astype(np.float64).mean(axis=0) for b in B], axis=0)
+    if calibration is not None:
+        B = calibration.btf_images(B)
     timings["btf_images_s"] = time.perf_counter() - t0
     tick(0, f"BTF images: view {match.view}, lights {list(match.lights)}")
 
@@ -174,13 +195,28 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         tick(min(band, H - y0))
     scan_means = sums / (4.0 * H * W)
     f = colour_factors(btf_means, scan_means).astype(np.float32)
+    if calibration is None:
+        def colour(ims):
+            return [im * f for im in ims]
+
+        def raw_scan(ims):
+            return desc.raw_surface(ims, p.descriptor, scan_dirs)
+    else:
+        dcal = calibration.descriptors.get(p.descriptor)
+
+        def colour(ims):
+            return [calibration.colour.apply(k, im) for k, im in enumerate(ims)]
+
+        def raw_scan(ims):
+            raw = desc.raw_surface(ims, p.descriptor, scan_dirs)
+            return raw if dcal is None else dcal.apply(raw)
 
     # pass 2: descriptor statistics of the scans
     scan_dirs = desc.light_vectors(scans.lamp_azimuths_deg, scans.lamp_angle_deg)
     moments = desc.Moments(2)
     for y0 in range(0, H, band):
-        ims = [im * f for im in scans.rows(y0, min(H, y0 + band))]
-        moments.add(desc.raw_surface(ims, p.descriptor, scan_dirs))
+        ims = colour(scans.rows(y0, min(H, y0 + band)))
+        moments.add(raw_scan(ims))
         tick(min(band, H - y0))
     scan_stats = (moments.mean, moments.std)
     timings["scan_statistics_s"] = time.perf_counter() - t0
@@ -189,11 +225,17 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     raw_b = desc.raw_surface(B, p.descriptor, match.directions)
     mb = desc.Moments(2)
     mb.add(raw_b)
+    if calibration is not None and dcal is not None and dcal.model == "affine":
+        scan_stats = (mb.mean, mb.std)  # the scans' descriptors are in the sample's raw units now
     d_b = desc.standardise(raw_b, mb.mean, mb.std, name=f"{btf.source or 'BTF'}: {p.descriptor} descriptor")
     features_b = con.texel_features(B, d_b, p.ws, p.wc)
     candidates = con.sample_candidates(btf.width, btf.height, R)
     vectors_b = con.sample_vectors(features_b, R)
     index = NearestSearch(vectors_b, p.search, nprobe=p.nprobe, seed=p.seed)
+    K = None if p.blend is None else int(p.blend)
+    if K is not None:
+        from . import blend as bl
+        blended = [np.empty((H * W, fct.k), np.asarray(fct.SxV[:1]).dtype) for fct in btf.factors]
     timings["index_s"] = time.perf_counter() - t0
     tick(0, f"index: {index.method} over {vectors_b.shape[0]} sample vectors of {vectors_b.shape[1]} values")
 
@@ -206,21 +248,34 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         y1 = min(H, y0 + band)
         top, bottom = max(0, y0 - R), min(H, y1 + R)
         ts = time.perf_counter()
-        ims = [im * f for im in scans.rows(top, bottom)]
-        d_s = desc.standardise(desc.raw_surface(ims, p.descriptor, scan_dirs), *scan_stats,
-                               name=f"scans: {p.descriptor} descriptor")
+        ims = colour(scans.rows(top, bottom))
+        d_s = desc.standardise(raw_scan(ims), *scan_stats, name=f"scans: {p.descriptor} descriptor")
         feats = con.texel_features(ims, d_s, p.ws, p.wc)
         q = con.target_vectors(feats, R, y0, y1, halo=(top, H))
         t_vec += time.perf_counter() - ts
         ts = time.perf_counter()
-        idx, d2 = index.query(q)
+        if K is None:
+            idx, d2 = index.query(q)
+        else:
+            idx_k, d2_k = bl.knn_query(index, q, K)
+            idx, d2 = idx_k[:, 0], d2_k[:, 0]
+            wts = bl.blend_weights(d2_k, p.blend_bandwidth)
+            src = candidates[idx_k]
+            for fi, fct in enumerate(btf.factors):
+                blended[fi][y0 * W:y1 * W] = bl.blend_rows(fct.SxV, src, wts)
         t_search += time.perf_counter() - ts
         index_map[y0:y1] = candidates[idx].reshape(y1 - y0, W)
         distance[y0:y1] = np.sqrt(np.maximum(d2, 0)).reshape(y1 - y0, W)
         tick(y1 - y0)
     timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
 
-    out = btf.with_index_map(index_map.reshape(-1), W, H)
+    if K is None:
+        out = btf.with_index_map(index_map.reshape(-1), W, H)
+    else:
+        from dataclasses import replace
+        from ..model import Factor
+        out = replace(btf, factors=[Factor(fct.U, rows, fct.S) for fct, rows in zip(btf.factors, blended)],
+                      width=W, height=H, index_map=None, sample_width=None, sample_height=None, source=None)
     counts = np.zeros(btf.n_sample_texels, np.int64)
     for y0 in range(0, H, band):  # in bands: bincount would copy the whole map to int64
         counts += np.bincount(index_map[y0:y0 + band].reshape(-1), minlength=btf.n_sample_texels)
@@ -252,6 +307,14 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         "distinct_sample_texels_used": used,
         "timing_s": {k: round(v, 3) for k, v in timings.items()},
     }
+    if K is not None:
+        record["blend"] = {"K": K, "bandwidth": p.blend_bandwidth,
+                           "weights": "w_j = exp(-(d_j^2 / d_1^2 - 1) / bandwidth), normalised; d: constraint distance",
+                           "space": "the file's coefficient space (colour model "
+                                    f"{btf.colour_model}{', dynamic-range reduced' if btf.dynamic_range else ''})",
+                           "output": "materialised eigentextures (no index map); index map and distance: the nearest"}
+    if calibration is not None:
+        record["calibration"] = calibration.to_json()
     return Extrapolation(out, index_map, distance, record)
 
 
@@ -303,13 +366,20 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
     """Write the extrapolated BTF to ``output`` and, beside it, ``<stem>_index.png`` (the index map:
     16-bit RGB, R = sample column, G = sample row), ``<stem>_distance.exr`` (constraint distance)
     and ``<stem>.json`` (the record). Every file is written under a temporary name and renamed; a
-    cancel leaves none of them behind half-written. Returns the paths."""
+    cancel leaves none of them behind half-written. Returns the paths.
+
+    A blended result (``params.blend``) is written with its materialised eigentextures (any format;
+    the native one then has no ``index_map``); its index map image holds the nearest texel of each
+    blend, for inspection."""
     from .. import files
     from ..imageio import write_image_rows
     from ..util import atomic_output
     paths = side_paths(output)
     sw = result.btf.sample_width or result.btf.width
     sh = result.btf.sample_height or result.btf.height
+    if result.btf.index_map is None and "sample" in result.record:
+        # blended output (materialised eigentextures): the index map still points into the sample
+        sw, sh = (int(v) for v in result.record["sample"]["size_texels"])
     if max(sw, sh) > 65535:
         raise BTFValueError(f"sample of {sw} x {sh} texels: the 16-bit index map image holds at most 65535")
 

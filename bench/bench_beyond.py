@@ -1,0 +1,144 @@
+"""Beyond the paper, measured: every synthetic family through the whole pipeline from raw scans.
+
+For each material: ``btf synth`` (a Dome I sample of 128^2 texels, 256^2 for the woven cloth, cut
+from the scanned piece) and ``btf prepare`` of its four raw 300 dpi scans (both exactly as the paper
+study's data stage, whose cache this shares: ``--dir``), cropped to the 512^2 target; then
+
+* ``paper``: ``btf extrapolate`` with the paper's defaults (R = 1, w_s = 1, w_c = 10, differences);
+* ``auto``: ``btf extrapolate --auto`` (locate, calibrate, held-out parameters, extrapolate);
+* ``auto blend K``: ``btf extrapolate --auto --blend K``;
+
+each evaluated with ``btf_core.evaluate`` (1024 target texels x all 22,801 light-view pairs) as a
+ratio to the oracle's linear and log RMSE, with the wall time of each extrapolation (library calls,
+the same code as the command line; evaluation not included). Writes ``docs/beyond_table.md`` (and
+``beyond_results.json`` under --dir). Prints figures; never fails on a time.
+
+Usage: python bench/bench_beyond.py [--dir build/bench_beyond (the study's build/paper_study shares its data)] [--materials leather,...] [--blend 4]
+       [--texels 1024] [--table docs/beyond_table.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench" / "paper_study"))
+
+from btf_core.evaluate import evaluate  # noqa: E402
+from btf_core.extrapolate.autoparams import auto_extrapolate  # noqa: E402
+from btf_core.extrapolate.engine import ExtrapolationParams, extrapolate  # noqa: E402
+from btf_core.files import read  # noqa: E402
+from btf_core.prepare.pipeline import read_scanset  # noqa: E402
+from btf_core.synth.truth import load_truth  # noqa: E402
+from study import MATERIALS, make_data, sample_size  # noqa: E402
+
+GOAL = 1.25
+
+
+def run(folder: Path, blend: int, texels: int) -> dict:
+    btf, ss, truth = read(folder / "sample.btf"), read_scanset(folder / "prepared"), load_truth(folder)
+    u, v = truth.target_positions_mm(ss.record)
+    methods, times, records = {}, {}, {}
+    t0 = time.perf_counter()
+    methods["paper"] = extrapolate(btf, ss, ExtrapolationParams()).btf
+    times["paper"] = time.perf_counter() - t0
+    for name, K in (("auto", None), (f"auto blend {blend}", blend)):
+        t0 = time.perf_counter()
+        res = auto_extrapolate(btf, ss, blend=K)
+        times[name] = time.perf_counter() - t0
+        methods[name] = res.btf
+        a = res.record["auto"]
+        records[name] = {"chosen": a.get("chosen"), "held_out_log_rmse": a.get("held_out_log_rmse"),
+                         "paper_held_out_log_rmse": a.get("paper_defaults_held_out_log_rmse"),
+                         "fallback": a["fallback"], "timing_s": a["timing_s"],
+                         "location": {k: a["location"].get(k) for k in ("found", "score", "margin", "rotation_deg")},
+                         "calibration": None if "calibration" not in res.record else {
+                             "blur_sigma": res.record["calibration"]["blur"]["sigma_texels"],
+                             "colour_model": res.record["calibration"]["colour"]["model"],
+                             "colour_held_out_rmse": {m: r["held_out_rmse"] for m, r in
+                                                      res.record["calibration"]["colour"]["residuals"]["models"].items()},
+                             "descriptor_model": {k: d["model"] for k, d in
+                                                  res.record["calibration"]["descriptors"].items()}}}
+    t0 = time.perf_counter()
+    r = evaluate(btf, methods, truth, u, v, n_texels=texels)
+    return {"ratio_to_oracle": r["ratio_to_oracle"], "log_ratio_to_oracle": r["log_ratio_to_oracle"],
+            "oracle": r["oracle"], "methods": r["methods"], "time_s": times, "auto": records,
+            "evaluate_s": time.perf_counter() - t0, "sample_size": sample_size(folder.name)}
+
+
+def table(results: dict, blend: int) -> str:
+    names = ["paper", "auto", f"auto blend {blend}"]
+    lines = ["| material | oracle RMSE / log RMSE | " + " | ".join(f"{n}: ratio / log ratio" for n in names)
+             + " | time (s): " + " / ".join(names) + " |",
+             "|" + "---|" * (len(names) + 3)]
+    for mat, r in results.items():
+        def log_cell(x):
+            return f"**{x:.2f}**" if x <= GOAL else f"{x:.2f}"
+        cells = [f"{r['ratio_to_oracle'][n]:.2f} / {log_cell(r['log_ratio_to_oracle'][n])}" for n in names]
+        lines.append(f"| {mat} ({r['sample_size']}^2 sample) | {r['oracle']['rmse']:.4f} / "
+                     f"{r['oracle']['log_rmse']:.3f} | " + " | ".join(cells) + " | "
+                     + " / ".join(f"{r['time_s'][n]:.1f}" for n in names) + " |")
+    lines += ["", f"Log ratios at or below the goal ({GOAL}) in bold.", "",
+              "| material | found (NCC, turn) | blur (texels) | colour model (held-out RMSE; paper's ratio) | "
+              "descriptor calibration | auto: chosen (held-out log RMSE; paper's defaults) | auto blend: chosen |",
+              "|---|---|---|---|---|---|---|"]
+    for mat, r in results.items():
+        a, b = r["auto"]["auto"], r["auto"][f"auto blend {blend}"]
+        if a["fallback"]:
+            lines.append(f"| {mat} | not found | - | - | - | paper's defaults | paper's defaults |")
+            continue
+        c, loc, cal = a["chosen"], a["location"], a["calibration"]
+        cb = b["chosen"]
+        lines.append(
+            f"| {mat} | yes ({loc['score']:.2f}, {loc['rotation_deg']:.2f} deg) | {cal['blur_sigma']:g} | "
+            f"{cal['colour_model']} ({cal['colour_held_out_rmse'][cal['colour_model']]:.4f}; "
+            f"{cal['colour_held_out_rmse']['paper']:.4f}) | {cal['descriptor_model'][c['descriptor']]} | "
+            f"R {c['R']}, ws {c['ws']:g}, wc {c['wc']:g}, {c['descriptor']} ({a['held_out_log_rmse']:.4f}; "
+            f"{a['paper_held_out_log_rmse']:.4f}) | R {cb['R']}, ws {cb['ws']:g}, wc {cb['wc']:g}, "
+            f"{cb['descriptor']}, K {cb['blend']}, bandwidth {cb['blend_bandwidth']:g} |")
+    lines += ["", "| material | auto: locate / calibrate / choose / extrapolate (s) | auto blend: the same (s) |",
+              "|---|---|---|"]
+    for mat, r in results.items():
+        cells = [" / ".join(f"{r['auto'][n]['timing_s'].get(k, 0):.1f}"
+                            for k in ("locate_s", "calibrate_s", "choose_s", "extrapolate_s"))
+                 for n in ("auto", f"auto blend {blend}")]
+        lines.append(f"| {mat} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dir", default="build/bench_beyond")
+    ap.add_argument("--materials", default=",".join(MATERIALS))
+    ap.add_argument("--blend", type=int, default=4)
+    ap.add_argument("--texels", type=int, default=1024)
+    ap.add_argument("--table", default=str(ROOT / "docs" / "beyond_table.md"))
+    args = ap.parse_args()
+    base = Path(args.dir)
+    path = base / "beyond_results.json"
+    results = json.loads(path.read_text()) if path.exists() else {}
+    for m in args.materials.split(","):
+        t0 = time.perf_counter()
+        make_data(base / m, m)
+        t_data = time.perf_counter() - t0
+        results[m] = run(base / m, args.blend, args.texels)
+        results[m]["data_s"] = t_data
+        base.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=1))
+        r = results[m]
+        print(f"{m}: " + "; ".join(f"{n} {r['ratio_to_oracle'][n]:.2f} / log {r['log_ratio_to_oracle'][n]:.2f} "
+                                   f"({r['time_s'][n]:.1f} s)" for n in r["time_s"])
+              + f"  [data {t_data:.0f} s, evaluation {r['evaluate_s']:.0f} s]", flush=True)
+    results = {m: results[m] for m in MATERIALS if m in results}
+    text = table(results, args.blend)
+    Path(args.table).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
