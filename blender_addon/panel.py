@@ -109,7 +109,10 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         layout.use_property_split = True
         layout.use_property_decorate = False
         s = context.scene.btf
+        layout.prop(s, "auto")
+        layout.prop(s, "blend")
         col = layout.column(align=True)
+        col.active = not s.auto  # only the fallback when the parameters are chosen automatically
         for name in ("ws", "wc", "R", "theta", "descriptor"):
             col.prop(s, name)
         col = layout.column(align=True)

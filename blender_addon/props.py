@@ -46,6 +46,14 @@ class BTFSettings(bpy.types.PropertyGroup):
                                description="Where the prepared scans, the extrapolated BTF and the textures go "
                                            "(empty: a folder in the add-on's cache)")
     # ---- parameters
+    auto: BoolProperty(name="Automatic parameters", default=True,
+                       description="Find the sample in the scans, calibrate the scanner to the BTF on that overlap "
+                                   "and choose w_s, w_c, R and the descriptor by held-out retrieval (btf "
+                                   "extrapolate --auto). The values below are used where the sample is not found")
+    blend: IntProperty(name="Blend", default=0, min=0, max=16,
+                       description="Combine the coefficients of the K nearest sample texels instead of copying one "
+                                   "(0: copy, as the paper; 4 is a good start). The output then stores "
+                                   "eigentextures for every texel")
     ws: FloatProperty(name="w_s", default=1.0, min=0.0, soft_max=20.0,
                       description="Weight of the surface descriptors in the constraint vectors (paper: 1)")
     wc: FloatProperty(name="w_c", default=10.0, min=0.0, soft_max=50.0,

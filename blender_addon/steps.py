@@ -157,8 +157,9 @@ def _extrapolate_inputs(context):
     if not os.path.isfile(os.path.join(prepared, "scanset.json")):
         raise _error(f"prepared scans {prepared or '(none)'}: no scanset.json; run Prepare scans first")
     return {"btf": _file(s.btf_path, "sample BTF"), "scans": prepared,
-            "output": str(output_dir(context) / "full.btf"),
-            "params": {"ws": s.ws, "wc": s.wc, "R": s.R, "theta_deg": s.theta, "descriptor": s.descriptor}}
+            "output": str(output_dir(context) / "full.btf"), "auto": s.auto,
+            "params": {"ws": s.ws, "wc": s.wc, "R": s.R, "theta_deg": s.theta, "descriptor": s.descriptor,
+                       "blend": s.blend or None}}
 
 
 def _extrapolate_run(**kw):

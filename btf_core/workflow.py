@@ -260,11 +260,14 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                       lines=lines, seconds=time.perf_counter() - t0, data=data)
 
 
-def extrapolate(btf, scans, output, params=None, *, format: str | None = None, band_texels: int | None = None,
-                progress=None, cancel=None, log=None) -> StepResult:
+def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: str | None = None,
+                band_texels: int | None = None, progress=None, cancel=None, log=None) -> StepResult:
     """``btf extrapolate`` on files: the BTF of the whole sample from a sample BTF and a prepared scan set.
 
     params : :class:`~btf_core.extrapolate.engine.ExtrapolationParams` or a dict of its fields.
+    auto : ``btf extrapolate --auto``: locate the sample in the scans, calibrate on the overlap and choose
+        w_s, w_c, R and the descriptor by held-out retrieval (``params`` is the fallback when the sample
+        is not found; ``params.blend`` is kept).
     band_texels : target texels per band (memory and progress granularity; the engine's default if None).
     progress : reports the search and then the writing as one ``(done, total)`` sequence.
     """
@@ -287,7 +290,13 @@ def extrapolate(btf, scans, output, params=None, *, format: str | None = None, b
 
     with open_scanset(scans) as s:
         extra = {} if band_texels is None else {"band_texels": int(band_texels)}
-        result = run(sample, s, params, progress=part(0), cancel=cancel, log=log, **extra)
+        if auto:
+            from .extrapolate.autoparams import auto_extrapolate
+            result = auto_extrapolate(sample, s, params, blend=params.blend, progress=part(0), cancel=cancel,
+                                      log=log, **extra)
+            params = ExtrapolationParams(**result.record["auto"]["params"])
+        else:
+            result = run(sample, s, params, progress=part(0), cancel=cancel, log=log, **extra)
     t1 = time.perf_counter()
     paths = write_extrapolation(result, output, format=format, progress=part(0.8), cancel=cancel)
     r = result.record
@@ -300,6 +309,18 @@ def extrapolate(btf, scans, output, params=None, *, format: str | None = None, b
              f"wc = {params.wc:g}, {params.descriptor})",
              f"match distance median {figures['distance_median']:.3f}, p95 {figures['distance_p95']:.3f}; "
              f"{figures['distinct_sample_texels']} sample texels used"]
+    if auto:
+        a = r["auto"]
+        figures.update(auto_found=not a.get("fallback"), ws=params.ws, wc=params.wc, R=params.R,
+                       descriptor=params.descriptor)
+        if a.get("fallback"):
+            lines.append(f"auto: sample not found in the scans ({a['location'].get('reason')}); the parameters "
+                         "given were used")
+        else:
+            figures.update(held_out_log_rmse=a["held_out_log_rmse"],
+                           paper_held_out_log_rmse=a["paper_defaults_held_out_log_rmse"])
+            lines.append(f"auto: held-out log RMSE {a['held_out_log_rmse']:.4f} (paper's defaults "
+                         f"{a['paper_defaults_held_out_log_rmse']:.4f})")
     return StepResult(outputs={k: str(v) for k, v in paths.items()}, figures=figures, lines=lines,
                       seconds=time.perf_counter() - t0)
 

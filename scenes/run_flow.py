@@ -36,6 +36,8 @@ def parse(argv):
     ap.add_argument("-R", type=int, default=1)
     ap.add_argument("--theta", type=float, default=22.0)
     ap.add_argument("--descriptor", choices=("difference", "normals"), default="difference")
+    ap.add_argument("--auto", action="store_true", help="choose w_s, w_c, R and the descriptor automatically")
+    ap.add_argument("--blend", type=int, default=0, help="combine the K nearest sample texels (0: copy)")
     ap.add_argument("--lamp-azimuth", type=float, default=90.0)
     ap.add_argument("--lamp-angle", type=float, default=30.0)
     ap.add_argument("--fit", choices=("full", "preview"), default="full",
@@ -78,7 +80,7 @@ def run(a) -> int:
     out.mkdir(parents=True, exist_ok=True)
     s = bpy.context.scene.btf
     s.output_dir = str(out)
-    for name in ("ws", "wc", "R", "theta", "descriptor"):
+    for name in ("ws", "wc", "R", "theta", "descriptor", "auto", "blend"):
         setattr(s, name, getattr(a, name))
     s.lamp_azimuth, s.lamp_angle = a.lamp_azimuth, a.lamp_angle
     s.fit_quality = a.fit.upper()

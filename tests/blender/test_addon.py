@@ -38,7 +38,8 @@ def example(tmp_path_factory):
     return workflow.synth_example(tmp_path_factory.mktemp("capture") / "leather")
 
 
-def use_example(settings, example, out):
+def use_example(settings, example, out, auto=False):
+    settings.auto = auto  # the panel's default is True; most tests pin the parameters instead
     settings.btf_path = example.outputs["btf"]
     settings.scan_source = "FOLDER"
     settings.scans_dir = example.outputs["folder"]
@@ -183,6 +184,17 @@ def test_background_flow_prepare_and_extrapolate(addon, example, tmp_path):
     assert rec["params"]["R"] == 0 and rec["params"]["wc"] == pytest.approx(s.wc)
     r = steps.results(s)
     assert set(r) == {"prepare", "extrapolate"} and r["extrapolate"]["figures"]["output_bytes"] > 0
+
+
+def test_automatic_parameters_are_the_default_and_reported(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    assert s.auto  # the panel offers --auto by default
+    use_example(s, example, tmp_path, auto=True)
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"} and bpy.ops.btf.extrapolate() == {"FINISHED"}
+    rec = json.loads((tmp_path / "full.json").read_text())
+    r = steps.results(s)["extrapolate"]
+    assert "auto" in rec and r["figures"]["auto_found"]  # the sample was cut from the scanned piece
+    assert r["figures"]["R"] == rec["params"]["R"] and any(l.startswith("auto: held-out") for l in r["lines"])
 
 
 def test_make_example_fills_the_inputs(addon, tmp_path):
