@@ -2,7 +2,9 @@
 
 Makes the scans with btf synth (not timed), then times btf prepare: loading, registration,
 colour fit, crop, resampling and writing. Prints registration errors against the true transforms.
-Usage: python bench/bench_prepare.py [--material leather] [--fiducial] [--dir DIR]
+With --warp the scans get btf synth's non-rigid warp, prepare runs with --nonrigid, and the error
+includes the warp and the estimated flow. Usage:
+python bench/bench_prepare.py [--material leather] [--fiducial] [--warp] [--dir DIR]
 """
 
 from __future__ import annotations
@@ -19,14 +21,27 @@ import numpy as np
 
 
 def mapping_error(truth, rec, k):
-    T0, Tk = np.asarray(truth["scans"][0]["transform"]), np.asarray(truth["scans"][k]["transform"])
-    M = np.asarray(rec["registration"][k]["matrix"])
+    """RMS and max distance (px) between where the registration puts material points of scan k and
+    where they are: the truth's transforms and its warp (when the scans have one) against the
+    estimated matrix and non-rigid flow (from scanset.json), over 20 x 20 points 10 % inside the
+    sample."""
+    from btf_core.prepare.register import flow_at
+    from btf_core.synth.scanner import WarpField
+
+    def to_pixel(scan, u, v):
+        if scan.get("warp"):
+            du, dv = WarpField.from_json(scan["warp"]).displacement(u, v)
+            u, v = u + du, v + dv
+        return (np.asarray(scan["transform"]) @ np.stack([u, v, np.ones_like(u)]))[:2]
+
     w, h = truth["material"]["size_mm"]
     u, v = np.meshgrid(np.linspace(0.1 * w, 0.9 * w, 20), np.linspace(0.1 * h, 0.9 * h, 20))
-    pts = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    ref = (T0 @ pts)[:2]
-    ours = M @ np.vstack([ref, np.ones(ref.shape[1])])
-    d = np.sqrt(np.sum((ours - (Tk @ pts)[:2]) ** 2, axis=0))
+    u, v = u.ravel(), v.ravel()
+    ref = to_pixel(truth["scans"][0], u, v)
+    reg = rec["registration"][k]
+    q = ref + flow_at(reg, ref[0], ref[1]).T
+    ours = np.asarray(reg["matrix"]) @ np.vstack([q, np.ones(q.shape[1])])
+    d = np.sqrt(np.sum((ours - to_pixel(truth["scans"][k], u, v)) ** 2, axis=0))
     return float(np.sqrt(np.mean(d ** 2))), float(d.max())
 
 
@@ -65,7 +80,14 @@ def main():
     print(f"btf prepare end to end (load 4 TIFFs + colorchecker, register, fit, crop, resample, write): {t:.1f} s")
     for k in (1, 2, 3):
         rms, mx = mapping_error(truth, rec, k)
-        print(f"  scan {k}: affine registration error against the truth: RMS {rms:.3f} px, max {mx:.3f} px")
+        r = rec["registration"][k]
+        print(f"  scan {k}: registration error against the truth{' (warp and flow included)' if args.warp else ''}: "
+              f"RMS {rms:.3f} px, max {mx:.3f} px ({r['method']})")
+    lm = rec["quality"].get("nonrigid")
+    if lm:
+        print(f"  lamp model: {'accepted' if lm.get('accepted') else 'rejected'}"
+              + (f", ratio {lm['ratio']:.1f}, displacement {np.round(lm['displacement_px'], 2).tolist()} px"
+                 if "ratio" in lm else f" ({lm.get('reason')})"))
 
 
 if __name__ == "__main__":

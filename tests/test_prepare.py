@@ -61,6 +61,45 @@ def test_registration_matches_the_true_transforms(prepared):
         assert rec["registration"][k]["rotation_k"] == (4 - k) % 4  # np.rot90 by -k undoes k clockwise turns
 
 
+def _warped_mapping_error(truth, record, k, *, flow=True):
+    """As _true_mapping_error, with the truth's warp and (``flow``) the estimated flow from scanset.json."""
+    from btf_core.prepare.register import flow_at
+    from btf_core.synth.scanner import WarpField
+
+    def to_pixel(scan, u, v):
+        du, dv = WarpField.from_json(scan["warp"]).displacement(u, v)
+        return (np.asarray(scan["transform"]) @ np.stack([u + du, v + dv, np.ones_like(u)]))[:2]
+
+    u, v = np.meshgrid(np.linspace(3, 17, 8), np.linspace(3, 17, 8))
+    u, v = u.ravel(), v.ravel()
+    ref_px = to_pixel(truth["scans"][0], u, v)
+    reg = record["registration"][k]
+    q = ref_px + (flow_at(reg, ref_px[0], ref_px[1]).T if flow else 0.0)
+    ours = np.asarray(reg["matrix"]) @ np.vstack([q, np.ones(q.shape[1])])
+    return float(np.sqrt(np.mean(np.sum((ours - to_pixel(truth["scans"][k], u, v)) ** 2, axis=0))))
+
+
+def test_nonrigid_leather_follows_the_warp(tmp_path):
+    # Leather's chromaticity moves with the lamp; prepare --nonrigid finds that from the three
+    # turned scans and removes it, and the flows stored in scanset.json follow the warp.
+    synthesize("leather", tmp_path / "synth", SynthOptions(**OPTS, warp=True, seed=5), log=lambda *a: None)
+    s = tmp_path / "synth"
+    run("prepare", *(s / n for n in SCAN_NAMES), "--btf", s / "sample.btf", "--colorchecker", s / "colorchecker.tif",
+        "--nonrigid", "-o", tmp_path / "prepared")
+    truth = json.loads((s / "truth.json").read_text())
+    rec = json.loads((tmp_path / "prepared" / "scanset.json").read_text())
+    assert rec["quality"]["nonrigid"]["accepted"], rec["quality"]["nonrigid"]
+    errs = [_warped_mapping_error(truth, rec, k) for k in (1, 2, 3)]
+    affine = [_warped_mapping_error(truth, rec, k, flow=False) for k in (1, 2, 3)]
+    for k in (1, 2, 3):
+        assert rec["registration"][k]["method"].endswith("+flow")
+    # These scans are point-sampled (supersample 1), which costs the flow precision: measured
+    # 0.33-0.70 px here against 0.8-1.4 px for the affine alone (0.14-0.41 px on the anti-aliased
+    # scans of test_register.py).
+    assert max(errs) < 0.8, (errs, affine)
+    assert np.mean(errs) < 0.6 * np.mean(affine), (errs, affine)
+
+
 def test_colour_fit_recovers_the_scanner_response(prepared):
     _, synth, out = prepared
     truth = json.loads((synth / "truth.json").read_text())

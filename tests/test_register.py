@@ -15,8 +15,8 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 from btf_core.errors import BTFCancelled, BTFValueError
-from btf_core.prepare.register import (Registration, detect_fiducial, find_rotation, register, rotation_matrix,
-                                       warp)
+from btf_core.prepare.register import (Registration, detect_fiducial, find_rotation, flow_at, refine_flows, register,
+                                       rotation_matrix, warp)
 from btf_core.synth.materials import make_material
 from btf_core.synth.scanner import LABEL_CARRIER, Fiducial, ScannerModel, Warp, scan
 
@@ -59,12 +59,17 @@ def wallpaper_fid_warp():
 
 @pytest.fixture(scope="module")
 def wallpaper_warp():
-    return _scans("wallpaper", (0, 2, 3), warped=True)
+    return _scans("wallpaper", (0, 1, 2, 3), warped=True)
 
 
 @pytest.fixture(scope="module")
 def leather_warp():
-    return _scans("leather", (0, 2), warped=True)
+    return _scans("leather", (0, 1, 2, 3), warped=True)
+
+
+@pytest.fixture(scope="module")
+def leather_fid_warp():
+    return _scans("leather", (0, 1, 2, 3), fiducial=True, warped=True)
 
 
 def _grid(s0):
@@ -216,6 +221,75 @@ def test_nonrigid_flow_rejected_when_chromaticity_moves_with_the_light(leather_w
                                                       reg.details["elapsed_s"])
     assert reg.flow is None and reg.details["flow"].startswith("rejected")
     assert err < 2.0
+
+
+def _series(scans, nonrigid=True):
+    return [register(scans[0].image, scans[k].image, nonrigid=nonrigid, max_residual_px=5.0) for k in (1, 2, 3)]
+
+
+@pytest.mark.parametrize("fixture", ["leather_warp", "leather_fid_warp"])
+def test_refine_flows_removes_the_lamp_displacement_of_the_chromaticity(fixture, request):
+    # The pairwise chromaticity flow follows the lamp on leather (about 1.2 px off); the series
+    # shows the displacement turning with the lamp, and the refitted flows follow the warp.
+    scans = request.getfixturevalue(fixture)
+    pairwise = _series(scans)
+    refined = refine_flows(scans[0].image, [scans[k].image for k in (1, 2, 3)], pairwise)
+    model = refined[0].details["lamp_model"]
+    assert model["accepted"] and model["ratio"] > 3.0, model
+    errs, affine = [], []
+    for k, reg, old in zip((1, 2, 3), refined, pairwise):
+        err, worst = mapping_error(scans[0], scans[k], reg, with_warp=True)
+        rigid = Registration(reg.rotation_k, reg.mirrored, reg.matrix, None, "", 0.0, 0.0)
+        errs.append(err)
+        affine.append(mapping_error(scans[0], scans[k], rigid, with_warp=True)[0])
+        MEASURED[f"warp + lamp-corrected flow, {fixture} k={k}"] = (err, worst, reg.residual_px, reg.correlation,
+                                                                     float("nan"))
+        MEASURED[f"warp + pairwise flow, {fixture} k={k}"] = (
+            mapping_error(scans[0], scans[k], old, with_warp=True)[0], float("nan"), old.residual_px,
+            old.correlation, float("nan"))
+        assert reg.method.endswith("+flow") and np.array_equal(reg.matrix, old.matrix)
+        assert err < 0.5, f"{fixture} k={k}: RMS {err:.3f} px (affine only {affine[-1]:.3f})"
+        assert np.isfinite(reg.residual_px) and reg.correlation > 0.6
+        if fixture == "leather_fid_warp":
+            assert np.all(reg.flow[detect_fiducial(scans[0].image)] == 0)
+    assert np.mean(errs) < 0.5 * np.mean(affine)
+
+
+def test_refine_flows_keeps_unbiased_flows(wallpaper_warp):
+    # Wallpaper's chromaticity is its print: the offsets show no lamp structure and the
+    # pairwise flows (already within 0.25 px) come back unchanged.
+    pairwise = _series(wallpaper_warp)
+    refined = refine_flows(wallpaper_warp[0].image, [wallpaper_warp[k].image for k in (1, 2, 3)], pairwise)
+    model = refined[0].details["lamp_model"]
+    assert not model["accepted"] and model["ratio"] < 3.0, model
+    for old, new in zip(pairwise, refined):
+        assert new.flow is old.flow and np.array_equal(new.matrix, old.matrix) and new.method == old.method
+
+
+def test_refine_flows_bad_inputs(leather_warp):
+    s = leather_warp
+    regs = _series(s, nonrigid=False)[:2]
+    with pytest.raises(BTFValueError, match="2 registrations"):
+        refine_flows(s[0].image, [s[1].image, s[2].image, s[3].image], regs)
+    with pytest.raises(BTFValueError, match="colour"):
+        refine_flows(s[0].image.mean(axis=2), [s[1].image, s[2].image], regs)
+    with pytest.raises(BTFValueError, match="Registration"):
+        refine_flows(s[0].image, [s[1].image, s[2].image], [regs[0], "x"])
+
+
+def test_flow_json_samples_reproduce_the_flow(wallpaper_warp):
+    reg = register(wallpaper_warp[0].image, wallpaper_warp[2].image, nonrigid=True)
+    doc = json.loads(json.dumps(reg.to_json()))
+    h, w = reg.flow.shape[:2]
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(0, w - 1, 200), rng.uniform(0, h - 1, 200)
+    true = np.stack([map_coordinates(reg.flow[..., c], [y, x], order=1) for c in (0, 1)], axis=-1)
+    assert np.abs(flow_at(doc, x, y) - true).max() < 0.1  # measured 0.06 (the magnitude clip bends it)
+    assert np.abs(true).max() > 0.2  # a flow that could be told from zero
+    rigid = register(wallpaper_warp[0].image, wallpaper_warp[2].image, max_residual_px=5.0).to_json()
+    assert np.array_equal(flow_at(rigid, x, y), np.zeros((200, 2)))
+    with pytest.raises(BTFValueError, match="shape"):
+        flow_at(doc, x, y[:5])
 
 
 # ----------------------------------------------------------------------------------------------

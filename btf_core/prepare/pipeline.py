@@ -205,11 +205,31 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     for i in range(1, 4):
         step(i, total, f"registering {names[i]}")
         try:
-            reg = register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror)
+            # With a non-rigid warp the affine alone leaves pixels of local misfit: the residual is
+            # checked once the flows are final (below), not on the affine.
+            reg = register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror,
+                                    max_residual_px=float("inf") if nonrigid else None)
         except BTFError as e:
             raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {e}") from None
         regs.append(reg)
-        w, v = register.warp(lin[i], reg, ref.shape[:2])
+    if nonrigid:
+        # The flows of the three turned scans together tell whether the chromaticity moves with the
+        # lamp (leather-like materials); only then are they refitted with that displacement removed.
+        try:
+            regs[1:] = register.refine_flows(ref, lin[1:], regs[1:], cancel=cancel)
+        except BTFCancelled:
+            raise
+        except BTFError as e:
+            raise BTFValueError(f"non-rigid refinement of {', '.join(names[1:])} onto {names[0]} failed: {e}") from None
+        for i in range(1, 4):
+            r = regs[i]
+            limit = register.MAX_RESIDUAL_PX if r.method.startswith("fiducial") else register.MAX_RESIDUAL_GRADIENT_PX
+            if not r.residual_px <= limit:
+                raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: alignment residual "
+                                    f"{r.residual_px:.3f} px (max {limit:g}) with the non-rigid flow, correlation "
+                                    f"{r.correlation:.3f}, method {r.method}; {r.details.get('flow', '')}")
+    for i in range(1, 4):
+        w, v = register.warp(lin[i], regs[i], ref.shape[:2])
         warped.append(w)
         valid.append(v)
 
@@ -259,7 +279,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         "colour": colour_rec,
         "quality": {"photometric_consistency": cons,
                     "worst_residual_px": max(r.residual_px for r in regs[1:]),
-                    "worst_correlation": min(r.correlation for r in regs[1:])},
+                    "worst_correlation": min(r.correlation for r in regs[1:]),
+                    "nonrigid": (regs[1].details.get("lamp_model") if nonrigid else None)},
     }
     step(8, total, None)
     return ScanSet(images, az, float(lamp_angle_deg), float(pitch_mm), record)

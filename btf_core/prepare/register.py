@@ -20,12 +20,17 @@ gradient magnitude of the chromaticity as well and the feature that matches bett
 (4) optionally a smooth non-rigid residual, fitted on **chromaticity** (never luminance: shading
 would be read as motion) and cross-checked on gradient magnitude; (5) quality figures, a
 :class:`~btf_core.errors.BTFValueError` naming them when they say the result cannot be trusted.
+For a series of turned scans, :func:`refine_flows` then tests whether the chromaticity pattern
+itself moves with the lamp (highlights and coloured shadows rather than albedo: leather) and, if
+so, refits the flows with that displacement as a separate unknown, the sample's outline fixing
+their level.
 
 Measured on the synthetic scanner (:mod:`btf_core.synth.scanner`, 150-200 dpi, 20-22 mm samples;
 RMS over the material of the mapping error against the known transforms): 0.01-0.04 px with the
 carrier, 0.02-0.07 px without it (leather, wallpaper, wood; 0.1-0.3 px when the scan is rendered
-without anti-aliasing), 0.15-0.25 px with the default 0.2 mm warp and the flow on wallpaper; on
-leather the flow is rejected (its chromaticity moves with the light) and the warp stays, ~1 px.
+without anti-aliasing), 0.15-0.25 px with the default 0.2 mm warp and the flow on wallpaper and
+cloth. On leather the pairwise chromaticity flow follows the lamp (1.2-1.7 px off, worse than the
+affine alone); with :func:`refine_flows` it is 0.14-0.41 px (0.4-1.2 px with the affine only).
 A 2688 x 2688 scan (50 mm at 1200 dpi) registers in about 5 s without the carrier (0.06-0.09 px;
 1.8 s and 0.3 px with ``max_ecc_side=1400``) and in about 2 s with it (0.01-0.02 px), on two cores.
 
@@ -56,9 +61,9 @@ from scipy import ndimage
 
 from ..errors import BTFCancelled, BTFValueError
 
-__all__ = ["Registration", "find_rotation", "register", "warp", "detect_fiducial", "rotation_matrix",
-           "MIN_CORRELATION", "MAX_RESIDUAL_PX",
-           "MAX_RESIDUAL_GRADIENT_PX"]
+__all__ = ["Registration", "find_rotation", "register", "refine_flows", "warp", "detect_fiducial",
+           "rotation_matrix", "flow_at", "MIN_CORRELATION", "MAX_RESIDUAL_PX", "MAX_RESIDUAL_GRADIENT_PX",
+           "LAMP_MODEL_RATIO"]
 
 #: Default lowest acceptable :attr:`Registration.correlation`. Scans of the same sample measured
 #: 0.78-1.0 on the synthetic families, different samples of one family and size -0.2-0.34.
@@ -88,6 +93,8 @@ _FIDUCIAL_DETECT_SIDE = 640
 _FIDUCIAL_MIN_CELLS = 12
 # Longest side at which the non-rigid flow is fitted: it is smooth, so a coarse level suffices.
 _FLOW_SIDE = 600
+# Samples per side of the flow stored by Registration.to_json.
+_FLOW_SAMPLES = 33
 # Longest side of the level on which Registration.correlation is measured.
 _CORRELATION_SIDE = 200
 # Membrane penalty of the flow grid, relative to the data term.
@@ -96,6 +103,25 @@ _FLOW_LAMBDA = 0.1
 #: pixels (measured at 150-200 dpi: 0.2-1.03 px on cloth and wallpaper, 2.0-3.0 px on leather,
 #: whose chromaticity moves with the light; scale it with the resolution).
 MAX_FLOW_DISAGREEMENT_PX = 1.5
+# The lamp model of refine_flows, in pixels of the flow's level: the chromaticity term starts this
+# far inside the sample's outline (blur, gradient and Sobel reach about 4 px: the outline's own
+# chromaticity step must stay out of it; 4 px left the leather 0.5-0.65 px off, 6 px 0.18-0.34 px),
+# and the outline band reaches this far outside and inside it.
+_LAMP_INTERIOR_MARGIN = 6
+_LAMP_BAND_OUT = 4
+_LAMP_BAND_IN = 3
+#: Smallest ratio of the lamp-structured part of the chromaticity offsets to the rest that makes
+#: refine_flows accept the lamp model (measured at 150 dpi: leather 10; wallpaper, wood, cloth,
+#: fibre 0.9-1.7).
+LAMP_MODEL_RATIO = 3.0
+# ... and the smallest structured offset, RMS pixels of the flow's level (unbiased materials'
+# offsets were 0.06-0.16 px).
+_LAMP_MIN_DISPLACEMENT = 0.25
+# Gauss-Newton iterations of the lamp model (it stops earlier when the step is below 0.002 px).
+_LAMP_ITERATIONS = 12
+# Membrane penalty of the lamp model's grid, relative to the data term (as _FLOW_LAMBDA: 0.01 and
+# 0.001 left the 150 dpi leather 0.3-1.3 px and 0.4-1.7 px off, against 0.14-0.41 px).
+_LAMP_LAMBDA = 0.1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -161,8 +187,21 @@ class Registration:
         flow = None
         if self.flow is not None:
             mag = np.hypot(self.flow[..., 0], self.flow[..., 1])
+            h, w = self.flow.shape[:2]
+            # The flow is smooth (bilinear between nodes 8 % of the side apart): 33 x 33 samples,
+            # interpolated bilinearly by flow_at, reproduce it to a few hundredths of a pixel (0.06 px
+            # at most measured on a 154 px scan, where the magnitude limit bends it).
+            xs = np.linspace(0, w - 1, min(w, _FLOW_SAMPLES))
+            ys = np.linspace(0, h - 1, min(h, _FLOW_SAMPLES))
+            gx, gy = np.meshgrid(xs.astype(np.float32), ys.astype(np.float32))
+            dx = cv2.remap(np.ascontiguousarray(self.flow[..., 0]), gx, gy, cv2.INTER_LINEAR)
+            dy = cv2.remap(np.ascontiguousarray(self.flow[..., 1]), gx, gy, cv2.INTER_LINEAR)
             flow = {"shape": list(self.flow.shape), "max_px": float(mag.max()),
-                    "rms_px": float(np.sqrt(np.mean(mag ** 2)))}
+                    "rms_px": float(np.sqrt(np.mean(mag ** 2))),
+                    "samples": {"x": np.round(xs, 3).tolist(), "y": np.round(ys, 3).tolist(),
+                                "dx": np.round(dx, 4).tolist(), "dy": np.round(dy, 4).tolist(),
+                                "meaning": "flow (dx, dy) at reference pixels x (columns) and y (rows); "
+                                           "bilinear between samples"}}
         return {"rotation_k": int(self.rotation_k), "mirrored": bool(self.mirrored),
                 "matrix": np.asarray(self.matrix, dtype=float).tolist(),
                 "matrix_meaning": "reference pixel (x, y, 1) [+ flow] -> pixel of the original scan; "
@@ -181,6 +220,52 @@ def _plain(x):
     if isinstance(x, (np.floating, np.integer, np.bool_)):
         return x.item()
     return x
+
+
+def flow_at(doc: dict, x, y) -> np.ndarray:
+    """The non-rigid flow of a :meth:`Registration.to_json` document at reference pixels.
+
+    Parameters
+    ----------
+    doc : dict
+        ``Registration.to_json()`` (e.g. an entry of ``scanset.json``'s ``registration``).
+    x, y : array_like
+        Reference pixel positions (column, row), any matching shapes.
+
+    Returns
+    -------
+    (..., 2) float64 ndarray
+        ``(dx, dy)`` in reference pixels, bilinear between the stored samples (constant beyond
+        them); zeros when the registration has no flow.
+
+    Examples
+    --------
+    >>> f = np.zeros((20, 30, 2), np.float32); f[..., 0] = np.arange(30) / 10
+    >>> doc = Registration(0, False, np.eye(2, 3), f, "x+flow", 0.0, 1.0).to_json()
+    >>> flow_at(doc, [14.5], [3.0]).round(3).tolist()
+    [[1.45, 0.0]]
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.shape != y.shape:
+        raise BTFValueError(f"flow_at: x of shape {x.shape} and y of shape {y.shape}; expected the same shape")
+    flow = doc.get("flow") if isinstance(doc, dict) else None
+    if flow is None:
+        return np.zeros(x.shape + (2,))
+    try:
+        smp = flow["samples"]
+        xs, ys = np.asarray(smp["x"], float), np.asarray(smp["y"], float)
+        grids = [np.asarray(smp[c], float) for c in ("dx", "dy")]
+    except (KeyError, TypeError, ValueError) as e:
+        raise BTFValueError(f"flow_at: the registration's flow has no readable samples ({e}); expected "
+                            f"Registration.to_json() output") from None
+    if any(g.shape != (ys.size, xs.size) for g in grids):
+        raise BTFValueError(f"flow_at: flow samples of shape {grids[0].shape}; expected ({ys.size}, {xs.size})")
+    # Fractional sample indices (the samples are evenly spaced), clamped to the sampled area.
+    fx = np.clip(np.interp(x, xs, np.arange(xs.size)), 0, xs.size - 1)
+    fy = np.clip(np.interp(y, ys, np.arange(ys.size)), 0, ys.size - 1)
+    return np.stack([ndimage.map_coordinates(g, [fy.ravel(), fx.ravel()], order=1, mode="nearest").reshape(x.shape)
+                     for g in grids], axis=-1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -767,17 +852,42 @@ def _grid_flow(ref_ch, wrp_ch, region, spacing, lam, iterations=8):
     -------
     (h, w, 2) float32 flow, and the number of iterations run.
     """
-    h, w, nch = ref_ch.shape
+    flow, _, it = _grid_flow_terms([(ref_ch, wrp_ch, region, False)], spacing, lam, iterations)
+    return flow, it
+
+
+def _grid_flow_terms(terms, spacing, lam, iterations=8):
+    """:func:`_grid_flow` with several data terms and an optional uniform offset.
+
+    Each term ``(ref, wrp, region, offset)`` asks for ``ref(p) ~ wrp(p + f(p) [+ b])`` over its
+    region ((h, w, C) float32 images, (h, w) bool); where ``offset`` is True the term also sees
+    ``b``, one 2-vector shared by those terms and fitted with the grid. Each term is normalised
+    by its residuals' robust scale and its pixel count, so terms of different units and sizes
+    weigh alike. Returns the (h, w, 2) float32 flow, ``b`` (zeros when no term has an offset),
+    and the number of iterations run.
+    """
+    h, w = terms[0][0].shape[:2]
+    union = np.zeros((h, w), bool)
+    for t in terms:
+        union |= t[2]
     nx = max(2, int(math.ceil((w - 1) / spacing)) + 1)
     ny = max(2, int(math.ceil((h - 1) / spacing)) + 1)
     sx, sy = (w - 1) / (nx - 1), (h - 1) / (ny - 1)
     n = nx * ny
-    ys, xs = np.nonzero(region)
-    gx, gy = xs / sx, ys / sy
-    ix, iy = np.minimum(gx.astype(np.int64), nx - 2), np.minimum(gy.astype(np.int64), ny - 2)
-    fx, fy = gx - ix, gy - iy
-    nodes = np.stack([iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], 1)
-    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    use_b = any(t[3] for t in terms)
+    nb = 2 if use_b else 0
+    size = 2 * n + nb
+
+    def bilinear(region):
+        ys, xs = np.nonzero(region)
+        gx, gy = xs / sx, ys / sy
+        ix, iy = np.minimum(gx.astype(np.int64), nx - 2), np.minimum(gy.astype(np.int64), ny - 2)
+        fx, fy = gx - ix, gy - iy
+        nodes = np.stack([iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], 1)
+        wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+        return ys, xs, nodes, wts
+
+    geo = [bilinear(t[2]) for t in terms]
     # Membrane penalty: the graph Laplacian of the node grid.
     idx = np.arange(n).reshape(ny, nx)
     lap = np.zeros((n, n))
@@ -787,57 +897,75 @@ def _grid_flow(ref_ch, wrp_ch, region, spacing, lam, iterations=8):
         np.add.at(lap, (b, b), 1.0)
         np.add.at(lap, (a, b), -1.0)
         np.add.at(lap, (b, a), -1.0)
-    big_lap = np.kron(np.eye(2), lap)
-    p = np.zeros(2 * n)
+    big_lap = np.zeros((size, size))
+    big_lap[:2 * n, :2 * n] = np.kron(np.eye(2), lap)
+    p = np.zeros(size)
     xg, yg = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     node_x, node_y = xg / np.float32(sx), yg / np.float32(sy)
+
+    def dense(q):
+        grid = [np.ascontiguousarray(q[i * n:(i + 1) * n].reshape(ny, nx).astype(np.float32)) for i in (0, 1)]
+        return np.stack([cv2.remap(g, node_x, node_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                         for g in grid], axis=-1)
+
     it = 0
     for it in range(1, iterations + 1):
-        fxv = (wts * p[:n][nodes]).sum(1)
-        fyv = (wts * p[n:][nodes]).sum(1)
-        mx, my = xg.copy(), yg.copy()
-        mx[ys, xs] += fxv.astype(np.float32)
-        my[ys, xs] += fyv.astype(np.float32)
-        gxx = np.zeros(len(xs))
-        gxy = np.zeros(len(xs))
-        gyy = np.zeros(len(xs))
-        bx = np.zeros(len(xs))
-        by = np.zeros(len(xs))
-        for c in range(nch):
-            wc = cv2.remap(np.ascontiguousarray(wrp_ch[..., c]), mx, my, cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-            dx = cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
-            dy = cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
-            r = wc[ys, xs].astype(np.float64) - ref_ch[ys, xs, c]
-            scale = 1.4826 * float(np.median(np.abs(r))) + 1e-9
-            rw = 1.0 / (1.0 + (r / (3.0 * scale)) ** 2)
-            gxx += rw * dx * dx
-            gxy += rw * dx * dy
-            gyy += rw * dy * dy
-            bx += rw * dx * r
-            by += rw * dy * r
-        hess = np.zeros((2 * n, 2 * n))
-        grad = np.zeros(2 * n)
-        for a in range(4):
-            grad[:n] += np.bincount(nodes[:, a], wts[:, a] * bx, minlength=n)
-            grad[n:] += np.bincount(nodes[:, a], wts[:, a] * by, minlength=n)
-            for b in range(4):
-                pair = nodes[:, a] * n + nodes[:, b]
-                ww = wts[:, a] * wts[:, b]
-                hess[:n, :n] += np.bincount(pair, ww * gxx, minlength=n * n).reshape(n, n)
-                hess[:n, n:] += np.bincount(pair, ww * gxy, minlength=n * n).reshape(n, n)
-                hess[n:, n:] += np.bincount(pair, ww * gyy, minlength=n * n).reshape(n, n)
-        hess[n:, :n] = hess[:n, n:].T
-        s = float(np.mean(np.diag(hess))) + 1e-12
-        a_mat = hess + lam * s * big_lap + 1e-4 * s * np.eye(2 * n)
+        f = dense(p)
+        hess = np.zeros((size, size))
+        grad = np.zeros(size)
+        for (ref_ch, wrp_ch, _, offset), (ys, xs, nodes, wts) in zip(terms, geo):
+            if len(xs) == 0:
+                continue
+            bx, by = (float(p[2 * n]), float(p[2 * n + 1])) if offset else (0.0, 0.0)
+            mx, my = xg + f[..., 0] + np.float32(bx), yg + f[..., 1] + np.float32(by)
+            m = len(xs)
+            gxx, gxy, gyy, rx, ry = (np.zeros(m) for _ in range(5))
+            scales = []
+            for c in range(ref_ch.shape[2]):
+                wc = cv2.remap(np.ascontiguousarray(wrp_ch[..., c]), mx, my, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+                dx = cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+                dy = cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+                r = wc[ys, xs].astype(np.float64) - ref_ch[ys, xs, c]
+                scale = 1.4826 * float(np.median(np.abs(r))) + 1e-9
+                scales.append(scale)
+                rw = 1.0 / (1.0 + (r / (3.0 * scale)) ** 2)
+                gxx += rw * dx * dx
+                gxy += rw * dx * dy
+                gyy += rw * dy * dy
+                rx += rw * dx * r
+                ry += rw * dy * r
+            # One factor per term (a single term's cancels against the relative penalty below).
+            norm = 1.0 / (m * float(np.mean(scales)) ** 2)
+            gxx, gxy, gyy, rx, ry = (a * norm for a in (gxx, gxy, gyy, rx, ry))
+            for a in range(4):
+                grad[:n] += np.bincount(nodes[:, a], wts[:, a] * rx, minlength=n)
+                grad[n:2 * n] += np.bincount(nodes[:, a], wts[:, a] * ry, minlength=n)
+                for b in range(4):
+                    pair = nodes[:, a] * n + nodes[:, b]
+                    ww = wts[:, a] * wts[:, b]
+                    hess[:n, :n] += np.bincount(pair, ww * gxx, minlength=n * n).reshape(n, n)
+                    hess[:n, n:2 * n] += np.bincount(pair, ww * gxy, minlength=n * n).reshape(n, n)
+                    hess[n:2 * n, n:2 * n] += np.bincount(pair, ww * gyy, minlength=n * n).reshape(n, n)
+            if offset:
+                o = 2 * n
+                for a in range(4):
+                    for col, (ax, ay) in enumerate(((gxx, gxy), (gxy, gyy))):
+                        hess[:n, o + col] += np.bincount(nodes[:, a], wts[:, a] * ax, minlength=n)
+                        hess[n:2 * n, o + col] += np.bincount(nodes[:, a], wts[:, a] * ay, minlength=n)
+                hess[o:, o:] += [[gxx.sum(), gxy.sum()], [gxy.sum(), gyy.sum()]]
+                grad[o:] += [rx.sum(), ry.sum()]
+        hess[n:2 * n, :n] = hess[:n, n:2 * n].T
+        if use_b:
+            hess[2 * n:, :2 * n] = hess[:2 * n, 2 * n:].T
+        s = float(np.mean(np.diag(hess)[:2 * n])) + 1e-12
+        a_mat = hess + lam * s * big_lap + 1e-4 * s * np.eye(size)
         delta = np.linalg.solve(a_mat, -(grad + lam * s * (big_lap @ p)))
         p += delta
         if float(np.abs(delta).max()) < 2e-3:
             break
-    grid = [np.ascontiguousarray(p[i * n:(i + 1) * n].reshape(ny, nx).astype(np.float32)) for i in (0, 1)]
-    flow = np.stack([cv2.remap(g, node_x, node_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                     for g in grid], axis=-1)
-    return flow, it
+    b = p[2 * n:].copy() if use_b else np.zeros(2)
+    return dense(p), b, it
 
 
 def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None):
@@ -881,6 +1009,221 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
         f[clip] *= (max_flow_px / mag[clip])[:, None]
     return f.astype(np.float32), {"flow_level_factor": factor, "flow_iterations": [it_c, it_g],
                                   "flow_disagreement_px": disagree, "flow_clipped_fraction": float(clip.mean())}
+
+
+def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, max_side=None):
+    """Smooth residual ``f`` as :func:`_flow_field`, with the lamp's displacement of the
+    chromaticity pattern as a separate unknown ``b``: ``C_ref(p) ~ C_warped(p + f(p) + b)`` over
+    the sample's interior, ``G_ref(p) ~ G_warped(p + f(p))`` (grey gradient magnitude) on a band
+    along its outline.
+
+    Where the material's chromaticity is shaped by highlights and shadows rather than by its albedo
+    (the synthetic leather: its hue varies over centimetres only), a chromaticity flow follows the
+    lamp: measured on leather at 150 dpi, the flow between two scans was off by a uniform
+    0.9-1.7 px (spatial spread 0.1-0.35 px) along the difference of their lamp directions. The
+    outline against the lid (or the carrier's plain strip) does not move with the lamp; it fixes
+    the flow's level while the interior's chromaticity gives its shape. The chromaticity term
+    starts a few pixels inside the outline, which has a chromaticity step of its own.
+
+    Returns
+    -------
+    flow : (H, W, 2) float32 or None
+        None when the scan shows no closed outline (then there is nothing to anchor on).
+    b : (2,) float64
+        The chromaticity's apparent displacement, reference pixels.
+    info : dict
+    """
+    lam = _LAMP_LAMBDA if lam is None else lam
+    max_side = _FLOW_SIDE if max_side is None else max_side
+    h, w = ref.shape[:2]
+    factor = max(1.0, max(h, w) / max_side)
+    size = _level_size(ref.shape, factor)
+    ref_l, wrp_l = _resize(ref, size), _resize(warped, size)
+    reg = _resize(region.astype(np.float32), size) > 0.99
+
+    def masks(r_img, reg_l):
+        """Interior and outline band of the sample at one level, or a reason why there are none."""
+        exclude = None
+        if carrier is not None:
+            # The sample lies in the carrier frame's central opening; outside it, print cells that
+            # the carrier mask missed would be the strongest edges and hide the sample's outline.
+            car = _resize(carrier.astype(np.float32), r_img.shape[1::-1]) > 0.01
+            lab, nl = ndimage.label(ndimage.binary_fill_holes(car) & ~car)
+            if nl == 0:
+                return "no opening in the carrier"
+            hole = lab == 1 + int(np.argmax(np.bincount(lab.ravel())[1:]))
+            exclude = ~ndimage.binary_erosion(hole, iterations=1)
+        material = _sample_interior(_grey(r_img), exclude, margin=0)
+        if material.all() or material.mean() < 0.05:
+            return "no closed outline of the sample to anchor on"
+
+        def morph(op, m, r):
+            return op(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+
+        inner = morph(cv2.erode, material, _LAMP_INTERIOR_MARGIN) & reg_l
+        rim = morph(cv2.dilate, material, _LAMP_BAND_OUT) & ~morph(cv2.erode, material, _LAMP_BAND_IN) & reg_l
+        if exclude is not None:
+            # The print is rigid with the carrier, not with the material: keep its edges out.
+            rim &= ~morph(cv2.dilate, exclude, 1)
+        if inner.sum() < 256 or rim.sum() < 64:
+            return "the sample's interior or outline is too small at the flow's level"
+        return inner, rim
+
+    found = masks(ref_l, reg)
+    if isinstance(found, str):
+        return None, np.zeros(2), {"lamp_flow": found}
+    interior, band = found
+    smooth = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)  # noqa: E731 (as in _flow_field)
+
+    def solve(r_img, w_img, inner, rim, spacing, iterations):
+        c_ref, c_wrp = smooth(_chromaticity(r_img)), smooth(_chromaticity(w_img))
+        g_ref = smooth(_gradmag(_grey(r_img), 1.0))[..., None]
+        g_wrp = smooth(_gradmag(_grey(w_img), 1.0))[..., None]
+        return _grid_flow_terms([(c_ref, c_wrp, inner, True), (g_ref, g_wrp, rim, False)], spacing, lam,
+                                iterations=iterations)
+
+    f, b, it = solve(ref_l, wrp_l, interior, band, spacing_px / factor, _LAMP_ITERATIONS)
+    f = f * np.float32(factor)
+    if (w, h) != size:
+        f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)
+    mag = np.hypot(f[..., 0], f[..., 1])
+    clip = mag > max_flow_px
+    if clip.any():
+        f[clip] *= (max_flow_px / mag[clip])[:, None]
+    return f.astype(np.float32), b * factor, {"lamp_flow_iterations": it, "flow_level_factor": factor,
+                                             "flow_clipped_fraction": float(clip.mean())}
+
+
+def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px: float | None = None,
+                 max_flow_px: float | None = None, min_ratio: float = LAMP_MODEL_RATIO,
+                 progress=None, cancel=None) -> list:
+    """Non-rigid residuals of a scan series with the lamp's displacement of the chromaticity removed.
+
+    A chromaticity flow (``register(..., nonrigid=True)``) is unbiased where the colour pattern
+    is the material's albedo. Where it comes from highlights and coloured shadows, it moves with
+    the lamp, and for scan k the flow is off by ``(L_k^-1 - I) v``: ``L_k`` the linear part of
+    its matrix (so ``L_k^-1`` turns the scanner's fixed lamp direction into the reference
+    frame) and ``v`` the apparent displacement of the pattern of scan 0, one vector for the
+    whole series. This function fits, per scan, the flow together with a free offset of the
+    chromaticity (:func:`_lamp_flow`: the outline fixes the flow's level), and tests whether
+    the three offsets ``b_k`` follow that model: ``v`` by least squares, then the ratio of the
+    RMS of ``(L_k^-1 - I) v`` to the RMS of what it leaves. Offsets of unbiased materials are
+    small and unstructured (ratio 0.9-1.7 measured on wallpaper, wood, cloth and fibre); the
+    leather's follow the lamp (ratio 10). Only then are the flows replaced; otherwise the
+    registrations come back unchanged. The test needs the three turned scans of a series: it is
+    never decided from one pair.
+
+    Parameters
+    ----------
+    reference : (H, W, 3) array_like
+        The reference scan, as passed to :func:`register`.
+    images : sequence of (H', W', 3) array_like
+        The other scans, as passed to :func:`register` (at least two, with different turns).
+    registrations : sequence of Registration
+        Their registrations onto ``reference`` (any flow they carry is replaced or kept).
+    mask, flow_spacing_px, max_flow_px
+        As in :func:`register`.
+    min_ratio : float
+        Smallest structured-to-unstructured ratio that accepts the lamp model.
+    progress : callable ``progress(done, total)``, optional
+    cancel : callable ``cancel() -> bool``, optional
+
+    Returns
+    -------
+    list of Registration
+        New objects; each ``details["lamp_model"]`` records the test (offsets ``b_k``, ``v``,
+        the ratio, whether it was accepted).
+    """
+    ref = _check_image("reference", reference, "refine_flows")
+    if ref.ndim != 3:
+        raise BTFValueError(f"refine_flows: reference of shape {ref.shape}; expected colour (H, W, 3)")
+    regs = list(registrations)
+    imgs = [_check_image(f"images[{i}]", im, "refine_flows") for i, im in enumerate(images)]
+    if len(imgs) != len(regs) or len(imgs) < 2:
+        raise BTFValueError(f"refine_flows: {len(imgs)} images and {len(regs)} registrations; expected the "
+                            f"same number, at least two")
+    for i, (im, r) in enumerate(zip(imgs, regs)):
+        if im.ndim != 3:
+            raise BTFValueError(f"refine_flows: images[{i}] of shape {im.shape}; expected colour (H, W, 3)")
+        if not isinstance(r, Registration):
+            raise BTFValueError(f"refine_flows: registrations[{i}] = {r!r}; expected a Registration")
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+        if mask.shape != ref.shape[:2]:
+            raise BTFValueError(f"refine_flows: mask of shape {mask.shape}; expected {ref.shape[:2]} (the reference's)")
+    side = max(ref.shape[:2])
+    spacing = float(flow_spacing_px) if flow_spacing_px is not None else 0.08 * side
+    max_flow = float(max_flow_px) if max_flow_px is not None else 0.02 * side
+    fid_ref = _detect_fiducial(ref)
+    fits = []
+    for i, (img, r) in enumerate(zip(imgs, regs)):
+        _poll(cancel, "refine_flows")
+        rigid = Registration(r.rotation_k, r.mirrored, r.matrix, None, r.method, 0.0, 0.0)
+        warped, valid = warp(img, rigid, ref.shape, interpolation="linear")
+        valid = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        if mask is not None:
+            valid &= mask
+        use_fid = r.method.startswith("fiducial") and fid_ref is not None
+        region = valid.copy()
+        if use_fid:
+            inner = ndimage.binary_fill_holes(fid_ref) & ~fid_ref
+            region &= ndimage.binary_erosion(inner, iterations=2)
+        f, b, info = _lamp_flow(ref, warped, region, fid_ref, spacing, max_flow)
+        if f is not None and use_fid:
+            f[fid_ref] = 0.0
+        # The rigidly warped scan is not kept: three full-size copies would cost 0.3 GB at 1200 dpi.
+        del warped
+        fits.append((f, b, info, valid, use_fid))
+        if progress is not None:
+            progress(i + 1, len(imgs) + 1)
+    if any(f is None for f, *_ in fits):
+        why = next(info["lamp_flow"] for f, _, info, *_ in fits if f is None)
+        return [_with_details(r, lamp_model={"accepted": False, "reason": why}) for r in regs]
+    d = np.vstack([np.linalg.inv(np.asarray(r.matrix, np.float64)[:, :2]) - np.eye(2) for r in regs])
+    bs = np.concatenate([b for _, b, *_ in fits])
+    v = np.linalg.lstsq(d, bs, rcond=None)[0]
+    structured = float(np.sqrt(np.mean((d @ v) ** 2)))
+    left = float(np.sqrt(np.mean((bs - d @ v) ** 2)))
+    ratio = structured / max(left, 1e-6)
+    level = fits[0][2]["flow_level_factor"]
+    accepted = ratio >= min_ratio and structured >= _LAMP_MIN_DISPLACEMENT * level
+    model = {"accepted": bool(accepted), "ratio": ratio, "min_ratio": float(min_ratio),
+             "displacement_px": v.tolist(), "structured_rms_px": structured, "unstructured_rms_px": left,
+             "offsets_px": [b.tolist() for _, b, *_ in fits]}
+    out = []
+    for r, (f, b, info, valid, use_fid), img in zip(regs, fits, imgs):
+        if not accepted:
+            out.append(_with_details(r, lamp_model=model))
+            continue
+        new = Registration(r.rotation_k, r.mirrored, r.matrix, f, r.method.split("+")[0] + "+flow", 0.0, 0.0)
+        warped, valid_f = warp(img, new, ref.shape, interpolation="linear")
+        valid_f = valid & cv2.erode(valid_f.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        ref_grey = _grey(ref)
+        correlation, _ = _match_correlation(ref_grey, _grey(warped), valid_f, fid_ref)
+        levels = r.details.get("ecc_levels") or [1.0]
+        ref_m = mask if not use_fid else (fid_ref if mask is None else fid_ref & mask)
+        residual, nq = _split_residual(ref, warped, "intensity" if use_fid else "gradient", ref_m, valid_f,
+                                       levels[-1])
+        mag = np.hypot(f[..., 0], f[..., 1])[valid_f]
+        det = dict(r.details, **info, lamp_model=model, flow="fitted with the chromaticity's lamp offset "
+                   f"({b[0]:+.2f}, {b[1]:+.2f}) px removed", residual_boxes=nq,
+                   flow_rms_px=float(np.sqrt(np.mean(mag ** 2))) if mag.size else 0.0,
+                   flow_max_px=float(mag.max()) if mag.size else 0.0)
+        limit = MAX_RESIDUAL_PX if use_fid else MAX_RESIDUAL_GRADIENT_PX
+        if not (np.isfinite(residual) and residual <= limit and np.isfinite(correlation)):
+            out.append(_with_details(r, lamp_model=dict(model, accepted=False, reason=(
+                f"the corrected flow left a residual of {residual:.3f} px (max {limit:g})"))))
+            continue
+        out.append(Registration(r.rotation_k, r.mirrored, r.matrix, f, new.method, float(residual),
+                                float(correlation), det))
+    if progress is not None:
+        progress(len(imgs) + 1, len(imgs) + 1)
+    return out
+
+
+def _with_details(r: Registration, **extra) -> Registration:
+    return Registration(r.rotation_k, r.mirrored, r.matrix, r.flow, r.method, r.residual_px, r.correlation,
+                        dict(r.details, **extra))
 
 
 # ----------------------------------------------------------------------------------------------
