@@ -35,11 +35,23 @@ $(VENV)-blender%/.installed: requirements-blender%.lock tools/python-sane.lock p
 	$(VENV)-blender$*/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $@
 
-setup-blender: $(BLENDER_STAMPS)
+# Blender 5.1 and newer run Python 3.13 with numpy 2.3: a bpy 5.1 environment of its own, where the
+# Blender 5.1 extension zip is installed and run (it brings its own btf_core and wheels).
+PYTHON313 ?= $(shell sh tools/find-python.sh 3.13)
+BLENDER51 := $(VENV)-blender51/.installed
 
-test: $(STAMP) $(BLENDER_STAMPS)
+$(BLENDER51): requirements-blender51.lock
+	@test -n "$(PYTHON313)" || { echo "no Python 3.13 for the Blender 5.1 tests (see tools/find-python.sh)"; exit 1; }
+	$(PYTHON313) -m venv $(VENV)-blender51
+	$(VENV)-blender51/bin/python -m pip install --quiet --disable-pip-version-check --require-hashes -r requirements-blender51.lock
+	touch $@
+
+setup-blender: $(BLENDER_STAMPS) $(BLENDER51)
+
+test: $(STAMP) $(BLENDER_STAMPS) $(BLENDER51)
 	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests --ignore=tests/blender
 	for b in $(BLENDERS); do $(VENV)-blender$$b/bin/python -m pytest -q tests/blender || exit 1; done
+	$(VENV)-blender51/bin/python -m pytest -q --confcutdir=tests/blender tests/blender/test_extension.py
 
 # The Blender extension: one zip per platform and Blender range in dist/, validated by Blender's own tool.
 extension: $(VENV)-blender50/.installed
@@ -48,8 +60,9 @@ extension: $(VENV)-blender50/.installed
 test-core: $(STAMP)
 	$(VENV)/bin/python -m pytest -q --doctest-modules btf_core tests --ignore=tests/blender
 
-test-blender: $(BLENDER_STAMPS)
+test-blender: $(BLENDER_STAMPS) $(BLENDER51)
 	for b in $(BLENDERS); do $(VENV)-blender$$b/bin/python -m pytest -q tests/blender || exit 1; done
+	$(VENV)-blender51/bin/python -m pytest -q --confcutdir=tests/blender tests/blender/test_extension.py
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run_all.py
@@ -61,6 +74,9 @@ lock:
 	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements.lock requirements.in
 	build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements-oracle.lock requirements-oracle.in
 	for b in $(BLENDERS); do build/lockenv/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements-blender$$b.lock requirements-blender$$b.in; done
+	$(PYTHON313) -m venv build/lockenv313
+	build/lockenv313/bin/pip install --quiet pip-tools==7.4.1
+	build/lockenv313/bin/pip-compile --quiet --generate-hashes --strip-extras --allow-unsafe --no-emit-find-links -o requirements-blender51.lock requirements-blender51.in
 
 clean:
 	rm -rf $(VENV) $(VENV)-blender* build

@@ -58,10 +58,10 @@ class BuildError(Exception):
 
 
 def find_blender_ext() -> Path:
-    """``blender_ext.py`` inside an installed bpy wheel (the Blender venvs of the Makefile)."""
-    for venv in ("blender50", "blender42"):
-        hits = sorted((ROOT / f".venv-{venv}").glob("lib/python3.*/site-packages/bpy/*/scripts/addons_core/"
-                                                    "bl_pkg/cli/blender_ext.py"))
+    """``blender_ext.py`` inside an installed bpy wheel: this Python's, else the Makefile's Blender venvs."""
+    pattern = "lib/python3.*/site-packages/bpy/*/scripts/addons_core/bl_pkg/cli/blender_ext.py"
+    for prefix in (Path(sys.prefix), ROOT / ".venv-blender50", ROOT / ".venv-blender51", ROOT / ".venv-blender42"):
+        hits = sorted(prefix.glob(pattern))
         if hits:
             return hits[-1]
     raise BuildError("blender_ext.py not found: run `make setup-blender` (it comes with the bpy wheel), or "
