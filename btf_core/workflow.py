@@ -20,14 +20,12 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
-import tempfile
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import BTFCancelled, BTFFormatError, BTFValueError
+from .util import atomic_folder
 
 #: the scan file names that ``btf synth`` writes, in the order taken
 SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
@@ -70,29 +68,6 @@ def human_size(n: int) -> str:
         if n < 1000 or unit == "GB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1000.0
-
-
-@contextmanager
-def atomic_folder(path):
-    """Yield a temporary folder beside ``path`` that replaces ``path`` when the block succeeds.
-
-    On an error or a cancel the temporary folder is removed and ``path`` (if it existed) is untouched.
-    """
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp", dir=out.parent))
-    try:
-        yield tmp
-        if out.exists():
-            old = out.with_name(f".{out.name}.old{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 # ---- finding inputs ------------------------------------------------------------------------------

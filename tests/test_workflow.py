@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from btf_core import workflow
+from btf_core.util import atomic_folder
 from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
 
 
@@ -36,11 +37,11 @@ def test_find_scans_by_synth_names_and_by_angles(tmp_path):
 
 def test_atomic_folder_replaces_only_on_success(tmp_path):
     out = tmp_path / "out"
-    with workflow.atomic_folder(out) as tmp:
+    with atomic_folder(out) as tmp:
         (tmp / "a.txt").write_text("1")
     assert (out / "a.txt").read_text() == "1"
     with pytest.raises(RuntimeError):
-        with workflow.atomic_folder(out) as tmp:
+        with atomic_folder(out) as tmp:
             (tmp / "a.txt").write_text("2")
             raise RuntimeError("half way")
     assert (out / "a.txt").read_text() == "1" and os.listdir(tmp_path) == ["out"]

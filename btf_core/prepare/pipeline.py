@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -290,26 +288,15 @@ def write_scanset(scanset: ScanSet, out_dir) -> Path:
     """Write the images (linear float EXR) and ``scanset.json`` into ``out_dir``, atomically: the
     folder appears complete or not at all."""
     from ..imageio import write_image
+    from ..util import atomic_folder
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp", dir=out.parent))
-    try:
+    with atomic_folder(out) as tmp:
         for name, img in zip(IMAGE_NAMES, scanset.images):
             write_image(tmp / name, img, dtype="float")
         rec = dict(scanset.record, lamp_azimuths_deg=list(scanset.lamp_azimuths_deg),
                    lamp={**scanset.record.get("lamp", {}), "angle_deg": scanset.lamp_angle_deg},
                    pitch_mm=scanset.pitch_mm)
         (tmp / "scanset.json").write_text(json.dumps(rec, indent=1))
-        if out.exists():
-            old = out.with_name(f".{out.name}.old{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
