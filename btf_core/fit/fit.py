@@ -24,8 +24,14 @@ a Bonn file written by ``btf extrapolate``.
 
 Example
 -------
->>> from btf_core.fit.fit import fit_btf, FitOptions   # doctest: +SKIP
->>> result = fit_btf(read("full.btf"), FitOptions(sheen="auto"))   # doctest: +SKIP
+>>> import pathlib, tempfile
+>>> from btf_core.cli import make_example
+>>> from btf_core.files import read
+>>> path = pathlib.Path(tempfile.mkdtemp()) / "example.btf"
+>>> _ = make_example(path, size=(4, 4))     # the built-in analytic material, 4 x 4 texels
+>>> result = fit_btf(read(path), FitOptions(pairs=32, holdout=16, iterations=2))
+>>> result.base_color.shape, result.normal.shape, result.roughness.shape
+((4, 4, 3), (4, 4, 3), (4, 4))
 """
 
 from __future__ import annotations
