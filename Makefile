@@ -19,8 +19,10 @@ $(STAMP): requirements.lock requirements-oracle.lock tools/btf-extractor.lock to
 
 setup: $(STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) $(VENV)-blender50/.installed
 	$(VENV)/bin/btf demo -o build/demo
+	$(VENV)-blender50/bin/python scenes/run_flow.py --btf build/demo/leather/sample.btf --scans build/demo/leather \
+		--fit preview -o build/demo/leather/blender
 
 # The Blender side runs on the real bpy module from PyPI, once on the LTS and once on the latest
 # release: .venv-blender42 (bpy 4.2.0) and .venv-blender50 (bpy 5.0.1), each with btf_core installed.
