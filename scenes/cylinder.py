@@ -30,13 +30,8 @@ BTF_SUFFIXES = (".btf", ".btfn", ".ubo", ".bdi")
 
 
 def _size(text):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected WxH, e.g. 512x512") from None
-    if w < 1 or h < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected positive sizes")
-    return w, h
+    from btf_core.cli import _size as parse  # the same WxH parser and messages as btf render --size
+    return parse(text)
 
 
 def parser():
