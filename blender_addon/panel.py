@@ -10,6 +10,7 @@ import json
 import bpy
 
 from . import jobs, steps
+from .props import PARAMETERS
 
 STEP_ORDER = ("prepare", "extrapolate", "material", "scene", "render")
 
@@ -113,7 +114,7 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         layout.prop(s, "blend")
         col = layout.column(align=True)
         col.active = not s.auto  # only the fallback when the parameters are chosen automatically
-        for name in ("ws", "wc", "R", "theta", "descriptor"):
+        for name in PARAMETERS:
             col.prop(s, name)
         col = layout.column(align=True)
         for name in ("lamp_azimuth", "lamp_angle", "nonrigid"):
@@ -226,11 +227,4 @@ def _wrap(text: str, width: int) -> list:
 classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture, BTF_PT_library)
 
 
-def register():
-    for c in classes:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -6,7 +6,7 @@ from pathlib import Path
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from .props import DESCRIPTORS
+from .props import DESCRIPTORS, PARAMETERS
 
 # the add-on's package: bl_ext.<repo>.btf_extrapolation when installed, blender_addon in development
 PACKAGE = __package__
@@ -44,7 +44,7 @@ class BTFPreferences(bpy.types.AddonPreferences):
         layout = self.layout
         layout.prop(self, "cache_dir")
         row = layout.row()
-        for name in ("ws", "wc", "R", "theta", "descriptor"):
+        for name in PARAMETERS:
             row.prop(self, name)
 
 
@@ -69,18 +69,11 @@ def apply_defaults(settings, context=None):
     p = get(context)
     if p is None:
         return
-    for name in ("ws", "wc", "R", "theta", "descriptor"):
+    for name in PARAMETERS:
         setattr(settings, name, getattr(p, name))
 
 
 classes = (BTFPreferences,)
 
 
-def register():
-    for c in classes:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
+register, unregister = bpy.utils.register_classes_factory(classes)

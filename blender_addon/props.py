@@ -18,6 +18,8 @@ SCAN_SOURCES = [
                          "btf synth names, or names ending in 0, 90, 180, 270"),
     ("FILES", "Files", "Four scan files, one per turn of the sample"),
 ]
+#: the matching parameters that the add-on preferences give defaults for
+PARAMETERS = ("ws", "wc", "R", "theta", "descriptor")
 EXAMPLE_MATERIALS = [
     ("leather", "Leather", "Synthetic leather"),
     ("wallpaper", "Wallpaper", "Synthetic embossed wallpaper"),
@@ -121,13 +123,14 @@ class BTFSettings(bpy.types.PropertyGroup):
 classes = (BTFSettings,)
 
 
+_register, _unregister = bpy.utils.register_classes_factory(classes)
+
+
 def register():
-    for c in classes:
-        bpy.utils.register_class(c)
+    _register()
     bpy.types.Scene.btf = bpy.props.PointerProperty(type=BTFSettings)
 
 
 def unregister():
     del bpy.types.Scene.btf
-    for c in reversed(classes):
-        bpy.utils.unregister_class(c)
+    _unregister()
