@@ -227,7 +227,8 @@ def cmd_prepare(args) -> int:
         res = workflow.prepare(scans, args.btf, args.output, colorchecker=args.colorchecker,
                                correction=args.correction, reference=args.reference,
                                lamp_azimuth_deg=args.lamp_azimuth, lamp_angle_deg=args.lamp_angle, dpi=args.dpi,
-                               nonrigid=args.nonrigid, mirror=args.mirror, crop=args.crop, progress=bar)
+                               nonrigid=args.nonrigid, mirror=args.mirror, crop=args.crop,
+                               flow_spacing_mm=args.flow_spacing, progress=bar)
     r, used = res.data["record"], res.data["scans"]
     print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "
           f"({res.seconds:.1f} s)")
@@ -543,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lamp angle from the normal, degrees (default: the capture folder's, else 30)")
     s.add_argument("--dpi", type=float, default=None, help="scan resolution, overriding the files' metadata")
     s.add_argument("--nonrigid", action="store_true", help="also fit a smooth non-rigid residual (cloth, leather)")
+    s.add_argument("--flow-spacing", type=float, default=None, metavar="MM",
+                   help="node spacing of the non-rigid flow, mm of the sample (default 4.5)")
     s.add_argument("--mirror", action="store_true", help="also consider mirrored scans")
     s.add_argument("--crop", choices=("material", "overlap"), default="material",
                    help="crop to the material all scans cover (default) or to their whole overlap")

@@ -70,7 +70,7 @@ META_KEYS = ("author", "licence", "copyright", "description")
 #: catalog key -> (keyword of workflow.prepare, kind)
 PREPARE_KEYS = {"reference": ("reference", str), "lamp_azimuth": ("lamp_azimuth_deg", float),
                 "lamp_angle": ("lamp_angle_deg", float), "dpi": ("dpi", float), "nonrigid": ("nonrigid", bool),
-                "mirror": ("mirror", bool), "crop": ("crop", str)}
+                "mirror": ("mirror", bool), "crop": ("crop", str), "flow_spacing": ("flow_spacing_mm", float)}
 #: catalog key -> (field of ExtrapolationParams, kind)
 EXTRAPOLATE_KEYS = {"ws": ("ws", float), "wc": ("wc", float), "R": ("R", int), "theta": ("theta_deg", float),
                     "descriptor": ("descriptor", str), "search": ("search", str), "nprobe": ("nprobe", int),

@@ -173,8 +173,8 @@ def resolve_scans(scans, colorchecker=None, correction=None, lamp_azimuth_deg=No
 
 def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference: str = "paper",
             lamp_azimuth_deg: float | None = None, lamp_angle_deg: float | None = None, dpi: float | None = None,
-            nonrigid: bool = False, mirror: bool = False, crop: str = "material", progress=None, cancel=None,
-            log=None) -> StepResult:
+            nonrigid: bool = False, mirror: bool = False, crop: str = "material", flow_spacing_mm: float | None = None,
+            progress=None, cancel=None, log=None) -> StepResult:
     """``btf prepare`` on files: register, colour-correct and resample four scans to the BTF's pitch.
 
     scans : four paths (0, 90, 180, 270 degrees) or one folder: a ``btf capture`` folder (its scans,
@@ -185,12 +185,13 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     correction : ``(o, m, g)`` arrays or the CLI's text form, instead of a ColorChecker.
     lamp_azimuth_deg, lamp_angle_deg : the lamp in the first scan (None: the capture's record, else 90
         and 30 degrees).
+    flow_spacing_mm : node spacing of the non-rigid flow (None: the library's default).
 
     ``data["record"]`` holds the scan set's record, ``data["lamp_azimuths_deg"]`` the derived azimuths.
     """
     from .files import read
     from .prepare import colour_fit
-    from .prepare.pipeline import prepare_scans, write_scanset
+    from .prepare.pipeline import FLOW_SPACING_MM, prepare_scans, write_scanset
     from .prepare.scans import load_scan
     t0 = time.perf_counter()
     scans, colorchecker, lamp_azimuth_deg, lamp_angle_deg = resolve_scans(
@@ -209,7 +210,9 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     ss = prepare_scans(images, dpis, sample.pitch_mm, colorchecker=cc,
                        colorchecker_name=str(colorchecker) if colorchecker else "", correction=correction,
                        reference=reference, lamp_azimuth_deg=lamp_azimuth_deg, lamp_angle_deg=lamp_angle_deg,
-                       nonrigid=nonrigid, allow_mirror=mirror, crop=crop, names=[str(s) for s in scans],
+                       nonrigid=nonrigid, allow_mirror=mirror, crop=crop,
+                       flow_spacing_mm=FLOW_SPACING_MM if flow_spacing_mm is None else flow_spacing_mm,
+                       names=[str(s) for s in scans],
                        progress=progress, cancel=cancel, log=log)
     out = write_scanset(ss, output)
     r = ss.record

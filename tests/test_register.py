@@ -277,6 +277,53 @@ def test_refine_flows_bad_inputs(leather_warp):
         refine_flows(s[0].image, [s[1].image, s[2].image], [regs[0], "x"])
 
 
+def test_flow_pyramid_levels():
+    from btf_core.prepare.register import _flow_factors
+    # One level where the largest flow is inside Gauss-Newton's basin or the image is small ...
+    assert _flow_factors((240, 240), 600, 4.8) == [1.0]
+    # ... halving levels down to 150 px for a 1200 dpi scan of 50 mm (2707 px, up to 54 px of flow).
+    f = _flow_factors((2707, 2707, 3), 600, 54.0)
+    assert [round(x, 3) for x in f] == [round(2707 / 600 * 4, 3), round(2707 / 600 * 2, 3), round(2707 / 600, 3)]
+
+
+def test_flow_recovers_a_large_warp_coarse_to_fine(monkeypatch):
+    # A 900 px colour texture with grain a few pixels wide, warped by up to 9 px: one level's
+    # Gauss-Newton gets caught by the grain; the pyramid pulls the warp in.
+    import cv2
+    from btf_core.prepare import register as reg_mod
+    rng = np.random.default_rng(3)
+    n = 900
+    noise = np.stack([cv2.GaussianBlur(rng.standard_normal((n, n)).astype(np.float32), (0, 0), 2.5)
+                      for _ in range(3)], -1)
+    tex = (0.3 * np.exp(0.4 * noise / noise.std())).astype(np.float32)
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
+    d = np.stack([9.0 * np.sin(2 * np.pi * (xx / 700 + yy / 1300) + 0.3),
+                  9.0 * np.cos(2 * np.pi * (yy / 800 - xx / 1500) + 1.1)], -1).astype(np.float32)
+    warped = cv2.remap(tex, xx - d[..., 0], yy - d[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    # tex(p) = warped(p + f(p)) holds for f(p) = d(p + f(p)): solved by fixed-point iteration.
+    tx, ty = d[..., 0].copy(), d[..., 1].copy()
+    for _ in range(6):
+        tx = cv2.remap(d[..., 0], xx + tx, yy + ty, cv2.INTER_LINEAR)
+        ty = cv2.remap(d[..., 1], xx + tx, yy + ty, cv2.INTER_LINEAR)
+    region = np.zeros((n, n), bool)
+    region[40:-40, 40:-40] = True
+    inner = np.zeros((n, n), bool)
+    inner[100:-100, 100:-100] = True
+
+    def rms_error():
+        f, info = reg_mod._flow_field(tex, warped, region, 0.08 * n, 0.02 * n)
+        return float(np.sqrt(np.mean(((f[..., 0] - tx) ** 2 + (f[..., 1] - ty) ** 2)[inner]))), info
+
+    assert np.sqrt(np.mean((tx ** 2 + ty ** 2)[inner])) > 6.0
+    err, info = rms_error()
+    assert len(info["flow_level_factors"]) == 3
+    monkeypatch.setattr(reg_mod, "_FLOW_BASIN_PX", float("inf"))  # one level only
+    err_one, info_one = rms_error()
+    assert len(info_one["flow_level_factors"]) == 1
+    # measured 0.19 px, one level 0.49 px
+    assert err < 0.3 and err < 0.5 * err_one, (err, err_one)
+
+
 def test_flow_json_samples_reproduce_the_flow(wallpaper_warp):
     reg = register(wallpaper_warp[0].image, wallpaper_warp[2].image, nonrigid=True)
     doc = json.loads(json.dumps(reg.to_json()))

@@ -24,6 +24,11 @@ from . import colour_fit, register, resample
 
 FORMAT = "btf-scanset"
 VERSION = 1
+#: Default node spacing of the non-rigid flow, mm of the sample. A sample laid on the glass again
+#: deforms over centimetres; a grid of a fixed share of the image instead resolved a small sample's
+#: lamp-dependent colour shifts as motion (20 mm leather at 254 dpi with 1.9 mm nodes: 0.92 px off
+#: on the scan of opposite lamp; with 4.6 mm nodes 0.70 px).
+FLOW_SPACING_MM = 4.5
 IMAGE_NAMES = ("scan_0.exr", "scan_90.exr", "scan_180.exr", "scan_270.exr")
 
 
@@ -129,7 +134,8 @@ def photometric_consistency(images, mask=None) -> dict:
 def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorchecker_name: str = "colorchecker",
                   correction=None, reference: str = "paper", lamp_azimuth_deg: float = 90.0,
                   lamp_angle_deg: float = 30.0, nonrigid: bool = False, allow_mirror: bool = False,
-                  crop: str = "material", names=None, progress=None, cancel=None, log=None) -> ScanSet:
+                  crop: str = "material", flow_spacing_mm: float = FLOW_SPACING_MM, names=None, progress=None,
+                  cancel=None, log=None) -> ScanSet:
     """Prepare four scans given as arrays (the library form of ``btf prepare``).
 
     Parameters
@@ -146,6 +152,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     lamp_angle_deg : the lamp's angle from the normal, degrees.
     crop : "material" (the largest rectangle of material that all four scans cover) or "overlap"
         (the largest rectangle that all four cover, background included).
+    flow_spacing_mm : node spacing of the non-rigid flow (``nonrigid``), mm of the sample.
     """
     names = list(names or [f"scan {i}" for i in range(4)])
 
@@ -173,6 +180,10 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         if abs(a[0] - b[0]) > 0.1 * b[0] or abs(a[1] - b[1]) > 0.1 * b[1]:
             raise BTFValueError(f"{n}: {sh[1]} x {sh[0]} pixels against {shapes[0][1]} x {shapes[0][0]} for "
                                 f"{names[0]}: more than a turn and a small misregistration can explain")
+    if not (np.isfinite(flow_spacing_mm) and flow_spacing_mm > 0):
+        raise BTFValueError(f"flow spacing {flow_spacing_mm} mm: expected a positive number of millimetres")
+    # At least three nodes across the shorter side.
+    spacing_px = min(flow_spacing_mm * dpis[0] / 25.4, (min(shapes[0][:2]) - 1) / 2.0)
     total = 8
     # 1. colour
     step(0, total, "colour correction")
@@ -206,7 +217,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
             # With a non-rigid warp the affine alone leaves pixels of local misfit: the residual is
             # checked once the flows are final (below), not on the affine.
             reg = register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror,
-                                    max_residual_px=float("inf") if nonrigid else None)
+                                    max_residual_px=float("inf") if nonrigid else None,
+                                    flow_spacing_px=spacing_px)
         except BTFError as e:
             raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {e}") from None
         regs.append(reg)
@@ -214,7 +226,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         # The flows of the three turned scans together tell whether the chromaticity moves with the
         # lamp (leather-like materials); only then are they refitted with that displacement removed.
         try:
-            regs[1:] = register.refine_flows(ref, lin[1:], regs[1:], cancel=cancel)
+            regs[1:] = register.refine_flows(ref, lin[1:], regs[1:], flow_spacing_px=spacing_px, cancel=cancel)
         except BTFCancelled:
             raise
         except BTFError as e:
@@ -278,7 +290,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         "quality": {"photometric_consistency": cons,
                     "worst_residual_px": max(r.residual_px for r in regs[1:]),
                     "worst_correlation": min(r.correlation for r in regs[1:]),
-                    "nonrigid": (regs[1].details.get("lamp_model") if nonrigid else None)},
+                    "nonrigid": (regs[1].details.get("lamp_model") if nonrigid else None),
+                    "flow_spacing_mm": float(flow_spacing_mm) if nonrigid else None},
     }
     step(8, total, None)
     return ScanSet(images, az, float(lamp_angle_deg), float(pitch_mm), record)

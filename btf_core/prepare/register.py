@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, sparse
 
 from ..errors import BTFCancelled, BTFValueError
 
@@ -91,8 +91,13 @@ _FINEST_ITERATIONS = 4
 _FIDUCIAL_DETECT_SIDE = 640
 # Fewest separate dark cells, and light ones, that a printed carrier must show.
 _FIDUCIAL_MIN_CELLS = 12
-# Longest side at which the non-rigid flow is fitted: it is smooth, so a coarse level suffices.
+# Longest side of the finest level of the non-rigid flow's pyramid: the flow is smooth, so a
+# reduced level suffices (1200 px took 3 times as long for 10-30 % less error on 1200 dpi leather).
 _FLOW_SIDE = 600
+# Coarsest level of the flow's pyramid (longer side, pixels), and the largest displacement at the
+# coarsest level that Gauss-Newton on the blurred features reliably pulls in, level pixels.
+_FLOW_COARSE_SIDE = 150
+_FLOW_BASIN_PX = 2.0
 # Samples per side of the flow stored by Registration.to_json.
 _FLOW_SAMPLES = 33
 # Longest side of the level on which Registration.correlation is measured.
@@ -100,8 +105,10 @@ _CORRELATION_SIDE = 200
 # Membrane penalty of the flow grid, relative to the data term.
 _FLOW_LAMBDA = 0.1
 #: Largest accepted RMS disagreement between the chromaticity flow and its gradient cross-check,
-#: pixels (measured at 150-200 dpi: 0.2-1.03 px on cloth and wallpaper, 2.0-3.0 px on leather,
-#: whose chromaticity moves with the light; scale it with the resolution).
+#: pixels of the flow's finest level (at most 600 px long, so full pixels up to about 300 dpi):
+#: measured at 150-200 dpi 0.2-1.03 px on cloth and wallpaper, 2.0-3.0 px on leather, whose
+#: chromaticity moves with the light. The features' biases come from the material's relief, and in
+#: scan pixels they grow with the dpi.
 MAX_FLOW_DISAGREEMENT_PX = 1.5
 # The lamp model of refine_flows, in pixels of the flow's level: the chromaticity term starts this
 # far inside the sample's outline (blur, gradient and Sobel reach about 4 px: the outline's own
@@ -831,40 +838,28 @@ def _split_residual(ref_img, warped_img, kind, ref_mask, valid, factor=1.0, iter
 # non-rigid residual
 
 
-def _grid_flow(ref_ch, wrp_ch, region, spacing, lam, iterations=8):
-    """Smooth displacement ``f`` with ``ref(p) ~ wrp(p + f(p))`` over ``region``, by Gauss-Newton.
+def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None):
+    """Smooth displacement ``f`` with ``ref(p) ~ wrp(p + f(p))`` for several data terms, by Gauss-Newton.
 
     ``f`` is bilinear between the nodes of a grid of about ``spacing`` pixels, with a membrane
-    penalty ``lam`` (relative to the mean data curvature) on differences of neighbouring nodes.
-    Fitting all nodes jointly solves the aperture problem of local flow (an edge only tells
-    the displacement across it; DIS on a striped wallpaper left the along-stripe component
-    at random, measured 2 px RMS error) and fills texture-free places from their neighbours.
-    Cauchy weights on the residual reduce highlights and shadows that do not move with the material.
-
-    Parameters
-    ----------
-    ref_ch, wrp_ch : (h, w, C) float32
-    region : (h, w) bool
-    spacing : float, pixels
-    lam : float
-
-    Returns
-    -------
-    (h, w, 2) float32 flow, and the number of iterations run.
-    """
-    flow, _, it = _grid_flow_terms([(ref_ch, wrp_ch, region, False)], spacing, lam, iterations)
-    return flow, it
-
-
-def _grid_flow_terms(terms, spacing, lam, iterations=8):
-    """:func:`_grid_flow` with several data terms and an optional uniform offset.
+    penalty ``lam`` on differences of neighbouring nodes, relative to the first term's mean
+    data curvature per node (relative to all terms', and with terms weighted per term rather
+    than per pixel, an outline band's few heavy nodes stiffened the interior: a 1200 dpi leather
+    kept 3.3-5 px RMS per axis of its 9 px warp, now 0.6-1.6 px). Fitting all nodes jointly solves the
+    aperture problem of local flow (an edge only tells the displacement across it; DIS on a
+    striped wallpaper left the along-stripe component at random, measured 2 px RMS error) and
+    fills texture-free places from their neighbours. The residuals are not robustly weighted:
+    Cauchy weights at 3 robust sigmas left a 1200 dpi wallpaper's flow 4.8-5.4 px off (the few
+    pixels on ink edges, which carry the displacement, have the largest residuals while it is
+    wrong), against 1.2-2.1 px without.
 
     Each term ``(ref, wrp, region, offset)`` asks for ``ref(p) ~ wrp(p + f(p) [+ b])`` over its
     region ((h, w, C) float32 images, (h, w) bool); where ``offset`` is True the term also sees
     ``b``, one 2-vector shared by those terms and fitted with the grid. Each term is normalised
-    by its residuals' robust scale and its pixel count, so terms of different units and sizes
-    weigh alike. Returns the (h, w, 2) float32 flow, ``b`` (zeros when no term has an offset),
-    and the number of iterations run.
+    by its residuals' robust scale, so that terms of different units weigh alike per pixel.
+    ``init``, optional: ``(flow, b)`` to start from, an (h, w, 2) flow and a 2-vector (a coarser
+    level's result). Returns the (h, w, 2) float32 flow, ``b`` (zeros when no term has an
+    offset), and the number of iterations run.
     """
     h, w = terms[0][0].shape[:2]
     union = np.zeros((h, w), bool)
@@ -885,9 +880,18 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8):
         fx, fy = gx - ix, gy - iy
         nodes = np.stack([iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], 1)
         wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
-        return ys, xs, nodes, wts
+        # The interpolation as sparse matrices, built once: ``jt`` (nodes x pixels) gathers the
+        # gradient, ``quad`` (node pairs x pixels) the Gauss-Newton blocks, each one product per
+        # iteration (16 bincounts per block took 0.6 s a call at 1200 dpi).
+        m = len(xs)
+        jt = sparse.csr_matrix((wts.ravel(), (nodes.ravel(), np.repeat(np.arange(m), 4))), shape=(n, m))
+        pair = (nodes[:, :, None] * n + nodes[:, None, :]).ravel()
+        quad = sparse.csr_matrix(((wts[:, :, None] * wts[:, None, :]).ravel(), (pair, np.repeat(np.arange(m), 16))),
+                                 shape=(n * n, m))
+        return ys, xs, jt, quad
 
     geo = [bilinear(t[2]) for t in terms]
+    m_all = max(1, max(len(g[0]) for g in geo))
     # Membrane penalty: the graph Laplacian of the node grid.
     idx = np.arange(n).reshape(ny, nx)
     lap = np.zeros((n, n))
@@ -902,6 +906,15 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8):
     p = np.zeros(size)
     xg, yg = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     node_x, node_y = xg / np.float32(sx), yg / np.float32(sy)
+    if init is not None:
+        f0, b0 = init
+        gx, gy = np.meshgrid(np.arange(nx, dtype=np.float32) * np.float32(sx),
+                             np.arange(ny, dtype=np.float32) * np.float32(sy))
+        for i in (0, 1):
+            p[i * n:(i + 1) * n] = cv2.remap(np.ascontiguousarray(f0[..., i], np.float32), gx, gy, cv2.INTER_LINEAR,
+                                             borderMode=cv2.BORDER_REPLICATE).ravel()
+        if use_b:
+            p[2 * n:] = b0
 
     def dense(q):
         grid = [np.ascontiguousarray(q[i * n:(i + 1) * n].reshape(ny, nx).astype(np.float32)) for i in (0, 1)]
@@ -913,7 +926,10 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8):
         f = dense(p)
         hess = np.zeros((size, size))
         grad = np.zeros(size)
-        for (ref_ch, wrp_ch, _, offset), (ys, xs, nodes, wts) in zip(terms, geo):
+        s = None
+        for ti, ((ref_ch, wrp_ch, _, offset), (ys, xs, jt, quad)) in enumerate(zip(terms, geo)):
+            if ti == 1:
+                s = float(np.mean(np.diag(hess)[:2 * n])) + 1e-12
             if len(xs) == 0:
                 continue
             bx, by = (float(p[2 * n]), float(p[2 * n + 1])) if offset else (0.0, 0.0)
@@ -927,38 +943,34 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8):
                 dx = cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
                 dy = cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
                 r = wc[ys, xs].astype(np.float64) - ref_ch[ys, xs, c]
-                scale = 1.4826 * float(np.median(np.abs(r))) + 1e-9
-                scales.append(scale)
-                rw = 1.0 / (1.0 + (r / (3.0 * scale)) ** 2)
-                gxx += rw * dx * dx
-                gxy += rw * dx * dy
-                gyy += rw * dy * dy
-                rx += rw * dx * r
-                ry += rw * dy * r
-            # One factor per term (a single term's cancels against the relative penalty below).
-            norm = 1.0 / (m * float(np.mean(scales)) ** 2)
+                scales.append(1.4826 * float(np.median(np.abs(r))) + 1e-9)
+                gxx += dx * dx
+                gxy += dx * dy
+                gyy += dy * dy
+                rx += dx * r
+                ry += dy * r
+            # Per pixel, not per term: an outline band weighted like the whole interior concentrates
+            # its weight on a few nodes, and the penalty relative to it stiffened the interior.
+            norm = 1.0 / (m_all * float(np.mean(scales)) ** 2)
             gxx, gxy, gyy, rx, ry = (a * norm for a in (gxx, gxy, gyy, rx, ry))
-            for a in range(4):
-                grad[:n] += np.bincount(nodes[:, a], wts[:, a] * rx, minlength=n)
-                grad[n:2 * n] += np.bincount(nodes[:, a], wts[:, a] * ry, minlength=n)
-                for b in range(4):
-                    pair = nodes[:, a] * n + nodes[:, b]
-                    ww = wts[:, a] * wts[:, b]
-                    hess[:n, :n] += np.bincount(pair, ww * gxx, minlength=n * n).reshape(n, n)
-                    hess[:n, n:2 * n] += np.bincount(pair, ww * gxy, minlength=n * n).reshape(n, n)
-                    hess[n:2 * n, n:2 * n] += np.bincount(pair, ww * gyy, minlength=n * n).reshape(n, n)
+            grad[:n] += jt @ rx
+            grad[n:2 * n] += jt @ ry
+            hess[:n, :n] += (quad @ gxx).reshape(n, n)
+            hess[:n, n:2 * n] += (quad @ gxy).reshape(n, n)
+            hess[n:2 * n, n:2 * n] += (quad @ gyy).reshape(n, n)
             if offset:
                 o = 2 * n
-                for a in range(4):
-                    for col, (ax, ay) in enumerate(((gxx, gxy), (gxy, gyy))):
-                        hess[:n, o + col] += np.bincount(nodes[:, a], wts[:, a] * ax, minlength=n)
-                        hess[n:2 * n, o + col] += np.bincount(nodes[:, a], wts[:, a] * ay, minlength=n)
+                hess[:n, o] += jt @ gxx
+                hess[:n, o + 1] += jt @ gxy
+                hess[n:2 * n, o] += jt @ gxy
+                hess[n:2 * n, o + 1] += jt @ gyy
                 hess[o:, o:] += [[gxx.sum(), gxy.sum()], [gxy.sum(), gyy.sum()]]
                 grad[o:] += [rx.sum(), ry.sum()]
         hess[n:2 * n, :n] = hess[:n, n:2 * n].T
         if use_b:
             hess[2 * n:, :2 * n] = hess[:2 * n, 2 * n:].T
-        s = float(np.mean(np.diag(hess)[:2 * n])) + 1e-12
+        if s is None:
+            s = float(np.mean(np.diag(hess)[:2 * n])) + 1e-12
         a_mat = hess + lam * s * big_lap + 1e-4 * s * np.eye(size)
         delta = np.linalg.solve(a_mat, -(grad + lam * s * (big_lap @ p)))
         p += delta
@@ -966,6 +978,63 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8):
             break
     b = p[2 * n:].copy() if use_b else np.zeros(2)
     return dense(p), b, it
+
+
+def _flow_factors(shape, max_side, max_flow_px):
+    """Level factors of the flow's pyramid, coarse to fine (full-resolution pixels per level pixel).
+
+    The finest level has the longer side ``max_side``; each coarser one halves it, added while the
+    largest flow (``max_flow_px``) is more than :data:`_FLOW_BASIN_PX` level pixels, down to
+    :data:`_FLOW_COARSE_SIDE`. One level of 600 px left a 1200 dpi leather's warp (9 px) 3.5-4.9 px
+    off: Gauss-Newton on a fine texture locks onto the nearest match of its grain.
+    """
+    side = max(shape[:2])
+    factors = [max(1.0, side / max_side)]
+    while max_flow_px / factors[0] > _FLOW_BASIN_PX and side / (2 * factors[0]) >= _FLOW_COARSE_SIDE:
+        factors.insert(0, 2 * factors[0])
+    return factors
+
+
+def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations):
+    """:func:`_grid_flow_terms` coarse to fine.
+
+    ``make_terms(ref_l, wrp_l, factor)`` gives the terms at one level (images resized by
+    ``factor``), or a string saying why there are none; a coarse level without terms is skipped,
+    the finest one must have them. Each level starts from the flow and offset of the coarser
+    one. Returns the finest level's flow in full-resolution pixels (at that level's size) and
+    offset ``b`` (full-resolution pixels), the iterations run per level, or (reason, None, None).
+    """
+    flow, b, its = None, np.zeros(2), []
+    for i, fac in enumerate(factors):
+        size = _level_size(ref.shape, fac)
+        terms = make_terms(_resize(ref, size), _resize(warped, size), fac)
+        if isinstance(terms, str):
+            if i == len(factors) - 1:
+                return terms, None, None
+            its.append(0)
+            continue
+        init = None
+        if flow is not None:
+            init = (cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR) / np.float32(fac), b / fac)
+        f_l, b_l, it = _grid_flow_terms(terms, spacing_px / fac, lam, iterations, init=init)
+        flow, b = f_l * np.float32(fac), b_l * fac
+        its.append(it)
+    return flow, b, its
+
+
+def _to_full(flow, shape, max_flow_px):
+    """A level's flow (full-resolution pixels) resized to ``shape`` and clipped to ``max_flow_px``."""
+    h, w = shape[:2]
+    f = flow if flow.shape[:2] == (h, w) else cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+    mag = np.hypot(f[..., 0], f[..., 1])
+    clip = mag > max_flow_px
+    if clip.any():
+        f[clip] *= (max_flow_px / mag[clip])[:, None]
+    return f.astype(np.float32), float(clip.mean())
+
+
+# Gaussian blur of the flow's features, level pixels (widens Gauss-Newton's basin).
+_smooth = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)  # noqa: E731
 
 
 def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None):
@@ -976,39 +1045,42 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
     highlights and coloured shadows, such as the synthetic leather: its interior chromaticity
     appears 2 px displaced between opposite lamps) the flow would be wrong, so a second flow is
     fitted on grey gradient magnitude as a cross-check: the two have independent shading biases,
-    and their disagreement is returned for the caller to reject the flow.
+    and their disagreement is returned for the caller to reject the flow. Both run coarse to
+    fine (:func:`_flow_factors`).
 
     Returns
     -------
     flow : (H, W, 2) float32 or None
     info : dict
+        ``flow_disagreement_px`` is in pixels of the finest level (``flow_level_factor``
+        full-resolution pixels each), where the two features' own biases are alike at any dpi.
     """
     lam = _FLOW_LAMBDA if lam is None else lam
-    max_side = _FLOW_SIDE if max_side is None else max_side
-    h, w = ref.shape[:2]
-    factor = max(1.0, max(h, w) / max_side)
-    size = _level_size(ref.shape, factor)
-    ref_l, wrp_l = _resize(ref, size), _resize(warped, size)
-    reg = _resize(region.astype(np.float32), size) > 0.99
-    if reg.sum() < 256:
-        return None, {"flow": "rejected: the material region is too small"}
-    spacing = spacing_px / factor
-    smooth = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)  # noqa: E731 (widens Gauss-Newton's basin)
-    c_ref, c_wrp = smooth(_chromaticity(ref_l)), smooth(_chromaticity(wrp_l))
-    f_c, it_c = _grid_flow(c_ref, c_wrp, reg, spacing, lam)
-    g_ref = smooth(_gradmag(_grey(ref_l), 1.0))[..., None]
-    g_wrp = smooth(_gradmag(_grey(wrp_l), 1.0))[..., None]
-    f_g, it_g = _grid_flow(g_ref, g_wrp, reg, spacing, lam)
-    disagree = float(np.sqrt(np.mean(np.sum((f_c - f_g)[reg] ** 2, axis=1)))) * factor
-    f = f_c * np.float32(factor)
-    if (w, h) != size:
-        f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)
-    mag = np.hypot(f[..., 0], f[..., 1])
-    clip = mag > max_flow_px
-    if clip.any():
-        f[clip] *= (max_flow_px / mag[clip])[:, None]
-    return f.astype(np.float32), {"flow_level_factor": factor, "flow_iterations": [it_c, it_g],
-                                  "flow_disagreement_px": disagree, "flow_clipped_fraction": float(clip.mean())}
+    factors = _flow_factors(ref.shape, _FLOW_SIDE if max_side is None else max_side, max_flow_px)
+
+    def region_at(size):
+        reg = _resize(region.astype(np.float32), size) > 0.99
+        return reg if reg.sum() >= 256 else "the material region is too small"
+
+    def chroma_terms(r_l, w_l, fac):
+        reg = region_at(r_l.shape[1::-1])
+        return reg if isinstance(reg, str) else [(_smooth(_chromaticity(r_l)), _smooth(_chromaticity(w_l)), reg, False)]
+
+    def gradient_terms(r_l, w_l, fac):
+        reg = region_at(r_l.shape[1::-1])
+        return reg if isinstance(reg, str) else [(_smooth(_gradmag(_grey(r_l), 1.0))[..., None],
+                                                 _smooth(_gradmag(_grey(w_l), 1.0))[..., None], reg, False)]
+
+    f_c, _, it_c = _pyramid_flow(ref, warped, factors, spacing_px, lam, chroma_terms, 8)
+    if isinstance(f_c, str):
+        return None, {"flow": f"rejected: {f_c}"}
+    f_g, _, it_g = _pyramid_flow(ref, warped, factors, spacing_px, lam, gradient_terms, 8)
+    fac = factors[-1]
+    reg = region_at(f_c.shape[1::-1])
+    disagree = float(np.sqrt(np.mean(np.sum((f_c - f_g)[reg] ** 2, axis=1)))) / fac
+    f, clipped = _to_full(f_c, ref.shape, max_flow_px)
+    return f, {"flow_level_factor": fac, "flow_level_factors": factors, "flow_iterations": [it_c, it_g],
+               "flow_disagreement_px": disagree, "flow_clipped_fraction": clipped}
 
 
 def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, max_side=None):
@@ -1034,12 +1106,7 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
     info : dict
     """
     lam = _LAMP_LAMBDA if lam is None else lam
-    max_side = _FLOW_SIDE if max_side is None else max_side
-    h, w = ref.shape[:2]
-    factor = max(1.0, max(h, w) / max_side)
-    size = _level_size(ref.shape, factor)
-    ref_l, wrp_l = _resize(ref, size), _resize(warped, size)
-    reg = _resize(region.astype(np.float32), size) > 0.99
+    factors = _flow_factors(ref.shape, _FLOW_SIDE if max_side is None else max_side, max_flow_px)
 
     def masks(r_img, reg_l):
         """Interior and outline band of the sample at one level, or a reason why there are none."""
@@ -1069,29 +1136,21 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
             return "the sample's interior or outline is too small at the flow's level"
         return inner, rim
 
-    found = masks(ref_l, reg)
-    if isinstance(found, str):
-        return None, np.zeros(2), {"lamp_flow": found}
-    interior, band = found
-    smooth = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)  # noqa: E731 (as in _flow_field)
+    def terms(r_l, w_l, fac):
+        found = masks(r_l, _resize(region.astype(np.float32), r_l.shape[1::-1]) > 0.99)
+        if isinstance(found, str):
+            return found
+        inner, rim = found
+        return [(_smooth(_chromaticity(r_l)), _smooth(_chromaticity(w_l)), inner, True),
+                (_smooth(_gradmag(_grey(r_l), 1.0))[..., None], _smooth(_gradmag(_grey(w_l), 1.0))[..., None],
+                 rim, False)]
 
-    def solve(r_img, w_img, inner, rim, spacing, iterations):
-        c_ref, c_wrp = smooth(_chromaticity(r_img)), smooth(_chromaticity(w_img))
-        g_ref = smooth(_gradmag(_grey(r_img), 1.0))[..., None]
-        g_wrp = smooth(_gradmag(_grey(w_img), 1.0))[..., None]
-        return _grid_flow_terms([(c_ref, c_wrp, inner, True), (g_ref, g_wrp, rim, False)], spacing, lam,
-                                iterations=iterations)
-
-    f, b, it = solve(ref_l, wrp_l, interior, band, spacing_px / factor, _LAMP_ITERATIONS)
-    f = f * np.float32(factor)
-    if (w, h) != size:
-        f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)
-    mag = np.hypot(f[..., 0], f[..., 1])
-    clip = mag > max_flow_px
-    if clip.any():
-        f[clip] *= (max_flow_px / mag[clip])[:, None]
-    return f.astype(np.float32), b * factor, {"lamp_flow_iterations": it, "flow_level_factor": factor,
-                                             "flow_clipped_fraction": float(clip.mean())}
+    f, b, its = _pyramid_flow(ref, warped, factors, spacing_px, lam, terms, _LAMP_ITERATIONS)
+    if isinstance(f, str):
+        return None, np.zeros(2), {"lamp_flow": f}
+    f, clipped = _to_full(f, ref.shape, max_flow_px)
+    return f, b, {"lamp_flow_iterations": its, "flow_level_factor": factors[-1], "flow_level_factors": factors,
+                  "flow_clipped_fraction": clipped}
 
 
 def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px: float | None = None,
@@ -1512,7 +1571,8 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
         details.update(fdet)
         if f is not None and fdet["flow_disagreement_px"] > max_flow_disagreement_px:
             details["flow"] = (f"rejected: chromaticity and gradient flows disagree by "
-                               f"{fdet['flow_disagreement_px']:.2f} px RMS (max {max_flow_disagreement_px:g}); "
+                               f"{fdet['flow_disagreement_px']:.2f} px RMS at the flow's level of "
+                               f"{fdet['flow_level_factor']:.2f} scan px (max {max_flow_disagreement_px:g}); "
                                f"the material's colour changes with the light")
             f = None
         if f is not None:
