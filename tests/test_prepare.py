@@ -177,4 +177,7 @@ def test_bad_input_is_a_clear_error(prepared, tmp_path):
     r = run("prepare", scans[0], scans[1], noise, scans[3], "--btf", synth / "sample.btf", "-o", tmp_path / "x",
             check=False)
     assert r.returncode == 2 and "noise.tif" in r.stderr and "registration" in r.stderr
+    r = run("prepare", *scans, "--btf", synth / "sample.btf", "--nonrigid", "--flow-spacing", "-2", "-o",
+            tmp_path / "x", check=False)
+    assert r.returncode == 2 and "flow spacing -2" in r.stderr and "millimetres" in r.stderr
     assert not (tmp_path / "x").exists()

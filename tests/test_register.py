@@ -277,6 +277,16 @@ def test_refine_flows_bad_inputs(leather_warp):
         refine_flows(s[0].image, [s[1].image, s[2].image], [regs[0], "x"])
 
 
+def test_refine_flows_residual_limit(leather_warp):
+    # A refitted flow whose residual is above the limit is not used: the scan keeps its own.
+    pairwise = _series(leather_warp)
+    refined = refine_flows(leather_warp[0].image, [leather_warp[k].image for k in (1, 2, 3)], pairwise,
+                           max_residual_px=1e-6)
+    for old, new in zip(pairwise, refined):
+        assert new.method == old.method and new.flow is old.flow and new.residual_px == old.residual_px
+        assert not new.details["lamp_model"]["accepted"] and "max 1e-06" in new.details["lamp_model"]["reason"]
+
+
 def test_flow_pyramid_levels():
     from btf_core.prepare.register import _flow_factors
     # One level where the largest flow is inside Gauss-Newton's basin or the image is small ...

@@ -222,21 +222,28 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         except BTFError as e:
             raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {e}") from None
         regs.append(reg)
+    # Without a carrier the residual is measured on gradient magnitude, whose own lamp bias is a
+    # length on the sample (tens of micrometres), and a warped sample keeps about that much after
+    # the flow: the limit is half a texel of the output where that is more than the fixed one
+    # (1200 dpi leather at 0.1 mm: flows 1.1-1.8 px off, residuals 0.8-1.3 px, limit 2.4 px).
+    nonrigid_limit = max(register.MAX_RESIDUAL_GRADIENT_PX, 0.5 * pitch_mm * dpis[0] / 25.4)
+    any_fid = any(r.method.startswith("fiducial") for r in regs[1:])
     if nonrigid:
         # The flows of the three turned scans together tell whether the chromaticity moves with the
         # lamp (leather-like materials); only then are they refitted with that displacement removed.
         try:
-            regs[1:] = register.refine_flows(ref, lin[1:], regs[1:], flow_spacing_px=spacing_px, cancel=cancel)
+            regs[1:] = register.refine_flows(ref, lin[1:], regs[1:], flow_spacing_px=spacing_px,
+                                             max_residual_px=None if any_fid else nonrigid_limit, cancel=cancel)
         except BTFCancelled:
             raise
         except BTFError as e:
             raise BTFValueError(f"non-rigid refinement of {', '.join(names[1:])} onto {names[0]} failed: {e}") from None
         for i in range(1, 4):
             r = regs[i]
-            limit = register.MAX_RESIDUAL_PX if r.method.startswith("fiducial") else register.MAX_RESIDUAL_GRADIENT_PX
+            limit = register.MAX_RESIDUAL_PX if r.method.startswith("fiducial") else nonrigid_limit
             if not r.residual_px <= limit:
                 raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: alignment residual "
-                                    f"{r.residual_px:.3f} px (max {limit:g}) with the non-rigid flow, correlation "
+                                    f"{r.residual_px:.3f} px (max {limit:.3g}) with the non-rigid flow, correlation "
                                     f"{r.correlation:.3f}, method {r.method}; {r.details.get('flow', '')}")
     for i in range(1, 4):
         w, v = register.warp(lin[i], regs[i], ref.shape[:2])

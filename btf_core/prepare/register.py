@@ -1155,7 +1155,7 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
 
 def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px: float | None = None,
                  max_flow_px: float | None = None, min_ratio: float = LAMP_MODEL_RATIO,
-                 progress=None, cancel=None) -> list:
+                 max_residual_px: float | None = None, progress=None, cancel=None) -> list:
     """Non-rigid residuals of a scan series with the lamp's displacement of the chromaticity removed.
 
     A chromaticity flow (``register(..., nonrigid=True)``) is unbiased where the colour pattern
@@ -1168,7 +1168,8 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
     the three offsets ``b_k`` follow that model: ``v`` by least squares, then the ratio of the
     RMS of ``(L_k^-1 - I) v`` to the RMS of what it leaves. Offsets of unbiased materials are
     small and unstructured (ratio 0.9-1.7 measured on wallpaper, wood, cloth and fibre); the
-    leather's follow the lamp (ratio 10). Only then are the flows replaced; otherwise the
+    leather's follow the lamp (ratio 10). Only then are the flows replaced, with the model's
+    offsets ``(L_k^-1 - I) v`` in place of the free ones; otherwise the
     registrations come back unchanged. The test needs the three turned scans of a series: it is
     never decided from one pair.
 
@@ -1184,6 +1185,9 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
         As in :func:`register`.
     min_ratio : float
         Smallest structured-to-unstructured ratio that accepts the lamp model.
+    max_residual_px : float, optional
+        Largest residual of a refitted registration; above it that scan keeps its own. Default
+        as in :func:`register`.
     progress : callable ``progress(done, total)``, optional
     cancel : callable ``cancel() -> bool``, optional
 
@@ -1250,10 +1254,16 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
              "displacement_px": v.tolist(), "structured_rms_px": structured, "unstructured_rms_px": left,
              "offsets_px": [b.tolist() for _, b, *_ in fits]}
     out = []
-    for r, (f, b, info, valid, use_fid), img in zip(regs, fits, imgs):
+    for r, (f, b, info, valid, use_fid), img, d_k in zip(regs, fits, imgs, d.reshape(-1, 2, 2)):
         if not accepted:
             out.append(_with_details(r, lamp_model=model))
             continue
+        # The chromaticity fixed f + b; the outline alone fixed how that splits, per scan. The model's
+        # offset, fitted on all three, splits it better (1200 dpi leather: 1.3-2.5 px -> 1.1-1.8 px).
+        b_model = d_k @ v
+        f = f + (b - b_model).astype(np.float32)
+        if use_fid:
+            f[fid_ref] = 0.0
         new = Registration(r.rotation_k, r.mirrored, r.matrix, f, r.method.split("+")[0] + "+flow", 0.0, 0.0)
         warped, valid_f = warp(img, new, ref.shape, interpolation="linear")
         valid_f = valid & cv2.erode(valid_f.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
@@ -1265,10 +1275,11 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
                                        levels[-1])
         mag = np.hypot(f[..., 0], f[..., 1])[valid_f]
         det = dict(r.details, **info, lamp_model=model, flow="fitted with the chromaticity's lamp offset "
-                   f"({b[0]:+.2f}, {b[1]:+.2f}) px removed", residual_boxes=nq,
+                   f"({b_model[0]:+.2f}, {b_model[1]:+.2f}) px (the lamp model's) removed", residual_boxes=nq,
                    flow_rms_px=float(np.sqrt(np.mean(mag ** 2))) if mag.size else 0.0,
                    flow_max_px=float(mag.max()) if mag.size else 0.0)
-        limit = MAX_RESIDUAL_PX if use_fid else MAX_RESIDUAL_GRADIENT_PX
+        limit = float(max_residual_px) if max_residual_px is not None else (
+            MAX_RESIDUAL_PX if use_fid else MAX_RESIDUAL_GRADIENT_PX)
         if not (np.isfinite(residual) and residual <= limit and np.isfinite(correlation)):
             out.append(_with_details(r, lamp_model=dict(model, accepted=False, reason=(
                 f"the corrected flow left a residual of {residual:.3f} px (max {limit:g})"))))
