@@ -4,7 +4,8 @@ Makes the scans with btf synth (not timed), then times btf prepare: loading, reg
 colour fit, crop, resampling and writing. Prints registration errors against the true transforms.
 With --warp the scans get btf synth's non-rigid warp, prepare runs with --nonrigid, and the error
 includes the warp and the estimated flow. Usage:
-python bench/bench_prepare.py [--material leather] [--fiducial] [--warp] [--dir DIR]
+python bench/bench_prepare.py [--material leather] [--fiducial] [--warp] [--dpi 1200] [--size-mm 50] [--seed 0]
+[--dir DIR]
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def main():
     ap.add_argument("--material", default="leather")
     ap.add_argument("--fiducial", action="store_true")
     ap.add_argument("--warp", action="store_true")
+    ap.add_argument("--dpi", type=float, default=1200.0)
+    ap.add_argument("--size-mm", type=float, default=50.0, help="side of the (square) sample, mm")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dir", default=None)
     args = ap.parse_args()
     btf = str(Path(sys.executable).with_name("btf"))
@@ -57,15 +61,17 @@ def main():
     s = d / "synth"
     if not (s / "truth.json").exists():
         t0 = time.perf_counter()
-        cmd = [btf, "synth", args.material, "-o", str(s), "--size", "500x500", "--sample-size", "16x16",
-               "--sampling", "small0", "--k", "2,1,1", "--dpi", "1200", "--supersample", "1", "--lamp-samples", "3"]
+        n = int(round(args.size_mm / 0.1))
+        cmd = [btf, "synth", args.material, "-o", str(s), "--size", f"{n}x{n}", "--sample-size", "16x16",
+               "--sampling", "small0", "--k", "2,1,1", "--dpi", f"{args.dpi:g}", "--supersample", "1",
+               "--lamp-samples", "3", "--seed", str(args.seed)]
         cmd += ["--fiducial"] if args.fiducial else []
         cmd += ["--warp"] if args.warp else []
         subprocess.run(cmd, check=True, capture_output=True)
         print(f"made the scans in {time.perf_counter() - t0:.0f} s (not part of the figure)")
     truth = json.loads((s / "truth.json").read_text())
     print(f"{args.material}, fiducial={args.fiducial}, warp={args.warp}: scans of "
-          f"{truth['scans'][0]['image_size'][0]} x {truth['scans'][0]['image_size'][1]} px at 1200 dpi")
+          f"{truth['scans'][0]['image_size'][0]} x {truth['scans'][0]['image_size'][1]} px at {truth['scans'][0]['dpi']:g} dpi")
     out = d / "prepared"
     t0 = time.perf_counter()
     cmd = [btf, "prepare", *(str(s / f"scan_{a}.tif") for a in (0, 90, 180, 270)), "--btf", str(s / "sample.btf"),

@@ -100,6 +100,19 @@ def test_nonrigid_leather_follows_the_warp(tmp_path):
     assert np.mean(errs) < 0.6 * np.mean(affine), (errs, affine)
 
 
+def test_fibre_is_not_a_printed_carrier(tmp_path, monkeypatch):
+    # Dark and light neutral fibres look like a black-and-white print to the window statistics
+    # (this sample was registered "on its carrier", 1.2 px off); the print's edges, unlike the
+    # fibres', lie along two perpendicular directions.
+    from btf_core.prepare import register as reg_mod
+    from btf_core.synth.scanner import read_scan_tiff
+    synthesize("fibre", tmp_path / "synth", SynthOptions(**OPTS, warp=True, seed=0), log=lambda *a: None)
+    images = [read_scan_tiff(tmp_path / "synth" / n)[0] for n in SCAN_NAMES]
+    assert all(reg_mod.detect_fiducial(im) is None for im in images)
+    monkeypatch.setattr(reg_mod, "_FIDUCIAL_MIN_AXIALITY", 0.0)
+    assert any(reg_mod.detect_fiducial(im) is not None for im in images)
+
+
 def test_colour_fit_recovers_the_scanner_response(prepared):
     _, synth, out = prepared
     truth = json.loads((synth / "truth.json").read_text())

@@ -91,6 +91,9 @@ _FINEST_ITERATIONS = 4
 _FIDUCIAL_DETECT_SIDE = 640
 # Fewest separate dark cells, and light ones, that a printed carrier must show.
 _FIDUCIAL_MIN_CELLS = 12
+# Smallest |mean exp(4i theta)| of the edge directions in a print (gradient-magnitude weighted):
+# measured 0.64 on the synthetic carrier at 1200 dpi, 0.03-0.04 on the fibre sample.
+_FIDUCIAL_MIN_AXIALITY = 0.3
 # Longest side of the finest level of the non-rigid flow's pyramid: the flow is smooth, so a
 # reduced level suffices (1200 px took 3 times as long for 10-30 % less error on 1200 dpi leather).
 _FLOW_SIDE = 600
@@ -630,6 +633,15 @@ def _detect_fiducial(a: np.ndarray, window_px=None):
         cells, nc = ndimage.label((_resize(phase, size) > 0.5) & comp)
         if nc < _FIDUCIAL_MIN_CELLS or np.sum(np.bincount(cells.ravel())[1:] >= 2) < _FIDUCIAL_MIN_CELLS:
             return None
+    # A print's cell edges lie along two perpendicular directions; a fibrous or grainy sample of
+    # dark and light neutral strands passes the tests above (the synthetic fibre at 254 dpi did)
+    # but its edges point every way. The magnitude-weighted mean of exp(4i angle) tells them apart.
+    g = cv2.GaussianBlur(_resize(grey, size), (0, 0), 1.0)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)[comp]
+    ang = np.arctan2(gy, gx)[comp]
+    if float(np.abs(np.sum(mag * np.exp(4j * ang)))) < _FIDUCIAL_MIN_AXIALITY * float(mag.sum()):
+        return None
     # Only the print itself: windows straddling its edges reach into the plain strip and the lid.
     comp = ndimage.binary_erosion(comp, iterations=max(1, win_l // 4), border_value=0)
     if size != (w, h):
@@ -995,16 +1007,17 @@ def _flow_factors(shape, max_side, max_flow_px):
     return factors
 
 
-def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations):
+def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations, offset0=None):
     """:func:`_grid_flow_terms` coarse to fine.
 
     ``make_terms(ref_l, wrp_l, factor)`` gives the terms at one level (images resized by
     ``factor``), or a string saying why there are none; a coarse level without terms is skipped,
     the finest one must have them. Each level starts from the flow and offset of the coarser
-    one. Returns the finest level's flow in full-resolution pixels (at that level's size) and
-    offset ``b`` (full-resolution pixels), the iterations run per level, or (reason, None, None).
+    one; ``offset0`` (full-resolution pixels), optional, is where ``b`` starts. Returns the finest
+    level's flow in full-resolution pixels (at that level's size) and offset ``b`` (full-resolution
+    pixels), the iterations run per level, or (reason, None, None).
     """
-    flow, b, its = None, np.zeros(2), []
+    flow, b, its = None, np.zeros(2) if offset0 is None else np.asarray(offset0, np.float64), []
     for i, fac in enumerate(factors):
         size = _level_size(ref.shape, fac)
         terms = make_terms(_resize(ref, size), _resize(warped, size), fac)
@@ -1016,6 +1029,8 @@ def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations)
         init = None
         if flow is not None:
             init = (cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR) / np.float32(fac), b / fac)
+        elif offset0 is not None:
+            init = (np.zeros(terms[0][0].shape[:2] + (2,), np.float32), b / fac)
         f_l, b_l, it = _grid_flow_terms(terms, spacing_px / fac, lam, iterations, init=init)
         flow, b = f_l * np.float32(fac), b_l * fac
         its.append(it)
@@ -1083,6 +1098,29 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
                "flow_disagreement_px": disagree, "flow_clipped_fraction": clipped}
 
 
+def _chroma_shift(term) -> np.ndarray:
+    """Uniform shift ``t`` (level pixels) with ``ref(p) ~ wrp(p + t)`` over a term's region, by
+    phase correlation of its channels over the region's bounding box (the channel with the higher
+    peak), or zeros where that fits worse than no shift."""
+    ref_c, wrp_c, region = term[0], term[1], term[2]
+    ys, xs = np.nonzero(region)
+    box = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+    best, best_peak = np.zeros(2), -np.inf
+    for c in range(ref_c.shape[2]):
+        t, peak = _phase_shift(ref_c[box][..., c], wrp_c[box][..., c])
+        if peak > best_peak:
+            best, best_peak = np.array(t, np.float64), peak
+    h, w = region.shape
+    xg, yg = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+
+    def misfit(t):
+        moved = cv2.remap(wrp_c, xg + np.float32(t[0]), yg + np.float32(t[1]), cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+        return float(np.mean((moved - ref_c)[region] ** 2))
+
+    return best if misfit(best) < misfit(np.zeros(2)) else np.zeros(2)
+
+
 def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, max_side=None):
     """Smooth residual ``f`` as :func:`_flow_field`, with the lamp's displacement of the
     chromaticity pattern as a separate unknown ``b``: ``C_ref(p) ~ C_warped(p + f(p) + b)`` over
@@ -1145,12 +1183,20 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
                 (_smooth(_gradmag(_grey(r_l), 1.0))[..., None], _smooth(_gradmag(_grey(w_l), 1.0))[..., None],
                  rim, False)]
 
-    f, b, its = _pyramid_flow(ref, warped, factors, spacing_px, lam, terms, _LAMP_ITERATIONS)
+    # Where to start b: the lamp's shift of the chromaticity can be several grain cells of a fine
+    # texture (254 dpi leather: 4.7 px against 8.5 px cells, and Gauss-Newton from zero locked one
+    # cell off), so it is first found by phase correlation over the interior, kept if it fits better.
+    fine = _resize(ref, _level_size(ref.shape, factors[-1]))
+    found = terms(fine, _resize(warped, fine.shape[1::-1]), factors[-1])
+    if isinstance(found, str):
+        return None, np.zeros(2), {"lamp_flow": found}
+    b0 = _chroma_shift(found[0]) * factors[-1]
+    f, b, its = _pyramid_flow(ref, warped, factors, spacing_px, lam, terms, _LAMP_ITERATIONS, offset0=b0)
     if isinstance(f, str):
         return None, np.zeros(2), {"lamp_flow": f}
     f, clipped = _to_full(f, ref.shape, max_flow_px)
     return f, b, {"lamp_flow_iterations": its, "flow_level_factor": factors[-1], "flow_level_factors": factors,
-                  "flow_clipped_fraction": clipped}
+                  "flow_clipped_fraction": clipped, "lamp_offset_start_px": b0.tolist()}
 
 
 def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px: float | None = None,
