@@ -1183,9 +1183,10 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
                 (_smooth(_gradmag(_grey(r_l), 1.0))[..., None], _smooth(_gradmag(_grey(w_l), 1.0))[..., None],
                  rim, False)]
 
-    # Where to start b: the lamp's shift of the chromaticity can be several grain cells of a fine
-    # texture (254 dpi leather: 4.7 px against 8.5 px cells, and Gauss-Newton from zero locked one
-    # cell off), so it is first found by phase correlation over the interior, kept if it fits better.
+    # Where to start b: the lamp's shift of the chromaticity, with the warp, can be half a grain cell
+    # or more (254 dpi leather, opposite lamp: about 5 px on 8.5 px cells; Gauss-Newton from zero
+    # locked one cell off, 4.7 px RMS error, against 0.6 px from here), so it is first found by
+    # phase correlation over the interior, and kept if it fits better than no shift.
     fine = _resize(ref, _level_size(ref.shape, factors[-1]))
     found = terms(fine, _resize(warped, fine.shape[1::-1]), factors[-1])
     if isinstance(found, str):
