@@ -874,9 +874,6 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None):
     offset), and the number of iterations run.
     """
     h, w = terms[0][0].shape[:2]
-    union = np.zeros((h, w), bool)
-    for t in terms:
-        union |= t[2]
     nx = max(2, int(math.ceil((w - 1) / spacing)) + 1)
     ny = max(2, int(math.ceil((h - 1) / spacing)) + 1)
     sx, sy = (w - 1) / (nx - 1), (h - 1) / (ny - 1)
@@ -1174,14 +1171,20 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
             return "the sample's interior or outline is too small at the flow's level"
         return inner, rim
 
+    made = {}
+
     def terms(r_l, w_l, fac):
-        found = masks(r_l, _resize(region.astype(np.float32), r_l.shape[1::-1]) > 0.99)
-        if isinstance(found, str):
-            return found
-        inner, rim = found
-        return [(_smooth(_chromaticity(r_l)), _smooth(_chromaticity(w_l)), inner, True),
-                (_smooth(_gradmag(_grey(r_l), 1.0))[..., None], _smooth(_gradmag(_grey(w_l), 1.0))[..., None],
-                 rim, False)]
+        # Memoised per level: the finest level's terms also give the offset's start (below).
+        if fac not in made:
+            found = masks(r_l, _resize(region.astype(np.float32), r_l.shape[1::-1]) > 0.99)
+            if isinstance(found, str):
+                made[fac] = found
+            else:
+                inner, rim = found
+                made[fac] = [(_smooth(_chromaticity(r_l)), _smooth(_chromaticity(w_l)), inner, True),
+                             (_smooth(_gradmag(_grey(r_l), 1.0))[..., None],
+                              _smooth(_gradmag(_grey(w_l), 1.0))[..., None], rim, False)]
+        return made[fac]
 
     # Where to start b: the lamp's shift of the chromaticity, with the warp, can be half a grain cell
     # or more (254 dpi leather, opposite lamp: about 5 px on 8.5 px cells; Gauss-Newton from zero
