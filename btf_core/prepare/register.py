@@ -1049,6 +1049,16 @@ def _to_full(flow, shape, max_flow_px):
 _smooth = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)  # noqa: E731
 
 
+def _chroma_feature(img):
+    """The flow's chromaticity feature of an image at one level: (h, w, 2) float32."""
+    return _smooth(_chromaticity(img))
+
+
+def _gradient_feature(img):
+    """The flow's grey gradient-magnitude feature of an image at one level: (h, w, 1) float32."""
+    return _smooth(_gradmag(_grey(img), 1.0))[..., None]
+
+
 def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None):
     """Smooth non-rigid residual ``f`` with ``ref(p) ~ warped(p + f(p))``, reference pixels.
 
@@ -1076,12 +1086,11 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
 
     def chroma_terms(r_l, w_l, fac):
         reg = region_at(r_l.shape[1::-1])
-        return reg if isinstance(reg, str) else [(_smooth(_chromaticity(r_l)), _smooth(_chromaticity(w_l)), reg, False)]
+        return reg if isinstance(reg, str) else [(_chroma_feature(r_l), _chroma_feature(w_l), reg, False)]
 
     def gradient_terms(r_l, w_l, fac):
         reg = region_at(r_l.shape[1::-1])
-        return reg if isinstance(reg, str) else [(_smooth(_gradmag(_grey(r_l), 1.0))[..., None],
-                                                 _smooth(_gradmag(_grey(w_l), 1.0))[..., None], reg, False)]
+        return reg if isinstance(reg, str) else [(_gradient_feature(r_l), _gradient_feature(w_l), reg, False)]
 
     f_c, _, it_c = _pyramid_flow(ref, warped, factors, spacing_px, lam, chroma_terms, 8)
     if isinstance(f_c, str):
@@ -1181,9 +1190,8 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
                 made[fac] = found
             else:
                 inner, rim = found
-                made[fac] = [(_smooth(_chromaticity(r_l)), _smooth(_chromaticity(w_l)), inner, True),
-                             (_smooth(_gradmag(_grey(r_l), 1.0))[..., None],
-                              _smooth(_gradmag(_grey(w_l), 1.0))[..., None], rim, False)]
+                made[fac] = [(_chroma_feature(r_l), _chroma_feature(w_l), inner, True),
+                             (_gradient_feature(r_l), _gradient_feature(w_l), rim, False)]
         return made[fac]
 
     # Where to start b: the lamp's shift of the chromaticity, with the warp, can be half a grain cell
