@@ -3,9 +3,9 @@
 Makes the scans with btf synth (not timed), then times btf prepare: loading, registration,
 colour fit, crop, resampling and writing. Prints registration errors against the true transforms.
 With --warp the scans get btf synth's non-rigid warp, prepare runs with --nonrigid, and the error
-includes the warp and the estimated flow. Usage:
-python bench/bench_prepare.py [--material leather] [--fiducial] [--warp] [--dpi 1200] [--size-mm 50] [--seed 0]
-[--dir DIR]
+includes the warp and the estimated flow; --nonrigid alone runs it on rigid scans. Usage:
+python bench/bench_prepare.py [--material leather] [--fiducial] [--warp] [--nonrigid] [--dpi 1200] [--size-mm 50]
+[--seed 0] [--dir DIR]
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ def main():
     ap.add_argument("--material", default="leather")
     ap.add_argument("--fiducial", action="store_true")
     ap.add_argument("--warp", action="store_true")
+    ap.add_argument("--nonrigid", action="store_true", help="prepare with --nonrigid (implied by --warp)")
     ap.add_argument("--dpi", type=float, default=1200.0)
     ap.add_argument("--size-mm", type=float, default=50.0, help="side of the (square) sample, mm")
     ap.add_argument("--seed", type=int, default=0)
@@ -76,7 +77,7 @@ def main():
     t0 = time.perf_counter()
     cmd = [btf, "prepare", *(str(s / f"scan_{a}.tif") for a in (0, 90, 180, 270)), "--btf", str(s / "sample.btf"),
            "--colorchecker", str(s / "colorchecker.tif"), "-o", str(out)]
-    cmd += ["--nonrigid"] if args.warp else []
+    cmd += ["--nonrigid"] if args.warp or args.nonrigid else []
     p = subprocess.run(cmd, capture_output=True, text=True)
     t = time.perf_counter() - t0
     print(p.stdout.strip() or p.stderr.strip())

@@ -119,6 +119,9 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         col = layout.column(align=True)
         for name in ("lamp_azimuth", "lamp_angle", "nonrigid"):
             col.prop(s, name)
+        row = col.row()
+        row.active = s.nonrigid
+        row.prop(s, "flow_spacing")
         layout.prop(s, "fit_quality")
         layout.operator("btf.use_default_parameters", icon="LOOP_BACK")
 

@@ -74,6 +74,9 @@ class BTFSettings(bpy.types.PropertyGroup):
                               description="Angle of the scanner lamp from the glass normal (degrees)")
     nonrigid: BoolProperty(name="Non-rigid", default=False,
                            description="Also fit a smooth non-rigid residual in the registration (cloth, leather)")
+    flow_spacing: FloatProperty(name="Flow spacing", default=4.5, min=0.5, soft_max=20.0,
+                                description="Node spacing of the non-rigid flow on the sample (mm): smaller follows "
+                                            "tighter deformation, larger is steadier (btf prepare --flow-spacing)")
     fit_quality: EnumProperty(name="Fit", default="FULL", items=[
         ("PREVIEW", "Preview", "A quick fit of the texture set: fewer light and view pairs and iterations"),
         ("FULL", "Full", "The full fit of the texture set (btf fit's defaults)"),

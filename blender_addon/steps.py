@@ -129,7 +129,7 @@ def _prepare_inputs(context):
     scans, cc = scan_inputs(s)
     return {"scans": scans, "btf": _file(s.btf_path, "sample BTF"), "output": str(output_dir(context) / "prepared"),
             "colorchecker": cc, "lamp_azimuth_deg": s.lamp_azimuth, "lamp_angle_deg": s.lamp_angle,
-            "nonrigid": s.nonrigid}
+            "nonrigid": s.nonrigid, "flow_spacing_mm": s.flow_spacing}
 
 
 def _prepare_run(**kw):

@@ -100,6 +100,19 @@ def test_nonrigid_leather_follows_the_warp(tmp_path):
     assert np.mean(errs) < 0.6 * np.mean(affine), (errs, affine)
 
 
+def test_nonrigid_wood_is_an_error_not_a_guess(tmp_path):
+    # Along wood's grain neither the flow nor the residual sees anything: a 1200 dpi wood was
+    # accepted 3.6-4.2 px off. --nonrigid on it is an error that says why and what to do instead.
+    synthesize("wood", tmp_path / "synth", SynthOptions(**OPTS, warp=True, seed=0), log=lambda *a: None)
+    s = tmp_path / "synth"
+    p = run("prepare", *(s / n for n in SCAN_NAMES), "--btf", s / "sample.btf", "--nonrigid", "-o",
+            tmp_path / "prepared", check=False)
+    assert p.returncode != 0
+    assert "one direction only" in p.stderr and "without --nonrigid" in p.stderr, p.stderr
+    assert "scan_90.tif" in p.stderr or "scan_180.tif" in p.stderr or "scan_270.tif" in p.stderr, p.stderr
+    assert not (tmp_path / "prepared").exists()
+
+
 def test_fibre_is_not_a_printed_carrier(tmp_path, monkeypatch):
     # Dark and light neutral fibres look like a black-and-white print to the window statistics
     # (this sample was registered "on its carrier", 1.2 px off); the print's edges, unlike the

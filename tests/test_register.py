@@ -68,6 +68,11 @@ def leather_warp():
 
 
 @pytest.fixture(scope="module")
+def wood_warp():
+    return _scans("wood", (0, 2), warped=True)
+
+
+@pytest.fixture(scope="module")
 def leather_fid_warp():
     return _scans("leather", (0, 1, 2, 3), fiducial=True, warped=True)
 
@@ -221,6 +226,35 @@ def test_nonrigid_flow_rejected_when_chromaticity_moves_with_the_light(leather_w
                                                       reg.details["elapsed_s"])
     assert reg.flow is None and reg.details["flow"].startswith("rejected")
     assert err < 2.0
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 120.0])
+def test_flow_aperture_finds_a_grain_and_its_direction(angle):
+    # Stripes whose crests run at ``angle`` (CCW from x, y up) fix a flow only across them.
+    from btf_core.prepare.register import _flow_aperture
+    y, x = np.mgrid[0:200, 0:200].astype(np.float32)
+    t = np.radians(angle)
+    across = -x * np.sin(t) - y * np.cos(t)  # distance across crests that run along (cos t, sin t) with y up
+    stripes = np.sin(2 * np.pi * across / 9.0).astype(np.float32)[..., None]
+    region = np.ones((200, 200), bool)
+    a = _flow_aperture(stripes, region, 40)
+    assert a["flow_aperture_fraction"] > 0.95
+    assert abs((a["flow_aperture_along_deg"] - angle + 90) % 180 - 90) < 2.0, a
+    noise = np.random.default_rng(0).normal(size=(200, 200, 2)).astype(np.float32)
+    assert _flow_aperture(noise, region, 40)["flow_aperture_fraction"] == 0.0
+
+
+def test_nonrigid_flow_rejected_along_a_grain(wood_warp, wallpaper_warp, leather_warp):
+    # Wood's grain fixes a flow across it only; along it the flow (and the residual) would be a
+    # guess, so the flow is dropped and flagged. Wallpaper and leather have texture both ways.
+    reg = register(wood_warp[0].image, wood_warp[2].image, nonrigid=True, max_residual_px=float("inf"))
+    assert reg.flow is None and reg.details["flow_aperture_rejected"], reg.details.get("flow")
+    assert "one direction only" in reg.details["flow"]
+    assert reg.details["flow_aperture_fraction"] > 0.5
+    for scans in (wallpaper_warp, leather_warp):
+        other = register(scans[0].image, scans[2].image, nonrigid=True, max_residual_px=float("inf"))
+        assert other.details["flow_aperture_fraction"] < 0.5
+        assert not other.details.get("flow_aperture_rejected")
 
 
 def _series(scans, nonrigid=True):

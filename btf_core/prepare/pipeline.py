@@ -240,6 +240,12 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
             raise BTFValueError(f"non-rigid refinement of {', '.join(names[1:])} onto {names[0]} failed: {e}") from None
         for i in range(1, 4):
             r = regs[i]
+            if r.details.get("flow_aperture_rejected") and "+flow" not in r.method:
+                # The residual is as blind along a grain as the flow: only an error is honest here.
+                raise BTFValueError(f"{names[i]}: no non-rigid registration onto {names[0]} can be trusted: "
+                                    f"{r.details['flow'].removeprefix('rejected: ')}. Prepare without --nonrigid "
+                                    f"(the affine alone leaves a residual of {r.residual_px:.3f} px) or flatten the "
+                                    f"sample")
             limit = register.MAX_RESIDUAL_PX if r.method.startswith("fiducial") else nonrigid_limit
             if not r.residual_px <= limit:
                 raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: alignment residual "

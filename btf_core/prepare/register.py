@@ -18,12 +18,14 @@ affine model (a flatbed's axes are not equally scaled, research note 1.3, so a r
 pixels of error after a 90-degree turn); for colour scans without a carrier, ECC is tried on the
 gradient magnitude of the chromaticity as well and the feature that matches better is kept;
 (4) optionally a smooth non-rigid residual, fitted on **chromaticity** (never luminance: shading
-would be read as motion) and cross-checked on gradient magnitude; (5) quality figures, a
+would be read as motion), cross-checked on gradient magnitude and dropped where the texture varies
+in one direction only over most of the sample (a grain: along it neither the flow nor the
+residual sees anything); (5) quality figures, a
 :class:`~btf_core.errors.BTFValueError` naming them when they say the result cannot be trusted.
 For a series of turned scans, :func:`refine_flows` then tests whether the chromaticity pattern
 itself moves with the lamp (highlights and coloured shadows rather than albedo: leather) and, if
-so, refits the flows with that displacement as a separate unknown, the sample's outline fixing
-their level.
+so, refits the flows with that displacement as a separate unknown: the interior's chromaticity
+gives their shape, the sample's outline their level.
 
 Measured on the synthetic scanner (:mod:`btf_core.synth.scanner`, 150-200 dpi, 20-22 mm samples;
 RMS over the material of the mapping error against the known transforms): 0.01-0.04 px with the
@@ -63,7 +65,7 @@ from ..errors import BTFCancelled, BTFValueError
 
 __all__ = ["Registration", "find_rotation", "register", "refine_flows", "warp", "detect_fiducial",
            "rotation_matrix", "flow_at", "MIN_CORRELATION", "MAX_RESIDUAL_PX", "MAX_RESIDUAL_GRADIENT_PX",
-           "LAMP_MODEL_RATIO"]
+           "LAMP_MODEL_RATIO", "MAX_FLOW_DISAGREEMENT_PX", "MAX_FLOW_APERTURE_FRACTION"]
 
 #: Default lowest acceptable :attr:`Registration.correlation`. Scans of the same sample measured
 #: 0.78-1.0 on the synthetic families, different samples of one family and size -0.2-0.34.
@@ -107,12 +109,26 @@ _FLOW_SAMPLES = 33
 _CORRELATION_SIDE = 200
 # Membrane penalty of the flow grid, relative to the data term.
 _FLOW_LAMBDA = 0.1
+# The plain flow's penalty is _FLOW_LAMBDA for nodes up to this far apart (level pixels), the
+# spacing its checks were calibrated on at 150 dpi, and falls as (this / spacing)^2 beyond: a
+# node's data weigh with the pixels it covers, and the fixed penalty shrank the shorter modes of a
+# 1200 dpi warp (47 px nodes: wallpaper 1.2-2.1 px off, now 0.85-1.7; cloth 0.80-0.98, now
+# 0.67-0.84). Not for the lamp flow, which then follows more of the lamp's own displacement
+# (254 dpi leather 0.30-0.49 px off, 0.35-0.58 with it).
+_FLOW_NODE_PX = 27.0
 #: Largest accepted RMS disagreement between the chromaticity flow and its gradient cross-check,
 #: pixels of the flow's finest level (at most 600 px long, so full pixels up to about 300 dpi):
 #: measured at 150-200 dpi 0.2-1.03 px on cloth and wallpaper, 2.0-3.0 px on leather, whose
 #: chromaticity moves with the light. The features' biases come from the material's relief, and in
 #: scan pixels they grow with the dpi.
 MAX_FLOW_DISAGREEMENT_PX = 1.5
+#: Largest share of the sample where the flow's feature varies in one direction only (over a node's
+#: square, the smaller eigenvalue of its structure tensor under :data:`_APERTURE_RATIO` of the
+#: larger). There the flow along the grain is the membrane's guess, and the residual is as blind to
+#: it as the flow: a 1200 dpi wood was 3.6-4.2 px off with residuals of 0.24-0.33 px. Measured with
+#: 4.5 mm nodes (254 and 1200 dpi): wood 81-95 %, wallpaper 16-30 %, leather, cloth and fibre 0 %.
+MAX_FLOW_APERTURE_FRACTION = 0.5
+_APERTURE_RATIO = 0.1
 # The lamp model of refine_flows, in pixels of the flow's level: the chromaticity term starts this
 # far inside the sample's outline (blur, gradient and Sobel reach about 4 px: the outline's own
 # chromaticity step must stay out of it; 4 px left the leather 0.5-0.65 px off, 6 px 0.18-0.34 px),
@@ -850,7 +866,7 @@ def _split_residual(ref_img, warped_img, kind, ref_mask, valid, factor=1.0, iter
 # non-rigid residual
 
 
-def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None):
+def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None, node_px=None):
     """Smooth displacement ``f`` with ``ref(p) ~ wrp(p + f(p))`` for several data terms, by Gauss-Newton.
 
     ``f`` is bilinear between the nodes of a grid of about ``spacing`` pixels, with a membrane
@@ -870,14 +886,17 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None):
     ``b``, one 2-vector shared by those terms and fitted with the grid. Each term is normalised
     by its residuals' robust scale, so that terms of different units weigh alike per pixel.
     ``init``, optional: ``(flow, b)`` to start from, an (h, w, 2) flow and a 2-vector (a coarser
-    level's result). Returns the (h, w, 2) float32 flow, ``b`` (zeros when no term has an
-    offset), and the number of iterations run.
+    level's result). ``node_px``, optional: nodes further apart than this (pixels) get the
+    penalty ``lam (node_px / spacing)^2``, as their data weigh with the pixels they cover.
+    Returns the (h, w, 2) float32 flow, ``b`` (zeros when no term has an offset), and the
+    number of iterations run.
     """
     h, w = terms[0][0].shape[:2]
     nx = max(2, int(math.ceil((w - 1) / spacing)) + 1)
     ny = max(2, int(math.ceil((h - 1) / spacing)) + 1)
     sx, sy = (w - 1) / (nx - 1), (h - 1) / (ny - 1)
     n = nx * ny
+    lam_n = lam if node_px is None else lam * min(1.0, (node_px / spacing) ** 2)
     use_b = any(t[3] for t in terms)
     nb = 2 if use_b else 0
     size = 2 * n + nb
@@ -980,8 +999,8 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None):
             hess[2 * n:, :2 * n] = hess[:2 * n, 2 * n:].T
         if s is None:
             s = float(np.mean(np.diag(hess)[:2 * n])) + 1e-12
-        a_mat = hess + lam * s * big_lap + 1e-4 * s * np.eye(size)
-        delta = np.linalg.solve(a_mat, -(grad + lam * s * (big_lap @ p)))
+        a_mat = hess + lam_n * s * big_lap + 1e-4 * s * np.eye(size)
+        delta = np.linalg.solve(a_mat, -(grad + lam_n * s * (big_lap @ p)))
         p += delta
         if float(np.abs(delta).max()) < 2e-3:
             break
@@ -1004,7 +1023,7 @@ def _flow_factors(shape, max_side, max_flow_px):
     return factors
 
 
-def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations, offset0=None):
+def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations, offset0=None, node_px=None):
     """:func:`_grid_flow_terms` coarse to fine.
 
     ``make_terms(ref_l, wrp_l, factor)`` gives the terms at one level (images resized by
@@ -1012,7 +1031,8 @@ def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations,
     the finest one must have them. Each level starts from the flow and offset of the coarser
     one; ``offset0`` (full-resolution pixels), optional, is where ``b`` starts. Returns the finest
     level's flow in full-resolution pixels (at that level's size) and offset ``b`` (full-resolution
-    pixels), the iterations run per level, or (reason, None, None).
+    pixels), the iterations run per level, or (reason, None, None). ``node_px`` as in
+    :func:`_grid_flow_terms`, in level pixels.
     """
     flow, b, its = None, np.zeros(2) if offset0 is None else np.asarray(offset0, np.float64), []
     for i, fac in enumerate(factors):
@@ -1028,7 +1048,7 @@ def _pyramid_flow(ref, warped, factors, spacing_px, lam, make_terms, iterations,
             init = (cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR) / np.float32(fac), b / fac)
         elif offset0 is not None:
             init = (np.zeros(terms[0][0].shape[:2] + (2,), np.float32), b / fac)
-        f_l, b_l, it = _grid_flow_terms(terms, spacing_px / fac, lam, iterations, init=init)
+        f_l, b_l, it = _grid_flow_terms(terms, spacing_px / fac, lam, iterations, init=init, node_px=node_px)
         flow, b = f_l * np.float32(fac), b_l * fac
         its.append(it)
     return flow, b, its
@@ -1059,7 +1079,44 @@ def _gradient_feature(img):
     return _smooth(_gradmag(_grey(img), 1.0))[..., None]
 
 
-def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None):
+def _flow_aperture(feature, region, window_px) -> dict:
+    """How far a feature fixes a flow in both directions: the share of ``region`` where, over a
+    square of ``window_px`` (a node's), the smaller eigenvalue of the feature's structure tensor
+    is under :data:`_APERTURE_RATIO` of the larger, and the median direction there along which it
+    gives nothing (degrees counter-clockwise from the image's x axis, y up, in [0, 180)).
+
+    ``feature``: (h, w, C) float32; ``region``: (h, w) bool.
+    """
+    jxx, jxy, jyy = (np.zeros(region.shape, np.float32) for _ in range(3))
+    for c in range(feature.shape[2]):
+        gx = cv2.Sobel(feature[..., c], cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(feature[..., c], cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        jxx += gx * gx
+        jxy += gx * gy
+        jyy += gy * gy
+    k = max(3, int(round(window_px)))
+    inside = region.astype(np.float32)
+    a, b, d = (cv2.blur(t * inside, (k, k))[region].astype(np.float64) for t in (jxx, jxy, jyy))
+    half = np.sqrt(np.maximum((a - d) ** 2 / 4 + b * b, 0.0))
+    big, small = (a + d) / 2 + half, (a + d) / 2 - half
+    flat = small < _APERTURE_RATIO * np.maximum(big, 1e-30)
+    # The strong gradient's direction, doubled so that opposite directions agree; the blind one is
+    # across it. Image rows run down: the angle's sign flips for y up.
+    along = float("nan")
+    if flat.any():
+        doubled = np.arctan2(2 * b[flat], (a - d)[flat])
+        along = (-np.degrees(np.angle(np.mean(np.exp(1j * doubled)))) / 2 + 90.0) % 180.0
+    return {"flow_aperture_fraction": float(flat.mean()) if flat.size else 0.0, "flow_aperture_along_deg": along}
+
+
+def _aperture_rejection(info, limit, spacing_px) -> str:
+    return (f"rejected: the material's chromaticity varies in one direction only (a grain) over "
+            f"{100 * info['flow_aperture_fraction']:.0f} % of it (max {100 * limit:.0f} %, in squares of "
+            f"{spacing_px:.0f} scan px): along the grain, about {info['flow_aperture_along_deg']:.0f} deg from the x "
+            f"axis, the flow could not be measured, and neither could its residual")
+
+
+def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None, carrier=None):
     """Smooth non-rigid residual ``f`` with ``ref(p) ~ warped(p + f(p))``, reference pixels.
 
     Fitted on chromaticity (research note 2.3: flow on luminance reads the lamp's shading as
@@ -1092,16 +1149,20 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
         reg = region_at(r_l.shape[1::-1])
         return reg if isinstance(reg, str) else [(_gradient_feature(r_l), _gradient_feature(w_l), reg, False)]
 
-    f_c, _, it_c = _pyramid_flow(ref, warped, factors, spacing_px, lam, chroma_terms, 8)
+    f_c, _, it_c = _pyramid_flow(ref, warped, factors, spacing_px, lam, chroma_terms, 8, node_px=_FLOW_NODE_PX)
     if isinstance(f_c, str):
         return None, {"flow": f"rejected: {f_c}"}
-    f_g, _, it_g = _pyramid_flow(ref, warped, factors, spacing_px, lam, gradient_terms, 8)
+    f_g, _, it_g = _pyramid_flow(ref, warped, factors, spacing_px, lam, gradient_terms, 8, node_px=_FLOW_NODE_PX)
     fac = factors[-1]
     reg = region_at(f_c.shape[1::-1])
     disagree = float(np.sqrt(np.mean(np.sum((f_c - f_g)[reg] ** 2, axis=1)))) / fac
     f, clipped = _to_full(f_c, ref.shape, max_flow_px)
+    # Over the interior: the outline is a chromaticity step in one direction, the lid none at all.
+    ref_l = _resize(ref, f_c.shape[1::-1])
+    found = _outline_masks(ref_l, reg, carrier)
+    aperture = _flow_aperture(_chroma_feature(ref_l), reg if isinstance(found, str) else found[0], spacing_px / fac)
     return f, {"flow_level_factor": fac, "flow_level_factors": factors, "flow_iterations": [it_c, it_g],
-               "flow_disagreement_px": disagree, "flow_clipped_fraction": clipped}
+               "flow_disagreement_px": disagree, "flow_clipped_fraction": clipped, **aperture}
 
 
 def _chroma_shift(term) -> np.ndarray:
@@ -1127,6 +1188,79 @@ def _chroma_shift(term) -> np.ndarray:
     return best if misfit(best) < misfit(np.zeros(2)) else np.zeros(2)
 
 
+def _outline_level(term, total, iterations=20):
+    """The level of a flow of known shape: the uniform ``b`` (level pixels) with
+    ``ref(p) ~ wrp(p + total(p) - b)`` over a term's region, by Gauss-Newton. ``term`` as in
+    :func:`_grid_flow_terms`; ``total``: (h, w, 2) level pixels."""
+    ref_c, wrp_c, region = term[0], term[1], term[2]
+    h, w = region.shape
+    ys, xs = np.nonzero(region)
+    xg, yg = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    b = np.zeros(2)
+    for _ in range(iterations):
+        mx, my = xg + total[..., 0] - np.float32(b[0]), yg + total[..., 1] - np.float32(b[1])
+        jtj, jtr = np.zeros((2, 2)), np.zeros(2)
+        for c in range(ref_c.shape[2]):
+            wc = cv2.remap(np.ascontiguousarray(wrp_c[..., c]), mx, my, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+            # d/db of wrp(p + total - b) is minus its gradient.
+            jx = -cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+            jy = -cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+            r = wc[ys, xs].astype(np.float64) - ref_c[ys, xs, c]
+            jtj += [[jx @ jx, jx @ jy], [jx @ jy, jy @ jy]]
+            jtr += [jx @ r, jy @ r]
+        step = -np.linalg.solve(jtj + 1e-9 * np.trace(jtj) * np.eye(2), jtr)
+        b += step
+        if np.abs(step).max() < 1e-3:
+            break
+    return b
+
+
+def _morph(op, m, r):
+    return op(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+
+
+def _outline_masks(r_img, reg_l, carrier=None):
+    """The sample's interior and the band along its outline at one level (``r_img``, within
+    ``reg_l``), and the carrier's print to flatten (``(mask, value)``, None without a carrier),
+    or a reason why there are none. ``carrier``: the reference's full-resolution carrier mask."""
+    exclude, print_, rim_reg = None, None, reg_l
+    grey = _grey(r_img)
+    if carrier is not None:
+        # The sample lies in the carrier frame's central opening; outside it, print cells that
+        # the carrier mask missed would be the strongest edges and hide the sample's outline.
+        car = _resize(carrier.astype(np.float32), r_img.shape[1::-1]) > 0.01
+        lab, nl = ndimage.label(ndimage.binary_fill_holes(car) & ~car)
+        if nl == 0:
+            return "no opening in the carrier"
+        hole = lab == 1 + int(np.argmax(np.bincount(lab.ravel())[1:]))
+        exclude = ~ndimage.binary_erosion(hole, iterations=1)
+        # The print is rigid with the carrier, not with the sample: it is flattened beyond 2 px
+        # of the opening (the carrier mask also covers parts of the plain strip), so that the
+        # outline band reaches across the strip. Kept inside the sample, the band read the
+        # material's own lamp-shifted texture: the flows' level was off by 0.6 px per lamp.
+        print_ = (car & (ndimage.distance_transform_edt(~hole) > 2), float(np.percentile(grey[car], 90)))
+        rim_reg = _morph(cv2.dilate, reg_l, _LAMP_BAND_OUT + 1)
+    material = _sample_interior(grey, exclude, margin=0)
+    if material.all() or material.mean() < 0.05:
+        return "no closed outline of the sample to anchor on"
+    inner = _morph(cv2.erode, material, _LAMP_INTERIOR_MARGIN) & reg_l
+    rim = _morph(cv2.dilate, material, _LAMP_BAND_OUT) & ~_morph(cv2.erode, material, _LAMP_BAND_IN) & rim_reg
+    if inner.sum() < 256 or rim.sum() < 64:
+        return "the sample's interior or outline is too small at the flow's level"
+    return inner, rim, print_
+
+
+def _outline_feature(img, print_):
+    """:func:`_gradient_feature` with the carrier's print (``print_`` of :func:`_outline_masks`)
+    flattened."""
+    if print_ is None:
+        return _gradient_feature(img)
+    grey = _grey(img).copy()
+    grey[print_[0]] = print_[1]
+    return _smooth(_gradmag(grey, 1.0))[..., None]
+
+
 def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, max_side=None):
     """Smooth residual ``f`` as :func:`_flow_field`, with the lamp's displacement of the
     chromaticity pattern as a separate unknown ``b``: ``C_ref(p) ~ C_warped(p + f(p) + b)`` over
@@ -1141,6 +1275,10 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
     the flow's level while the interior's chromaticity gives its shape. The chromaticity term
     starts a few pixels inside the outline, which has a chromaticity step of its own.
 
+    In three steps: the interior's flow with ``b`` coarse to fine (``f + b`` is what the
+    chromaticity fixes), the level ``b`` that fits the outline to that shape
+    (:func:`_outline_level`), and one pass of both terms over ``f`` with ``b`` held.
+
     Returns
     -------
     flow : (H, W, 2) float32 or None
@@ -1152,46 +1290,18 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
     lam = _LAMP_LAMBDA if lam is None else lam
     factors = _flow_factors(ref.shape, _FLOW_SIDE if max_side is None else max_side, max_flow_px)
 
-    def masks(r_img, reg_l):
-        """Interior and outline band of the sample at one level, or a reason why there are none."""
-        exclude = None
-        if carrier is not None:
-            # The sample lies in the carrier frame's central opening; outside it, print cells that
-            # the carrier mask missed would be the strongest edges and hide the sample's outline.
-            car = _resize(carrier.astype(np.float32), r_img.shape[1::-1]) > 0.01
-            lab, nl = ndimage.label(ndimage.binary_fill_holes(car) & ~car)
-            if nl == 0:
-                return "no opening in the carrier"
-            hole = lab == 1 + int(np.argmax(np.bincount(lab.ravel())[1:]))
-            exclude = ~ndimage.binary_erosion(hole, iterations=1)
-        material = _sample_interior(_grey(r_img), exclude, margin=0)
-        if material.all() or material.mean() < 0.05:
-            return "no closed outline of the sample to anchor on"
-
-        def morph(op, m, r):
-            return op(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
-
-        inner = morph(cv2.erode, material, _LAMP_INTERIOR_MARGIN) & reg_l
-        rim = morph(cv2.dilate, material, _LAMP_BAND_OUT) & ~morph(cv2.erode, material, _LAMP_BAND_IN) & reg_l
-        if exclude is not None:
-            # The print is rigid with the carrier, not with the material: keep its edges out.
-            rim &= ~morph(cv2.dilate, exclude, 1)
-        if inner.sum() < 256 or rim.sum() < 64:
-            return "the sample's interior or outline is too small at the flow's level"
-        return inner, rim
-
     made = {}
 
     def terms(r_l, w_l, fac):
         # Memoised per level: the finest level's terms also give the offset's start (below).
         if fac not in made:
-            found = masks(r_l, _resize(region.astype(np.float32), r_l.shape[1::-1]) > 0.99)
+            found = _outline_masks(r_l, _resize(region.astype(np.float32), r_l.shape[1::-1]) > 0.99, carrier)
             if isinstance(found, str):
                 made[fac] = found
             else:
-                inner, rim = found
+                inner, rim, print_ = found
                 made[fac] = [(_chroma_feature(r_l), _chroma_feature(w_l), inner, True),
-                             (_gradient_feature(r_l), _gradient_feature(w_l), rim, False)]
+                             (_outline_feature(r_l, print_), _outline_feature(w_l, print_), rim, False)]
         return made[fac]
 
     # Where to start b: the lamp's shift of the chromaticity, with the warp, can be half a grain cell
@@ -1203,12 +1313,35 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
     if isinstance(found, str):
         return None, np.zeros(2), {"lamp_flow": found}
     b0 = _chroma_shift(found[0]) * factors[-1]
-    f, b, its = _pyramid_flow(ref, warped, factors, spacing_px, lam, terms, _LAMP_ITERATIONS, offset0=b0)
+    # The interior's chromaticity alone gives the flow's shape and, with b, where its pattern is;
+    # the outline alone the level (how that splits into f and b). Fitted jointly the grid traded
+    # one for the other: it bulged between an outline at rest and an interior moved by the lamp
+    # (1200 dpi leather on a carrier, rigid: flows 4.8-6.9 px off, b at 60 % of the lamp's shift).
+    def interior(r_l, w_l, fac):
+        t = terms(r_l, w_l, fac)
+        return t if isinstance(t, str) else t[:1]
+
+    f, b, its = _pyramid_flow(ref, warped, factors, spacing_px, lam, interior, _LAMP_ITERATIONS, offset0=b0)
     if isinstance(f, str):
         return None, np.zeros(2), {"lamp_flow": f}
+    fac = factors[-1]
+    (c_ref, c_wrp, inner, _), outline = made[fac]
+    total = (f + b.astype(np.float32)) / np.float32(fac)
+    b_l = _outline_level(outline, total)
+    # With b held, one more pass over both terms lets the outline bend the flow near it (the
+    # gradient residual, dominated by the outline, fell from 1.8-2.7 px to 0.6-1.0 px at 1200 dpi).
+    h, w = inner.shape
+    xg, yg = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    moved = cv2.remap(c_wrp, xg + np.float32(b_l[0]), yg + np.float32(b_l[1]), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+    f_l, _, it = _grid_flow_terms([(c_ref, moved, inner, False), outline], spacing_px / fac, lam, _LAMP_ITERATIONS,
+                                  init=(total - b_l.astype(np.float32), np.zeros(2)))
+    f, b = f_l * np.float32(fac), b_l * fac
+    its = its + [it]
+    aperture = _flow_aperture(c_ref, inner, spacing_px / fac)
     f, clipped = _to_full(f, ref.shape, max_flow_px)
     return f, b, {"lamp_flow_iterations": its, "flow_level_factor": factors[-1], "flow_level_factors": factors,
-                  "flow_clipped_fraction": clipped, "lamp_offset_start_px": b0.tolist()}
+                  "flow_clipped_fraction": clipped, "lamp_offset_start_px": b0.tolist(), **aperture}
 
 
 def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px: float | None = None,
@@ -1315,6 +1448,10 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
     for r, (f, b, info, valid, use_fid), img, d_k in zip(regs, fits, imgs, d.reshape(-1, 2, 2)):
         if not accepted:
             out.append(_with_details(r, lamp_model=model))
+            continue
+        if info["flow_aperture_fraction"] > MAX_FLOW_APERTURE_FRACTION:
+            out.append(_with_details(r, lamp_model=dict(model, accepted=False, reason=_aperture_rejection(
+                info, MAX_FLOW_APERTURE_FRACTION, spacing))))
             continue
         # The chromaticity fixed f + b; the outline alone fixed how that splits, per scan. The model's
         # offset, fitted on all three, splits it better (1200 dpi leather: 1.3-2.5 px -> 1.1-1.8 px).
@@ -1442,6 +1579,7 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
              max_residual_px: float | None = None, flow_spacing_px: float | None = None,
              max_flow_px: float | None = None,
              max_flow_disagreement_px: float = MAX_FLOW_DISAGREEMENT_PX,
+             max_flow_aperture_fraction: float = MAX_FLOW_APERTURE_FRACTION,
              max_ecc_side: int | None = None) -> Registration:
     """Register a scan onto the reference scan: quarter turn, affine, optional non-rigid residual.
 
@@ -1478,6 +1616,9 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     max_flow_disagreement_px : float
         The flow is dropped (``flow=None``, reason in ``details["flow"]``) when the chromaticity
         flow and its cross-check on gradient magnitude disagree by more than this, RMS pixels.
+    max_flow_aperture_fraction : float
+        The flow is dropped, and ``details["flow_aperture_rejected"]`` set, when the material's
+        chromaticity varies in one direction only (a grain) over more than this share of it.
     max_ecc_side : int, optional
         Longest side of the finest ECC level: None runs the gradient path up to full resolution
         and the carrier path up to 1400 px. A 2688 px scan without carrier took about 5 s at full
@@ -1636,8 +1777,13 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
             # The material: inside the carrier's frame, away from the print.
             inner = ndimage.binary_fill_holes(fid_ref) & ~fid_ref
             region &= ndimage.binary_erosion(inner, iterations=2)
-        f, fdet = _flow_field(ref, warped, region, spacing, max_flow)
+        f, fdet = _flow_field(ref, warped, region, spacing, max_flow, carrier=fid_ref if use_fid else None)
         details.update(fdet)
+        # First: along a grain the cross-check is as blind as the flow.
+        if f is not None and fdet["flow_aperture_fraction"] > max_flow_aperture_fraction:
+            details["flow"] = _aperture_rejection(fdet, max_flow_aperture_fraction, spacing)
+            details["flow_aperture_rejected"] = True
+            f = None
         if f is not None and fdet["flow_disagreement_px"] > max_flow_disagreement_px:
             details["flow"] = (f"rejected: chromaticity and gradient flows disagree by "
                                f"{fdet['flow_disagreement_px']:.2f} px RMS at the flow's level of "

@@ -186,6 +186,16 @@ def test_background_flow_prepare_and_extrapolate(addon, example, tmp_path):
     assert set(r) == {"prepare", "extrapolate"} and r["extrapolate"]["figures"]["output_bytes"] > 0
 
 
+def test_prepare_takes_the_non_rigid_settings(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    s.nonrigid, s.flow_spacing = True, 6.0
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    rec = json.loads((tmp_path / "prepared" / "scanset.json").read_text())
+    assert rec["quality"]["flow_spacing_mm"] == pytest.approx(6.0)
+    assert rec["quality"]["nonrigid"] is not None  # the lamp-model test ran
+
+
 def test_automatic_parameters_are_the_default_and_reported(addon, example, tmp_path):
     s = bpy.context.scene.btf
     assert s.auto  # the panel offers --auto by default
