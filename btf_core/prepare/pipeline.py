@@ -225,10 +225,19 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # Without a carrier the residual is measured on gradient magnitude, whose own lamp bias is a
     # length on the sample (tens of micrometres), and a warped sample keeps about that much after
     # the flow: the limit is half a texel of the output where that is more than the fixed one
-    # (1200 dpi leather at 0.1 mm: flows 1.1-1.8 px off, residuals 0.8-1.3 px, limit 2.4 px).
+    # (1200 dpi leather at 0.1 mm: flows 1.2-1.8 px off, residuals 0.6-1.1 px, limit 2.4 px).
     nonrigid_limit = max(register.MAX_RESIDUAL_GRADIENT_PX, 0.5 * pitch_mm * dpis[0] / 25.4)
     any_fid = any(r.method.startswith("fiducial") for r in regs[1:])
     if nonrigid:
+        for i in range(1, 4):
+            r = regs[i]
+            if r.details.get("flow_aperture_rejected"):
+                # The residual is as blind along a grain as the flow (and so is the lamp flow's
+                # refit): only an error is honest here.
+                raise BTFValueError(f"{names[i]}: no non-rigid registration onto {names[0]} can be trusted: "
+                                    f"{r.details['flow'].removeprefix('rejected: ')}. Prepare without --nonrigid "
+                                    f"(the affine alone leaves a residual of {r.residual_px:.3f} px) or flatten the "
+                                    f"sample")
         # The flows of the three turned scans together tell whether the chromaticity moves with the
         # lamp (leather-like materials); only then are they refitted with that displacement removed.
         try:
@@ -240,12 +249,6 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
             raise BTFValueError(f"non-rigid refinement of {', '.join(names[1:])} onto {names[0]} failed: {e}") from None
         for i in range(1, 4):
             r = regs[i]
-            if r.details.get("flow_aperture_rejected") and "+flow" not in r.method:
-                # The residual is as blind along a grain as the flow: only an error is honest here.
-                raise BTFValueError(f"{names[i]}: no non-rigid registration onto {names[0]} can be trusted: "
-                                    f"{r.details['flow'].removeprefix('rejected: ')}. Prepare without --nonrigid "
-                                    f"(the affine alone leaves a residual of {r.residual_px:.3f} px) or flatten the "
-                                    f"sample")
             limit = register.MAX_RESIDUAL_PX if r.method.startswith("fiducial") else nonrigid_limit
             if not r.residual_px <= limit:
                 raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: alignment residual "
