@@ -44,7 +44,7 @@ def wallpaper_fid():
 
 @pytest.fixture(scope="module")
 def leather_fid():
-    return _scans("leather", (0, 1, 2), fiducial=True)
+    return _scans("leather", (0, 1, 2, 3), fiducial=True)
 
 
 @pytest.fixture(scope="module")
@@ -287,6 +287,17 @@ def test_refine_flows_removes_the_lamp_displacement_of_the_chromaticity(fixture,
         if fixture == "leather_fid_warp":
             assert np.all(reg.flow[detect_fiducial(scans[0].image)] == 0)
     assert np.mean(errs) < 0.5 * np.mean(affine)
+
+
+def test_refine_flows_keeps_a_rigid_sample_on_a_carrier_in_place(leather_fid):
+    # Against the carrier the outline lies at rest while the lamp moves the leather's chromaticity.
+    # Fitted jointly with the offset, the flow bulged between the two (0.28-0.33 px here, 4.6-6.8 px
+    # at 1200 dpi); the outline now only sets the level (0.22-0.26 px here, 1.7-2.8 px at 1200 dpi).
+    refined = refine_flows(leather_fid[0].image, [leather_fid[k].image for k in (1, 2, 3)], _series(leather_fid))
+    assert refined[0].details["lamp_model"]["accepted"]
+    for k, reg in zip((1, 2, 3), refined):
+        err, _ = mapping_error(leather_fid[0], leather_fid[k], reg, with_warp=True)
+        assert reg.method == "fiducial+flow" and err < 0.3, (k, err)
 
 
 def test_refine_flows_keeps_unbiased_flows(wallpaper_warp):
