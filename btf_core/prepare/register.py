@@ -866,6 +866,15 @@ def _split_residual(ref_img, warped_img, kind, ref_mask, valid, factor=1.0, iter
 # non-rigid residual
 
 
+def _sample_with_gradient(channel, mx, my, ys, xs):
+    """One channel resampled at ``(mx, my)`` (bilinear, edges replicated), and its value and
+    Sobel gradient (dx, dy) at pixels ``(ys, xs)``, float64."""
+    wc = cv2.remap(np.ascontiguousarray(channel), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    dx = cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+    dy = cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
+    return wc[ys, xs].astype(np.float64), dx, dy
+
+
 def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None, node_px=None):
     """Smooth displacement ``f`` with ``ref(p) ~ wrp(p + f(p))`` for several data terms, by Gauss-Newton.
 
@@ -966,11 +975,8 @@ def _grid_flow_terms(terms, spacing, lam, iterations=8, init=None, node_px=None)
             gxx, gxy, gyy, rx, ry = (np.zeros(m) for _ in range(5))
             scales = []
             for c in range(ref_ch.shape[2]):
-                wc = cv2.remap(np.ascontiguousarray(wrp_ch[..., c]), mx, my, cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)
-                dx = cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
-                dy = cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
-                r = wc[ys, xs].astype(np.float64) - ref_ch[ys, xs, c]
+                wv, dx, dy = _sample_with_gradient(wrp_ch[..., c], mx, my, ys, xs)
+                r = wv - ref_ch[ys, xs, c]
                 scales.append(1.4826 * float(np.median(np.abs(r))) + 1e-9)
                 gxx += dx * dx
                 gxy += dx * dy
@@ -1141,9 +1147,14 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
         reg = _resize(region.astype(np.float32), size) > 0.99
         return reg if reg.sum() >= 256 else "the material region is too small"
 
+    levels = {}  # factor -> (reference at that level, its chromaticity feature), for the aperture
+
     def chroma_terms(r_l, w_l, fac):
         reg = region_at(r_l.shape[1::-1])
-        return reg if isinstance(reg, str) else [(_chroma_feature(r_l), _chroma_feature(w_l), reg, False)]
+        if isinstance(reg, str):
+            return reg
+        levels[fac] = (r_l, _chroma_feature(r_l))
+        return [(levels[fac][1], _chroma_feature(w_l), reg, False)]
 
     def gradient_terms(r_l, w_l, fac):
         reg = region_at(r_l.shape[1::-1])
@@ -1158,9 +1169,9 @@ def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side
     disagree = float(np.sqrt(np.mean(np.sum((f_c - f_g)[reg] ** 2, axis=1)))) / fac
     f, clipped = _to_full(f_c, ref.shape, max_flow_px)
     # Over the interior: the outline is a chromaticity step in one direction, the lid none at all.
-    ref_l = _resize(ref, f_c.shape[1::-1])
+    ref_l, c_ref = levels[fac]
     found = _outline_masks(ref_l, reg, carrier)
-    aperture = _flow_aperture(_chroma_feature(ref_l), reg if isinstance(found, str) else found[0], spacing_px / fac)
+    aperture = _flow_aperture(c_ref, reg if isinstance(found, str) else found[0], spacing_px / fac)
     return f, {"flow_level_factor": fac, "flow_level_factors": factors, "flow_iterations": [it_c, it_g],
                "flow_disagreement_px": disagree, "flow_clipped_fraction": clipped, **aperture}
 
@@ -1201,12 +1212,9 @@ def _outline_level(term, total, iterations=20):
         mx, my = xg + total[..., 0] - np.float32(b[0]), yg + total[..., 1] - np.float32(b[1])
         jtj, jtr = np.zeros((2, 2)), np.zeros(2)
         for c in range(ref_c.shape[2]):
-            wc = cv2.remap(np.ascontiguousarray(wrp_c[..., c]), mx, my, cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-            # d/db of wrp(p + total - b) is minus its gradient.
-            jx = -cv2.Sobel(wc, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
-            jy = -cv2.Sobel(wc, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs].astype(np.float64)
-            r = wc[ys, xs].astype(np.float64) - ref_c[ys, xs, c]
+            wv, dx, dy = _sample_with_gradient(wrp_c[..., c], mx, my, ys, xs)
+            jx, jy = -dx, -dy  # d/db of wrp(p + total - b) is minus its gradient
+            r = wv - ref_c[ys, xs, c]
             jtj += [[jx @ jx, jx @ jy], [jx @ jy, jy @ jy]]
             jtr += [jx @ r, jy @ r]
         step = -np.linalg.solve(jtj + 1e-9 * np.trace(jtj) * np.eye(2), jtr)
