@@ -85,11 +85,14 @@ def main():
         return
     rec = json.loads((out / "scanset.json").read_text())
     print(f"btf prepare end to end (load 4 TIFFs + colorchecker, register, fit, crop, resample, write): {t:.1f} s")
+    um_per_px = 25400.0 / truth["scans"][0]["dpi"]
+    texel_px = rec["quality"]["source_px_per_texel"]
     for k in (1, 2, 3):
         rms, mx = mapping_error(truth, rec, k)
         r = rec["registration"][k]
         print(f"  scan {k}: registration error against the truth{' (warp and flow included)' if args.warp else ''}: "
-              f"RMS {rms:.3f} px, max {mx:.3f} px ({r['method']})")
+              f"RMS {rms:.3f} px = {rms * um_per_px:.1f} um = {rms / texel_px:.3f} output texel, max {mx:.3f} px "
+              f"({r['method']})")
     lm = rec["quality"].get("nonrigid")
     if lm:
         print(f"  lamp model: {'accepted' if lm.get('accepted') else 'rejected'}"

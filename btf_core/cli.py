@@ -232,12 +232,14 @@ def cmd_prepare(args) -> int:
     r, used = res.data["record"], res.data["scans"]
     print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "
           f"({res.seconds:.1f} s)")
+    texel_px = r["quality"]["source_px_per_texel"]
     for name, reg, az in zip(used, r["registration"], res.data["lamp_azimuths_deg"]):
         if reg.get("method") == "reference":
             print(f"  {name}: reference, lamp azimuth {az:.1f} deg")
         else:
             print(f"  {name}: turned {90 * reg.get('rotation_k', 0)} deg, {reg['method']}, residual "
-                  f"{reg['residual_px']:.3f} px, correlation {reg['correlation']:.3f}, lamp azimuth {az:.1f} deg")
+                  f"{reg['residual_px']:.3f} px ({reg['residual_px'] / texel_px:.3f} texel), correlation "
+                  f"{reg['correlation']:.3f}, lamp azimuth {az:.1f} deg")
     c = r["colour"]
     if c["method"] == "colorchecker":
         print(f"  colour: fitted on {c.get('reference')} greys, max dL* {c.get('max_dL', float('nan')):.2f}")

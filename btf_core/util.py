@@ -33,6 +33,77 @@ def check_finite_bits(a: np.ndarray, chunk: int = 1 << 22):
     return None
 
 
+def threads_for(n: int, bytes_each: float) -> int:
+    """How many of ``n`` memory-hungry tasks to run at once: all, unless the copies beyond the first
+    would take more than half the memory that is free now (one at a time where that is unknown).
+
+    Examples
+    --------
+    >>> threads_for(3, 0.0)
+    3
+    """
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows): free memory unknown
+        return n if bytes_each <= 0 else 1
+    if bytes_each <= 0:
+        return n
+    return int(max(1, min(n, 1 + free // 2 // bytes_each)))
+
+
+def map_threads(fn, items, *, threads: int | None = None, done=None) -> list:
+    """``[fn(x) for x in items]`` on worker threads, for work that releases the GIL (OpenCV, numpy
+    on large arrays, OpenImageIO).
+
+    Parameters
+    ----------
+    fn : callable of one item
+    items : iterable
+    threads : int, optional
+        Worker threads (default: the CPU count), at most one per item; 1 runs on the calling thread.
+    done : callable ``done(index)``, optional
+        Called on the calling thread as each item finishes, in the order they finish; what it raises
+        (a cancel) cancels the items not started and is raised once the running ones end.
+
+    Returns
+    -------
+    list
+        The results in the order of ``items``. If items raised, the exception of the first of them
+        (in the order of ``items``) is raised, after the others ended or were cancelled.
+
+    Examples
+    --------
+    >>> map_threads(lambda x: x * x, range(5), threads=2)
+    [0, 1, 4, 9, 16]
+    """
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+    items = list(items)
+    n = max(1, min(len(items), int(threads or os.cpu_count() or 1)))
+    if n == 1:
+        out = []
+        for i, x in enumerate(items):
+            out.append(fn(x))
+            if done is not None:
+                done(i)
+        return out
+    with ThreadPoolExecutor(n, thread_name_prefix="btf-map") as pool:
+        futures = [pool.submit(fn, x) for x in items]
+        index = {f: i for i, f in enumerate(futures)}
+        try:
+            for f in as_completed(futures):
+                if f.exception() is not None:
+                    break
+                if done is not None:
+                    done(index[f])
+        finally:
+            for f in futures:
+                f.cancel()
+    for f in futures:
+        if not f.cancelled() and f.exception() is not None:
+            raise f.exception()
+    return [f.result() for f in futures]
+
+
 @contextlib.contextmanager
 def atomic_output(path):
     """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds.

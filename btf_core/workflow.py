@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import BTFCancelled, BTFFormatError, BTFValueError
-from .util import atomic_folder
+from .util import atomic_folder, map_threads
 
 #: the scan file names that ``btf synth`` writes, in the order taken
 SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
@@ -199,12 +199,12 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     sample = read(btf)
     if sample.pitch_mm is None:
         raise BTFValueError(f"{btf}: the BTF has no pitch (ppmm = 0); cannot resample the scans to it")
-    images, dpis = [], []
-    for path in scans:
-        img, d, _ = load_scan(path, dpi)
-        images.append(img)
-        dpis.append(d)
-    cc = load_scan(colorchecker, dpi or 1.0)[0] if colorchecker else None  # the grey row needs no dpi
+    # Five files of 30-40 MB at 1200 dpi: OpenImageIO decodes them side by side. The grey row needs no dpi.
+    jobs = [(path, dpi) for path in scans] + ([(colorchecker, dpi or 1.0)] if colorchecker else [])
+    loaded = map_threads(lambda job: load_scan(*job), jobs)
+    n = len(scans)
+    images, dpis = [img for img, _, _ in loaded[:n]], [d for _, d, _ in loaded[:n]]
+    cc = loaded[n][0] if colorchecker else None
     if isinstance(correction, str):
         correction = colour_fit.parse_correction(correction)
     ss = prepare_scans(images, dpis, sample.pitch_mm, colorchecker=cc,

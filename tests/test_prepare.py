@@ -59,6 +59,11 @@ def test_registration_matches_the_true_transforms(prepared):
         err = _true_mapping_error(truth, rec, k)
         assert err < limit, (kind, k, err, rec["registration"][k])
         assert rec["registration"][k]["rotation_k"] == (4 - k) % 4  # np.rot90 by -k undoes k clockwise turns
+    # The residuals also as shares of an output texel (0.2 mm at 254 dpi: 2 scan pixels).
+    q = rec["quality"]
+    assert q["source_px_per_texel"] == pytest.approx(0.2 * truth["scans"][0]["dpi"] / 25.4)
+    assert q["worst_residual_texels"] == pytest.approx(
+        max(rec["registration"][k]["residual_px"] for k in (1, 2, 3)) / q["source_px_per_texel"])
 
 
 def _warped_mapping_error(truth, record, k, *, flow=True):
@@ -207,3 +212,22 @@ def test_bad_input_is_a_clear_error(prepared, tmp_path):
             tmp_path / "x", check=False)
     assert r.returncode == 2 and "flow spacing -2" in r.stderr and "millimetres" in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_cancel_while_registering_writes_nothing(prepared, tmp_path):
+    # The three registrations run side by side; a cancel reaches all of them through their own
+    # polls and prepare raises before anything is written.
+    from btf_core import workflow
+    from btf_core.errors import BTFCancelled
+    _, synth, _ = prepared
+    calls, logged = [], []
+
+    def cancel():
+        calls.append(1)
+        return any(m.startswith("registering") for m in logged) and len(calls) > 3
+
+    with pytest.raises(BTFCancelled):
+        workflow.prepare([synth / n for n in SCAN_NAMES], synth / "sample.btf", tmp_path / "out",
+                         colorchecker=synth / "colorchecker.tif", cancel=cancel, log=logged.append)
+    assert not (tmp_path / "out").exists()
+    assert not any("resampling" in m for m in logged)

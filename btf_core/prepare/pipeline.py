@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
+from ..util import map_threads, threads_for
 from . import colour_fit, register, resample
 
 FORMAT = "btf-scanset"
@@ -204,24 +205,39 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         o, m, g = np.zeros(3), np.ones(3), np.ones(3)
         colour_rec = {"method": "none", "note": "raw scanner values used as linear; give --colorchecker or "
                                                 "--correction for a measured response"}
-    lin = [colour_fit.apply_correction(np.asarray(s, np.float32), o, m, g).astype(np.float32) for s in scans]
+    lin = map_threads(lambda s: colour_fit.apply_correction(np.asarray(s, np.float32), o, m, g).astype(np.float32),
+                      scans)
 
-    # 2. registration onto scan 0
+    # 2. registration onto scan 0: the three are independent, and OpenCV and numpy release the GIL
+    # (1200 dpi, 2 cores: 17 s one after another, 11.4 s side by side, the same matrices).
     ref = lin[0]
-    regs = [None]
     warped = [ref]
     valid = [np.ones(ref.shape[:2], bool)]
-    for i in range(1, 4):
-        step(i, total, f"registering {names[i]}")
+    if log is not None:
+        log(f"registering {', '.join(names[1:])}")
+
+    def register_one(i):
         try:
             # With a non-rigid warp the affine alone leaves pixels of local misfit: the residual is
             # checked once the flows are final (below), not on the affine.
-            reg = register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror,
-                                    max_residual_px=float("inf") if nonrigid else None,
-                                    flow_spacing_px=spacing_px)
+            return register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror,
+                                     max_residual_px=float("inf") if nonrigid else None,
+                                     flow_spacing_px=spacing_px, cancel=cancel)
+        except BTFCancelled:
+            raise
         except BTFError as e:
             raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {e}") from None
-        regs.append(reg)
+
+    finished = []
+
+    def registered(index):
+        finished.append(index)
+        step(len(finished), total, None)
+
+    # Three threads even on two cores: the tasks are alike, and the third would otherwise run alone
+    # (11.4 s against 13 s on two); fewer where free memory is short.
+    threads = threads_for(3, register.BYTES_PER_PIXEL * ref.shape[0] * ref.shape[1])
+    regs = [None] + map_threads(register_one, range(1, 4), threads=threads, done=registered)
     # Without a carrier the residual is measured on gradient magnitude, whose own lamp bias is a
     # length on the sample (tens of micrometres), and a warped sample keeps about that much after
     # the flow: the limit is half a texel of the output where that is more than the fixed one
@@ -254,8 +270,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                 raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: alignment residual "
                                     f"{r.residual_px:.3f} px (max {limit:.3g}) with the non-rigid flow, correlation "
                                     f"{r.correlation:.3f}, method {r.method}; {r.details.get('flow', '')}")
-    for i in range(1, 4):
-        w, v = register.warp(lin[i], regs[i], ref.shape[:2])
+    for w, v in map_threads(lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4)):
         warped.append(w)
         valid.append(v)
 
@@ -305,6 +320,9 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         "colour": colour_rec,
         "quality": {"photometric_consistency": cons,
                     "worst_residual_px": max(r.residual_px for r in regs[1:]),
+                    # The output is read at the BTF's pitch: a residual matters as a share of a texel.
+                    "source_px_per_texel": texel_px,
+                    "worst_residual_texels": max(r.residual_px for r in regs[1:]) / texel_px,
                     "worst_correlation": min(r.correlation for r in regs[1:]),
                     "nonrigid": (regs[1].details.get("lamp_model") if nonrigid else None),
                     "flow_spacing_mm": float(flow_spacing_mm) if nonrigid else None},

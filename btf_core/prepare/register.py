@@ -62,6 +62,7 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from ..errors import BTFCancelled, BTFValueError
+from ..util import map_threads, threads_for
 
 __all__ = ["Registration", "find_rotation", "register", "refine_flows", "warp", "detect_fiducial",
            "rotation_matrix", "flow_at", "MIN_CORRELATION", "MAX_RESIDUAL_PX", "MAX_RESIDUAL_GRADIENT_PX",
@@ -74,6 +75,9 @@ MIN_CORRELATION = 0.6
 MAX_RESIDUAL_PX = 0.3
 #: The same without a carrier, where local shifts of gradient magnitude also carry the shading's bias.
 MAX_RESIDUAL_GRADIENT_PX = 1.0
+#: Peak memory of one :func:`register` (and of one scan's refit in :func:`refine_flows`) per pixel of
+#: the reference, bytes: what decides how many scans are registered at once (measured at 1200 dpi).
+BYTES_PER_PIXEL = 110
 
 # Longest side of the images on which the 90-degree turn is searched: a few hundred pixels keep the
 # sample's texture recognisable while 8 candidates cost a few milliseconds.
@@ -1417,8 +1421,9 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
     spacing = float(flow_spacing_px) if flow_spacing_px is not None else 0.08 * side
     max_flow = float(max_flow_px) if max_flow_px is not None else 0.02 * side
     fid_ref = _detect_fiducial(ref)
-    fits = []
-    for i, (img, r) in enumerate(zip(imgs, regs)):
+
+    def fit(i):
+        img, r = imgs[i], regs[i]
         _poll(cancel, "refine_flows")
         rigid = Registration(r.rotation_k, r.mirrored, r.matrix, None, r.method, 0.0, 0.0)
         warped, valid = warp(img, rigid, ref.shape, interpolation="linear")
@@ -1435,9 +1440,19 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
             f[fid_ref] = 0.0
         # The rigidly warped scan is not kept: three full-size copies would cost 0.3 GB at 1200 dpi.
         del warped
-        fits.append((f, b, info, valid, use_fid))
+        return f, b, info, valid, use_fid
+
+    # The scans are independent until the lamp model, and OpenCV and numpy release the GIL: all at
+    # once, as in btf prepare's registration.
+    finished = []
+
+    def fitted(i):
+        finished.append(i)
         if progress is not None:
-            progress(i + 1, len(imgs) + 1)
+            progress(len(finished), len(imgs) + 1)
+
+    threads = threads_for(len(imgs), BYTES_PER_PIXEL * ref.shape[0] * ref.shape[1])
+    fits = map_threads(fit, range(len(imgs)), threads=threads, done=fitted)
     if any(f is None for f, *_ in fits):
         why = next(info["lamp_flow"] for f, _, info, *_ in fits if f is None)
         return [_with_details(r, lamp_model={"accepted": False, "reason": why}) for r in regs]
@@ -1452,15 +1467,14 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
     model = {"accepted": bool(accepted), "ratio": ratio, "min_ratio": float(min_ratio),
              "displacement_px": v.tolist(), "structured_rms_px": structured, "unstructured_rms_px": left,
              "offsets_px": [b.tolist() for _, b, *_ in fits]}
-    out = []
-    for r, (f, b, info, valid, use_fid), img, d_k in zip(regs, fits, imgs, d.reshape(-1, 2, 2)):
+
+    def refit(i):
+        r, (f, b, info, valid, use_fid), img, d_k = regs[i], fits[i], imgs[i], d[2 * i:2 * i + 2]
         if not accepted:
-            out.append(_with_details(r, lamp_model=model))
-            continue
+            return _with_details(r, lamp_model=model)
         if info["flow_aperture_fraction"] > MAX_FLOW_APERTURE_FRACTION:
-            out.append(_with_details(r, lamp_model=dict(model, accepted=False, reason=_aperture_rejection(
-                info, MAX_FLOW_APERTURE_FRACTION, spacing))))
-            continue
+            return _with_details(r, lamp_model=dict(model, accepted=False, reason=_aperture_rejection(
+                info, MAX_FLOW_APERTURE_FRACTION, spacing)))
         # The chromaticity fixed f + b; the outline alone fixed how that splits, per scan. The model's
         # offset, fitted on all three, splits it better (1200 dpi leather: 1.3-2.5 px -> 1.1-1.8 px).
         b_model = d_k @ v
@@ -1484,11 +1498,12 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
         limit = float(max_residual_px) if max_residual_px is not None else (
             MAX_RESIDUAL_PX if use_fid else MAX_RESIDUAL_GRADIENT_PX)
         if not (np.isfinite(residual) and residual <= limit and np.isfinite(correlation)):
-            out.append(_with_details(r, lamp_model=dict(model, accepted=False, reason=(
-                f"the corrected flow left a residual of {residual:.3f} px (max {limit:g})"))))
-            continue
-        out.append(Registration(r.rotation_k, r.mirrored, r.matrix, f, new.method, float(residual),
-                                float(correlation), det))
+            return _with_details(r, lamp_model=dict(model, accepted=False, reason=(
+                f"the corrected flow left a residual of {residual:.3f} px (max {limit:g})")))
+        return Registration(r.rotation_k, r.mirrored, r.matrix, f, new.method, float(residual), float(correlation),
+                            det)
+
+    out = map_threads(refit, range(len(imgs)))
     if progress is not None:
         progress(len(imgs) + 1, len(imgs) + 1)
     return out
