@@ -289,10 +289,24 @@ def test_refine_flows_removes_the_lamp_displacement_of_the_chromaticity(fixture,
     assert np.mean(errs) < 0.5 * np.mean(affine)
 
 
+def test_outline_is_compared_with_the_nearest_interior_flow():
+    # Outside the interior the grid's bilinear flow extrapolates the slope of the cell it
+    # straddles; the outline's level is fitted against the interior's own flow there instead.
+    from btf_core.prepare.register import _nearest_inside
+    y, x = np.mgrid[0:6, 0:8].astype(np.float32)
+    field = np.stack([x, y], axis=-1)
+    inside = (x >= 2) & (x <= 5)
+    out = _nearest_inside(field, inside)
+    assert np.array_equal(out[inside], field[inside])
+    assert np.all(out[:, :2, 0] == 2) and np.all(out[:, 6:, 0] == 5)
+    assert np.array_equal(out[..., 1], y)
+
+
 def test_refine_flows_keeps_a_rigid_sample_on_a_carrier_in_place(leather_fid):
     # Against the carrier the outline lies at rest while the lamp moves the leather's chromaticity.
     # Fitted jointly with the offset, the flow bulged between the two (0.28-0.33 px here, 4.6-6.8 px
-    # at 1200 dpi); the outline now only sets the level (0.22-0.26 px here, 1.7-2.8 px at 1200 dpi).
+    # at 1200 dpi); the outline now only sets the level, against the interior's flow at the nearest
+    # interior pixel (0.21-0.24 px here, 1.5-2.5 px at 1200 dpi).
     refined = refine_flows(leather_fid[0].image, [leather_fid[k].image for k in (1, 2, 3)], _series(leather_fid))
     assert refined[0].details["lamp_model"]["accepted"]
     for k, reg in zip((1, 2, 3), refined):

@@ -1228,6 +1228,13 @@ def _outline_level(term, total, iterations=20):
     return b
 
 
+def _nearest_inside(field, mask):
+    """``field`` (h, w, ...) with each pixel outside ``mask`` given the value of the nearest pixel
+    inside it."""
+    iy, ix = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+    return field[iy, ix]
+
+
 def _morph(op, m, r):
     return op(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
 
@@ -1339,7 +1346,11 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
     fac = factors[-1]
     (c_ref, c_wrp, inner, _), outline = made[fac]
     total = (f + b.astype(np.float32)) / np.float32(fac)
-    b_l = _outline_level(outline, total)
+    # The band lies outside the interior, where the grid's bilinear flow extrapolates the slope
+    # of the cells it straddles; the interior's flow at the nearest interior pixel is what the
+    # outline is compared with (1200 dpi leather on a carrier, rigid: the band on the top side,
+    # 0.4 cells from a node row, read a level 2.3 px from the other sides', 0.3 px from here).
+    b_l = _outline_level(outline, _nearest_inside(total, inner))
     # With b held, one more pass over both terms lets the outline bend the flow near it (the
     # gradient residual, dominated by the outline, fell from 1.8-2.7 px to 0.6-1.0 px at 1200 dpi).
     h, w = inner.shape
