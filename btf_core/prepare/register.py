@@ -1349,7 +1349,8 @@ def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, 
     # The band lies outside the interior, where the grid's bilinear flow extrapolates the slope
     # of the cells it straddles; the interior's flow at the nearest interior pixel is what the
     # outline is compared with (1200 dpi leather on a carrier, rigid: the band on the top side,
-    # 0.4 cells from a node row, read a level 2.3 px from the other sides', 0.3 px from here).
+    # 0.4 cells from a node row, read a level 2.3 level px from the other sides', 1.7 from here;
+    # the flows were 1.7-2.8 px off, now 1.5-2.5 px).
     b_l = _outline_level(outline, _nearest_inside(total, inner))
     # With b held, one more pass over both terms lets the outline bend the flow near it (the
     # gradient residual, dominated by the outline, fell from 1.8-2.7 px to 0.6-1.0 px at 1200 dpi).
