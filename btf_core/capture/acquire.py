@@ -7,8 +7,8 @@ scanner switched off. SANE option names differ between backends, so settings are
 every option in :data:`COLOUR_CORRECTION_OFF` that the backend offers to its "off" value. What was set,
 what was read back and what the backend does not offer is returned, for the capture manifest.
 
-Frames come from python-sane's ``arr_scan`` path, which keeps 16-bit samples (its PIL ``scan()`` is
-wrong at 16 bits: it reinterprets the bytes as an 8-bit image twice as tall). python-sane 2.9.2 crashes
+Frames come from python-sane's ``arr_snap`` path (:func:`_arr_snap`), which keeps 16-bit samples (its
+PIL ``scan()`` is wrong at 16 bits: it reinterprets the bytes as an 8-bit image twice as tall). python-sane 2.9.2 crashes
 the interpreter when its progress callback raises, so the callback here never raises: a cancel request
 calls ``sane_cancel`` (allowed at any time by the SANE standard) and the scan ends with SANE's
 "cancelled" status, which becomes :class:`btf_core.errors.BTFCancelled`.
@@ -30,6 +30,7 @@ import contextlib
 import math
 import os
 import shutil
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -455,7 +456,7 @@ class Scanner:
 
         try:
             self._dev.start()
-            image = self._dev.arr_snap(progress=on_line)
+            image = _arr_snap(self._dev, on_line, self._sane_error)
         except self._sane_error as e:
             if state["error"] is not None:
                 raise state["error"] from None
@@ -493,6 +494,36 @@ class Scanner:
 
     def __del__(self):
         self.close()
+
+
+#: Seconds between a failed read and ``sane_cancel``. Backends built on sanei_thread with pthreads
+#: (SANE's test backend among them) cancel their reader thread asynchronously: cancelled inside
+#: malloc, it deadlocks on the allocator's lock as it exits, and python-sane waits for it holding the
+#: GIL, so the whole process hangs. A moment later the reader is blocked on its full pipe or done,
+#: where a cancel is safe. Measured on an I/O error at the first read (SANE 1.2, test backend): 4
+#: hangs in 30 runs with neither this nor the unwinder preloaded (devices._preload_unwinder), 4 in
+#: 150 with only this (0.2 s), 2 in 150 with only the preload, 1 in 700 with both, none in 300
+#: with both and 0.5 s.
+_CANCEL_GRACE_S = 0.5
+
+
+def _arr_snap(dev, progress, sane_error) -> np.ndarray:
+    """python-sane's ``SaneDev.arr_snap`` (16-bit samples kept), with ``sane_cancel`` called here
+    rather than inside the read, so that after a failed read it comes :data:`_CANCEL_GRACE_S` later."""
+    try:
+        # What SaneDev.arr_snap calls (python-sane 2.9, pinned), with no cancel and 16-bit samples.
+        data, width, height, samples, size = dev.dev.snap(True, True, progress)
+    except sane_error:
+        time.sleep(_CANCEL_GRACE_S)
+        with contextlib.suppress(sane_error):
+            dev.cancel()
+        raise
+    dev.cancel()  # the end of the frame, as arr_snap does it
+    if not data:
+        raise RuntimeError("Scanner returned no data")
+    if size not in (1, 2):
+        raise RuntimeError(f"Unexpected sample size: {size}")
+    return np.frombuffer(data, np.uint8 if size == 1 else np.uint16).reshape(height, width, samples)
 
 
 def _pick_string(values, wanted: str):

@@ -22,9 +22,11 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
+import sys
 import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -173,8 +175,19 @@ def sane_module():
             raise ScannerUnavailable(f"SANE could not be initialised ({e}); {INSTALL_SANE}") from None
         code = version[0]
         _sane_state["version"] = f"{code >> 24 & 0xFF}.{code >> 16 & 0xFF}.{code & 0xFFFF}"
+        _preload_unwinder()
         _sane_state["module"] = sane
         return sane
+
+
+def _preload_unwinder():
+    """Load libgcc_s now. Backends that cancel their reader thread (sanei_thread with pthreads) make
+    glibc load it inside the cancelled thread on the first cancel; seen once with the loader's lock
+    left held, and the process hung at exit (see acquire._CANCEL_GRACE_S for the measured rates)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        with contextlib.suppress(OSError):
+            _sane_state["libgcc_s"] = ctypes.CDLL("libgcc_s.so.1")
 
 
 def sane_version() -> str:
