@@ -8,10 +8,10 @@ every option in :data:`COLOUR_CORRECTION_OFF` that the backend offers to its "of
 what was read back and what the backend does not offer is returned, for the capture manifest.
 
 Frames come from python-sane's ``arr_snap`` path (:func:`_arr_snap`), which keeps 16-bit samples (its
-PIL ``scan()`` is wrong at 16 bits: it reinterprets the bytes as an 8-bit image twice as tall). python-sane 2.9.2 crashes
-the interpreter when its progress callback raises, so the callback here never raises: a cancel request
-calls ``sane_cancel`` (allowed at any time by the SANE standard) and the scan ends with SANE's
-"cancelled" status, which becomes :class:`btf_core.errors.BTFCancelled`.
+PIL ``scan()`` is wrong at 16 bits: it reinterprets the bytes as an 8-bit image twice as tall).
+python-sane 2.9.2 crashes the interpreter when its progress callback raises, so the callback here
+never raises: a cancel request calls ``sane_cancel`` (allowed at any time by the SANE standard) and the
+scan ends with SANE's "cancelled" status, which becomes :class:`btf_core.errors.BTFCancelled`.
 
 Examples
 --------
@@ -500,10 +500,10 @@ class Scanner:
 #: (SANE's test backend among them) cancel their reader thread asynchronously: cancelled inside
 #: malloc, it deadlocks on the allocator's lock as it exits, and python-sane waits for it holding the
 #: GIL, so the whole process hangs. A moment later the reader is blocked on its full pipe or done,
-#: where a cancel is safe. Measured on an I/O error at the first read (SANE 1.2, test backend): 4
-#: hangs in 30 runs with neither this nor the unwinder preloaded (devices._preload_unwinder), 4 in
-#: 150 with only this (0.2 s), 2 in 150 with only the preload, 1 in 700 with both, none in 300
-#: with both and 0.5 s.
+#: where a cancel is safe. Measured on an I/O error at the first read (sane-backends 1.2.1, test
+#: backend): 4 hangs in 30 runs with neither this nor the unwinder preloaded
+#: (devices._preload_unwinder), 4 in 150 with only this (0.2 s), 2 in 150 with only the preload, 1 in
+#: 700 with both, none in 300 with both and 0.5 s.
 _CANCEL_GRACE_S = 0.5
 
 
