@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
-from ..util import map_threads, threads_for
+from ..util import map_threads
 from . import colour_fit, register, resample
 
 FORMAT = "btf-scanset"
@@ -236,8 +236,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
 
     # Three threads even on two cores: the tasks are alike, and the third would otherwise run alone
     # (11.4 s against 13 s on two); fewer where free memory is short.
-    threads = threads_for(3, register.BYTES_PER_PIXEL * ref.shape[0] * ref.shape[1])
-    regs = [None] + map_threads(register_one, range(1, 4), threads=threads, done=registered)
+    regs = [None] + map_threads(register_one, range(1, 4), threads=register.scan_threads(3, ref.shape),
+                                done=registered)
     # Without a carrier the residual is measured on gradient magnitude, whose own lamp bias is a
     # length on the sample (tens of micrometres), and a warped sample keeps about that much after
     # the flow: the limit is half a texel of the output where that is more than the fixed one

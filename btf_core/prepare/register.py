@@ -79,6 +79,11 @@ MAX_RESIDUAL_GRADIENT_PX = 1.0
 #: the reference, bytes: what decides how many scans are registered at once (measured at 1200 dpi).
 BYTES_PER_PIXEL = 110
 
+
+def scan_threads(n: int, shape) -> int:
+    """How many of ``n`` scans to register (or refit) at once for a reference of ``shape``."""
+    return threads_for(n, BYTES_PER_PIXEL * shape[0] * shape[1])
+
 # Longest side of the images on which the 90-degree turn is searched: a few hundred pixels keep the
 # sample's texture recognisable while 8 candidates cost a few milliseconds.
 _ROTATION_SIDE = 256
@@ -1084,9 +1089,10 @@ def _chroma_feature(img):
     return _smooth(_chromaticity(img))
 
 
-def _gradient_feature(img):
-    """The flow's grey gradient-magnitude feature of an image at one level: (h, w, 1) float32."""
-    return _smooth(_gradmag(_grey(img), 1.0))[..., None]
+def _gradient_feature(img, grey=None):
+    """The flow's grey gradient-magnitude feature of an image at one level: (h, w, 1) float32
+    (of ``grey``, when given, instead of the image's own grey)."""
+    return _smooth(_gradmag(_grey(img) if grey is None else grey, 1.0))[..., None]
 
 
 def _flow_aperture(feature, region, window_px) -> dict:
@@ -1277,7 +1283,7 @@ def _outline_feature(img, print_):
         return _gradient_feature(img)
     grey = _grey(img).copy()
     grey[print_[0]] = print_[1]
-    return _smooth(_gradmag(grey, 1.0))[..., None]
+    return _gradient_feature(img, grey)
 
 
 def _lamp_flow(ref, warped, region, carrier, spacing_px, max_flow_px, lam=None, max_side=None):
@@ -1463,8 +1469,7 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
         if progress is not None:
             progress(len(finished), len(imgs) + 1)
 
-    threads = threads_for(len(imgs), BYTES_PER_PIXEL * ref.shape[0] * ref.shape[1])
-    fits = map_threads(fit, range(len(imgs)), threads=threads, done=fitted)
+    fits = map_threads(fit, range(len(imgs)), threads=scan_threads(len(imgs), ref.shape), done=fitted)
     if any(f is None for f, *_ in fits):
         why = next(info["lamp_flow"] for f, _, info, *_ in fits if f is None)
         return [_with_details(r, lamp_model={"accepted": False, "reason": why}) for r in regs]
@@ -1479,6 +1484,7 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
     model = {"accepted": bool(accepted), "ratio": ratio, "min_ratio": float(min_ratio),
              "displacement_px": v.tolist(), "structured_rms_px": structured, "unstructured_rms_px": left,
              "offsets_px": [b.tolist() for _, b, *_ in fits]}
+    ref_grey = _grey(ref)
 
     def refit(i):
         r, (f, b, info, valid, use_fid), img, d_k = regs[i], fits[i], imgs[i], d[2 * i:2 * i + 2]
@@ -1496,7 +1502,6 @@ def refine_flows(reference, images, registrations, *, mask=None, flow_spacing_px
         new = Registration(r.rotation_k, r.mirrored, r.matrix, f, r.method.split("+")[0] + "+flow", 0.0, 0.0)
         warped, valid_f = warp(img, new, ref.shape, interpolation="linear")
         valid_f = valid & cv2.erode(valid_f.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-        ref_grey = _grey(ref)
         correlation, _ = _match_correlation(ref_grey, _grey(warped), valid_f, fid_ref)
         levels = r.details.get("ecc_levels") or [1.0]
         ref_m = mask if not use_fid else (fid_ref if mask is None else fid_ref & mask)
