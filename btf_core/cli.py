@@ -75,13 +75,24 @@ def summary(btf) -> dict:
     return d
 
 
+def _json_safe(v):
+    """``v`` with every non-finite float as None: JSON has no NaN or infinity, and strict parsers refuse them."""
+    if isinstance(v, float):
+        return v if np.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    return v
+
+
 def cmd_info(args) -> int:
     from .files import read
     btf = read(args.file)
     d = summary(btf)
     d["file_bytes"] = Path(args.file).stat().st_size
     if args.json:
-        print(json.dumps(d, indent=1))
+        print(json.dumps(_json_safe(d), indent=1, allow_nan=False))
         return 0
     print(f"{args.file}")
     print(f"  format      {d['format']} ({btf.layout.upper()})")
@@ -216,6 +227,10 @@ def cmd_synth(args) -> int:
 
 def cmd_prepare(args) -> int:
     from . import workflow
+    from .prepare.checks import CLI_NAMES, check_options
+    # Before any file is read: a NaN dpi otherwise ends in a traceback, a tiny one in a huge allocation.
+    # The flow spacing is checked where it is used (prepare_scans), in the library's words.
+    check_options(dpi=args.dpi, lamp_angle_deg=args.lamp_angle, lamp_azimuth_deg=args.lamp_azimuth, names=CLI_NAMES)
     scans = args.scans[0] if len(args.scans) == 1 and Path(args.scans[0]).is_dir() else list(args.scans)
     if isinstance(scans, list) and len(scans) != 4:
         raise BTFValueError(f"{len(scans)} scans given ({', '.join(scans) or 'none'}); expected four, "
@@ -245,6 +260,8 @@ def cmd_prepare(args) -> int:
         print(f"  colour: fitted on {c.get('reference')} greys, max dL* {c.get('max_dL', float('nan')):.2f}")
     print(f"  photometric consistency (median, p95): {r['quality']['photometric_consistency']['median']:.3f}, "
           f"{r['quality']['photometric_consistency']['p95']:.3f}")
+    for w in r.get("warnings", []):
+        print(f"btf prepare: warning: {w}", file=sys.stderr)
     return 0
 
 
@@ -254,11 +271,13 @@ def cmd_extrapolate(args) -> int:
     from .extrapolate.engine import ExtrapolationParams, extrapolate, write_extrapolation
     from .files import read
     from .prepare.pipeline import open_scanset
+    from .workflow import scanset_files, settle_inputs
     params = ExtrapolationParams(ws=args.ws, wc=args.wc, R=args.R, theta_deg=args.theta, descriptor=args.descriptor,
                                  search=args.search, nprobe=args.nprobe, seed=args.seed, blend=args.blend,
                                  blend_bandwidth=args.blend_bandwidth)
     params.validate()
     t0 = time.perf_counter()
+    settle_inputs(args.btf, args.scans)
     btf = read(args.btf)
     with open_scanset(args.scans) as scans:
         with Progress("extrapolating (auto)" if args.auto else "extrapolating") as bar:
@@ -270,7 +289,8 @@ def cmd_extrapolate(args) -> int:
                 result = extrapolate(btf, scans, params, progress=bar)
     t1 = time.perf_counter()
     with Progress("writing") as bar:
-        paths = write_extrapolation(result, args.output, format=args.format, progress=bar)
+        paths = write_extrapolation(result, args.output, format=args.format, progress=bar,
+                                    inputs=[args.btf, *scanset_files(args.scans)])
     t2 = time.perf_counter()
     r = result.record
     (w, h), s = r["target"]["size_texels"], r["search"]
@@ -543,8 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="azimuth of the lamp in the first scan's image (degrees, x right, y up; default: the capture "
                         "folder's, else 90 = top)")
     s.add_argument("--lamp-angle", type=float, default=None,
-                   help="lamp angle from the normal, degrees (default: the capture folder's, else 30)")
-    s.add_argument("--dpi", type=float, default=None, help="scan resolution, overriding the files' metadata")
+                   help="lamp angle from the normal, 0 to below 90 degrees (default: the capture folder's, else 30)")
+    s.add_argument("--dpi", type=float, default=None,
+                   help="scan resolution, 50 to 25600 dpi, overriding the files' metadata")
     s.add_argument("--nonrigid", action="store_true", help="also fit a smooth non-rigid residual (cloth, leather)")
     s.add_argument("--flow-spacing", type=float, default=None, metavar="MM",
                    help="node spacing of the non-rigid flow, mm of the sample (default 4.5)")
@@ -639,6 +660,13 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"btf {args.command}: interrupted; no output was left half-written", file=sys.stderr)
         return 130
+    except OSError as e:  # a file that cannot be read or written: one line, never a traceback
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"btf {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"btf {args.command}: error: out of memory; try a smaller input", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import BTFFormatError, BTFValueError
+from .publish import image_write_error
 from .util import atomic_output
 
 _FLOAT_EXT = {".exr", ".hdr", ".tif", ".tiff", ".pfm"}
@@ -51,22 +52,37 @@ def write_image(path, image, *, dtype: str | None = None, attributes: dict | Non
         for k, v in (attributes or {}).items():
             spec.attribute(k, v)
         if not out.open(str(tmp), spec) or not out.write_image(data) or not out.close():
-            raise BTFValueError(f"{path}: writing failed ({out.geterror()})")
+            raise image_write_error(path, out.geterror())
     return Path(path)
 
 
+def _one_line(*texts) -> str:
+    """OpenImageIO's error text on one line: libtiff reports a line per strip it could not read."""
+    lines = [line.strip() for t in texts for line in (t or "").splitlines() if line.strip()]
+    if not lines:
+        return "no reason given"
+    return lines[0][:300] + (f" (and {len(lines) - 1} more like it)" if len(lines) > 1 else "")
+
+
 def read_image(path) -> tuple[np.ndarray, dict]:
-    """Read an image as float32 (H, W, C) in [0, 1] for integer files, plus its attributes."""
+    """Read an image as float32 (H, W, C) in [0, 1] for integer files, plus its attributes.
+
+    Raises :class:`~btf_core.errors.BTFFormatError` naming the file, in one line, for a file
+    OpenImageIO cannot open or decode (not an image, truncated, damaged).
+    """
     import OpenImageIO as oiio
 
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise BTFFormatError(f"OpenImageIO cannot read it ({oiio.geterror()})", path)
+        raise BTFFormatError(f"OpenImageIO cannot read it ({_one_line(oiio.geterror())}); expected an image file "
+                             "(TIFF, PNG, EXR, ...)", path)
     try:
         spec = inp.spec()
         data = inp.read_image(format=oiio.FLOAT)
         if data is None:
-            raise BTFFormatError(f"reading pixels failed ({inp.geterror()})", path)
+            # both error queues are read, so that OpenImageIO has no pending message to print at exit
+            raise BTFFormatError(f"reading pixels failed ({_one_line(inp.geterror(), oiio.geterror())}); expected "
+                                 f"{spec.width} x {spec.height} pixels (a truncated or damaged file?)", path)
         attrs = {a.name: a.value for a in spec.extra_attribs}
         attrs["oiio:format"] = str(spec.format)
     finally:
@@ -114,12 +130,14 @@ def write_image_rows(path, width: int, height: int, channels: int, rows, *, dtyp
         for k, v in (attributes or {}).items():
             spec.attribute(k, v)
         if not out.open(str(tmp), spec):
-            raise BTFValueError(f"{path}: writing failed ({out.geterror()})")
+            raise image_write_error(path, out.geterror())
         try:
             for y0, block in rows:
                 block = np.ascontiguousarray(block)
                 if not out.write_scanlines(int(y0), int(y0) + block.shape[0], 0, block):
-                    raise BTFValueError(f"{path}: writing rows from {y0} failed ({out.geterror()})")
+                    raise image_write_error(path, out.geterror())
         finally:
-            out.close()
+            closed = out.close()
+        if not closed:
+            raise image_write_error(path, out.geterror())
     return Path(path)

@@ -8,6 +8,7 @@ corrupt header cannot make us allocate more than the file holds.
 
 from __future__ import annotations
 
+import functools
 import os
 import struct
 from pathlib import Path
@@ -174,10 +175,15 @@ def _read_sampling(r: _Reader) -> tuple[Sampling, Sampling]:
     return lights_s, views
 
 
+@functools.lru_cache(maxsize=1)
+def _builtin_samplings() -> tuple:
+    # made once: every file read compares its directions with each of them
+    return tuple((name, make()) for name, make in SAMPLINGS.items())
+
+
 def _named(s: Sampling) -> Sampling:
     """Give a file's sampling the name of the built-in one it matches (to float32 precision)."""
-    for name, make in SAMPLINGS.items():
-        ref = make()
+    for name, ref in _builtin_samplings():
         if ref.count == s.count and ref.same_as(s, atol=1e-5):
             return Sampling(s.theta, s.phi, name)
     return s

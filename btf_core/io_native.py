@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import BTFFormatError, BTFValueError
+from .io_bonn import SIG_DFMF, SIG_FMF06, SIG_FMF06R, SIG_FMF12
+from .jsonfile import Fields, parse_json, show
 from .model import BonnHeader, CompressedBTF, Factor
 from .sampling import Sampling
 from .util import atomic_output, check_finite_bits
@@ -35,18 +37,20 @@ MAGIC = b"BTFNATV1"
 FORMAT_VERSION = 1
 ALIGN = 64
 ALLOWED_DTYPES = {"<f2", "<f4", "<f8", "<i4", "<i8", "<u4"}
-MAX_HEADER = 256 << 20
+# A header holds directions and small fields: 100,000 directions per sampling take 11 MB at indent 1.
+# Bounded because the parsed objects take up to ~15 times the text (lists of short numbers).
+MAX_HEADER = 16 << 20
+# Limits well beyond any BTF, so that a corrupt field is caught before it is used.
+MAX_SIDE = 1 << 24  # texels per side (an extrapolated target may be far larger than a measured sample)
+MAX_DIRECTIONS = 100_000
+MAX_CHANNELS = 1024
+MAX_DIM = 1 << 40  # per array dimension; the file size bounds their product anyway
+MIN_PPMM, MAX_PPMM = 1e-6, 1e6  # texels per mm: a pitch from 1 km to 1 nm; 0 means unknown
+ANGLE_TOL = 1e-5  # radians: float32 directions of a Bonn file rounded across the bounds
 
 
 def _b64(b: bytes) -> str:
     return base64.b64encode(b).decode("ascii")
-
-
-def _unb64(s, path, field) -> bytes:
-    try:
-        return base64.b64decode(s.encode("ascii"), validate=True)
-    except Exception:
-        raise BTFFormatError("invalid base64 text", path, field) from None
 
 
 def _align(n: int) -> int:
@@ -120,6 +124,9 @@ def write_native(btf: CompressedBTF, path, *, materialise: bool = False, progres
             meta["arrays"][name] = {"dtype": dt, "shape": shape, "offset": pos}
             pos = _align(pos + int(np.prod(shape, dtype=np.int64)) * np.dtype(dt).itemsize)
         text = json.dumps(meta, indent=1).encode("utf-8")
+        if len(text) > MAX_HEADER:
+            raise BTFValueError(f"write_native {path}: the header takes {len(text)} bytes; the format allows "
+                                f"{MAX_HEADER} (too many directions or rotations)")
         if len(text) <= header_len:
             break
         header_len = len(text) + 1024
@@ -156,8 +163,21 @@ def is_native(path) -> bool:
         return fp.read(8) == MAGIC
 
 
+# ---- reading -------------------------------------------------------------------------------
+# Every header field is checked for type and range before it is used: a corrupt header must end in
+# one BTFFormatError naming the field, and no size in it may make us allocate more than the file holds.
+
+_ROW_ORDER = "view * n_lights + light"
+_TEXEL_ORDER = "y * width + x, row 0 at the top"
+
+
 def read_native(path, *, mmap: bool = True, check_values: bool = True) -> CompressedBTF:
-    """Read a native ``.btfn`` file; arrays are memory-mapped read-only unless ``mmap=False``."""
+    """Read a native ``.btfn`` file; arrays are memory-mapped read-only unless ``mmap=False``.
+
+    Raises :class:`~btf_core.errors.BTFFormatError` naming the file and the field for anything that
+    is not a valid file of this format: every header field is checked for type and range, and every
+    array's extent against the file size before it is mapped.
+    """
     path = str(path)
     size = os.path.getsize(path)
     with open(path, "rb") as fp:
@@ -166,111 +186,161 @@ def read_native(path, *, mmap: bool = True, check_values: bool = True) -> Compre
             raise BTFFormatError(f"signature {head[:8]!r}; expected {MAGIC!r}", path, "magic")
         (hlen,) = struct.unpack("<Q", head[8:])
         if hlen > min(size - 16, MAX_HEADER):
-            raise BTFFormatError(f"header length {hlen}; the file has {size} bytes", path, "header length")
+            raise BTFFormatError(f"{hlen} bytes; expected at most {min(size - 16, MAX_HEADER)} (the file has "
+                                 f"{size} bytes; headers are at most {MAX_HEADER})", path, "header length")
         text = fp.read(hlen)
-    try:
-        meta = json.loads(text.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BTFFormatError(f"header is not valid JSON ({e})", path, "header") from None
-    return _from_meta(meta, path, size, mmap, check_values)
+    meta = parse_json(text, path, field="header", allow_nan=False, what="the JSON header of a .btfn file")
+    return _from_meta(meta, path, size, 16 + hlen, mmap, check_values)
 
 
-def _get(d, key, typ, path, field=None):
-    field = field or key
-    if not isinstance(d, dict) or key not in d:
-        raise BTFFormatError("missing", path, field)
-    v = d[key]
-    if typ is float and isinstance(v, int) and not isinstance(v, bool):
-        v = float(v)
-    if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
-        raise BTFFormatError(f"{v!r}; expected {typ.__name__ if isinstance(typ, type) else typ}", path, field)
-    return v
+def _from_meta(meta, path, size, data_start, mmap, check_values) -> CompressedBTF:
+    H = Fields(path)
+    H.dict(meta, "header")
+    if meta.get("format") != "btf-native":
+        H.fail("format", meta.get("format"), "'btf-native'")
+    version = H.get(meta, "version", "version")
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= FORMAT_VERSION:
+        raise BTFFormatError(f"{show(version)}; expected 1 to {FORMAT_VERSION}, the versions this tool reads",
+                             path, "version")
+    for key, want in (("row_order", _ROW_ORDER), ("texel_order", _TEXEL_ORDER)):
+        if key in meta:
+            H.str(meta[key], key, (want,))
+    layout = H.str(H.get(meta, "layout", "layout"), "layout", ("dfmf", "fmf"))
+    width = H.int(H.get(meta, "width", "width"), "width", 1, MAX_SIDE)
+    height = H.int(H.get(meta, "height", "height"), "height", 1, MAX_SIDE)
+    names = H.list(H.get(meta, "channel_names", "channel_names"), "channel_names", 1, MAX_CHANNELS)
+    for i, n in enumerate(names):
+        if not isinstance(n, str) or not n or len(n) > 256:
+            H.fail(f"channel_names[{i}]", n, "a non-empty string of at most 256 characters")
+    colour_model = H.int(H.get(meta, "colour_model", "colour_model"), "colour_model", -2**31, 2**31 - 1)
+    dynamic_range = H.int(H.get(meta, "dynamic_range", "dynamic_range"), "dynamic_range", 0, 2**32 - 1)
+    cosine_flag = H.bool(H.get(meta, "cosine_flag", "cosine_flag"), "cosine_flag")
+    ppmm = H.real(H.get(meta, "ppmm", "ppmm"), "ppmm", 0.0, MAX_PPMM, "texels per millimetre")
+    if 0 < ppmm < MIN_PPMM:  # 1 / ppmm must stay a finite pitch
+        H.fail("ppmm", ppmm, f"0 (unknown) or texels per millimetre from {MIN_PPMM:g} to {MAX_PPMM:g}")
 
+    specs = H.dict(H.get(meta, "arrays", "arrays"), "arrays")
+    buf = []
 
-def _from_meta(meta, path, size, mmap, check_values) -> CompressedBTF:
-    if not isinstance(meta, dict) or meta.get("format") != "btf-native":
-        raise BTFFormatError("header has no 'format': 'btf-native'", path, "format")
-    if _get(meta, "version", int, path) > FORMAT_VERSION:
-        raise BTFFormatError(f"version {meta['version']}; this tool reads up to {FORMAT_VERSION}", path, "version")
-    buf = np.memmap(path, dtype=np.uint8, mode="r") if mmap else np.fromfile(path, dtype=np.uint8)
-    specs = _get(meta, "arrays", dict, path)
-
-    def arr(name, field):
-        spec = specs.get(name)
-        if not isinstance(spec, dict):
-            raise BTFFormatError(f"array {name!r} is not described", path, field)
-        dt = _get(spec, "dtype", str, path, f"arrays.{name}.dtype")
-        if dt not in ALLOWED_DTYPES:
-            raise BTFFormatError(f"dtype {dt!r}; expected one of {sorted(ALLOWED_DTYPES)}", path, f"arrays.{name}")
-        shape = _get(spec, "shape", list, path, f"arrays.{name}.shape")
-        off = _get(spec, "offset", int, path, f"arrays.{name}.offset")
-        if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s for s in shape):
-            raise BTFFormatError(f"shape {shape}; expected non-negative integers", path, f"arrays.{name}.shape")
-        nbytes = int(np.prod(shape, dtype=object)) * np.dtype(dt).itemsize if shape else np.dtype(dt).itemsize
-        if off < 16 or off + nbytes > size:
-            raise BTFFormatError(f"bytes {off} to {off + nbytes} lie outside the file of {size} bytes", path,
-                                 f"arrays.{name}")
-        a = np.frombuffer(buf, dtype=dt, count=nbytes // np.dtype(dt).itemsize, offset=off).reshape(shape)
+    def arr(name, field, kinds, ndim):
+        if not isinstance(name, str) or not isinstance(specs.get(name), dict):
+            H.fail(field, name, "the name of an array described under 'arrays'")
+        spec, f = specs[name], f"arrays.{name}"
+        dt = H.get(spec, "dtype", f"{f}.dtype")
+        if not isinstance(dt, str) or dt not in ALLOWED_DTYPES:
+            H.fail(f"{f}.dtype", dt, f"one of {', '.join(sorted(ALLOWED_DTYPES))}")
+        dtype = np.dtype(dt)
+        if dtype.kind not in kinds:
+            H.fail(f"{f}.dtype", dt, "a float type (<f2, <f4 or <f8)" if kinds == "f" else
+                   "an integer type (<i4, <i8 or <u4)")
+        shape = H.get(spec, "shape", f"{f}.shape")
+        if not isinstance(shape, list) or len(shape) != ndim or not all(
+                isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape):
+            H.fail(f"{f}.shape", shape, f"{ndim} integers from 0 to {MAX_DIM}")
+        off = H.get(spec, "offset", f"{f}.offset")
+        if not isinstance(off, int) or isinstance(off, bool) or off < data_start or off % ALIGN:
+            H.fail(f"{f}.offset", off, f"a multiple of {ALIGN} after the header (at or after byte {data_start})")
+        count = 1
+        for s in shape:
+            count *= s
+        nbytes = count * dtype.itemsize
+        if off + nbytes > size:  # Python integers: no overflow, checked before anything is mapped
+            raise BTFFormatError(f"bytes {off} to {off + nbytes} lie outside the file of {size} bytes "
+                                 "(truncated, or a corrupt shape or offset)", path, f)
+        if count == 0:
+            return np.zeros(shape, dtype)
+        if not buf:
+            buf.append(np.memmap(path, dtype=np.uint8, mode="r") if mmap else np.fromfile(path, dtype=np.uint8))
+        a = np.frombuffer(buf[0], dtype=dtype, count=count, offset=off).reshape(shape)
         if check_values:
             bad = check_finite_bits(a)
             if bad is not None:
-                raise BTFFormatError(f"non-finite value at flat index {bad}", path, f"arrays.{name}")
+                raise BTFFormatError(f"non-finite value at flat index {bad}; expected finite numbers", path, f)
         return a
 
     def sampling(key):
-        d = _get(meta, key, dict, path)
-        th = np.asarray(_get(d, "theta", list, path, f"{key}.theta"), dtype=object)
-        ph = np.asarray(_get(d, "phi", list, path, f"{key}.phi"), dtype=object)
-        try:
-            return Sampling(th.astype(np.float64), ph.astype(np.float64), str(d.get("name", "file")))
-        except (TypeError, ValueError) as e:
-            raise BTFFormatError(f"directions are not finite numbers ({e})", path, key) from None
+        d = H.dict(H.get(meta, key, key), key)
+        th = H.reals(H.get(d, "theta", f"{key}.theta"), f"{key}.theta", (-1,), -ANGLE_TOL, np.pi / 2 + ANGLE_TOL,
+                     "directions' polar angles (radians)")
+        ph = H.reals(H.get(d, "phi", f"{key}.phi"), f"{key}.phi", (-1,), -4 * np.pi, 4 * np.pi,
+                     "directions' azimuths (radians)")
+        if not 1 <= th.size <= MAX_DIRECTIONS or ph.size != th.size:
+            raise BTFFormatError(f"{th.size} polar angles and {ph.size} azimuths; expected 1 to {MAX_DIRECTIONS} "
+                                 "directions, as many of each", path, key)
+        name = H.str(d.get("name", "file"), f"{key}.name")
+        return Sampling(th, ph, name)
 
-    bonn = _get(meta, "bonn", dict, path)
-    names = bonn.get("channel_names")
-    hm_name = bonn.get("height_map")
-    try:
-        header = BonnHeader(
-            signature=bonn.get("signature"), meta_version=int(bonn.get("meta_version", 4)),
-            measurement_setup=_unb64(bonn.get("measurement_setup", ""), path, "bonn.measurement_setup"),
-            image_sensor=_unb64(bonn.get("image_sensor", ""), path, "bonn.image_sensor"),
-            light_source=_unb64(bonn.get("light_source", ""), path, "bonn.light_source"),
-            rgb_scale_factor=tuple(float(x) for x in bonn.get("rgb_scale_factor", (1, 1, 1))),
-            xml=_unb64(bonn.get("xml", ""), path, "bonn.xml"),
-            channel_names=None if names is None else tuple(_unb64(n, path, "bonn.channel_names") for n in names),
-            rotations=np.asarray(bonn.get("rotations", []), np.float32).reshape(-1, 3, 3),
-            colour_mean=tuple(float(x) for x in bonn.get("colour_mean", (0, 0, 0))),
-            colour_matrix=np.asarray(bonn.get("colour_matrix", np.eye(3).tolist()), np.float32).reshape(3, 3),
-            fmf_header_version=int(bonn.get("fmf_header_version", 2)),
-            height_map=None if hm_name is None else np.asarray(arr(hm_name, "bonn.height_map")),
-            scalar_sizes=None if bonn.get("scalar_sizes") is None else tuple(int(s) for s in bonn["scalar_sizes"]),
-            transposed=None if bonn.get("transposed") is None else tuple(bool(t) for t in bonn["transposed"]),
-        )
-    except (TypeError, ValueError) as e:
-        if isinstance(e, BTFFormatError):
-            raise
-        raise BTFFormatError(f"malformed Bonn header fields ({e})", path, "bonn") from None
+    lights, views = sampling("lights"), sampling("views")
+    n_factors = len(names) if layout == "dfmf" else 1
+    factor_list = H.get(meta, "factors", "factors")
+    if not isinstance(factor_list, list) or len(factor_list) != n_factors:
+        H.fail("factors", factor_list, f"a list of {n_factors} factors (layout {layout}: "
+                                       + ("one per channel)" if layout == "dfmf" else "one for all channels)"))
     factors = []
-    for i, fm in enumerate(_get(meta, "factors", list, path)):
+    for i, fm in enumerate(factor_list):
+        H.dict(fm, f"factors[{i}]")
+        U, SxV, S = (arr(H.get(fm, key, f"factors[{i}].{key}"), f"factors[{i}].{key}", "f", nd)
+                     for key, nd in (("U", 2), ("SxV", 2), ("S", 1)))
+        if U.shape[1] < 1:
+            H.fail(f"factors[{i}].U", list(U.shape), "at least one component (column)")
         try:
-            factors.append(Factor(arr(fm["U"], f"factors[{i}].U"), arr(fm["SxV"], f"factors[{i}].SxV"),
-                                  arr(fm["S"], f"factors[{i}].S")))
-        except (KeyError, TypeError):
-            raise BTFFormatError("expected names of U, S and SxV arrays", path, f"factors[{i}]") from None
+            factors.append(Factor(U, SxV, S))
         except BTFValueError as e:
             raise BTFFormatError(str(e), path, f"factors[{i}]") from None
+    if "ks" in meta:
+        want = [f.k for f in factors] if layout == "dfmf" else [factors[0].k] * len(names)
+        if meta["ks"] != want:
+            H.fail("ks", meta["ks"], f"{want}, the components of the factors' arrays")
+
+    bonn = H.dict(H.get(meta, "bonn", "bonn"), "bonn")
+    sig = H.get(bonn, "signature", "bonn.signature", None)
+    sigs = (SIG_DFMF,) if layout == "dfmf" else (SIG_FMF12, SIG_FMF06R, SIG_FMF06)
+    if sig is not None and sig not in sigs:
+        H.fail("bonn.signature", sig, f"null or one of {', '.join(sigs)} (layout {layout})")
+    bonn_names = bonn.get("channel_names")
+    if bonn_names is not None:
+        H.list(bonn_names, "bonn.channel_names", len(names), len(names))
+        bonn_names = tuple(H.b64(n, f"bonn.channel_names[{i}]", 1 << 16) for i, n in enumerate(bonn_names))
+    hm_name = bonn.get("height_map")
+    sizes, transposed = bonn.get("scalar_sizes"), bonn.get("transposed")
+    if sizes is not None:
+        H.list(sizes, "bonn.scalar_sizes", len(factors), len(factors))
+        for i, s in enumerate(sizes):
+            if s not in (2, 4, 8) or isinstance(s, bool):
+                H.fail(f"bonn.scalar_sizes[{i}]", s, "2, 4 or 8 bytes")
+        sizes = tuple(sizes)
+    if transposed is not None:
+        H.list(transposed, "bonn.transposed", len(factors), len(factors))
+        transposed = tuple(H.bool(t, f"bonn.transposed[{i}]") for i, t in enumerate(transposed))
+    header = BonnHeader(
+        signature=sig, meta_version=H.int(bonn.get("meta_version", 4), "bonn.meta_version", 1, 4),
+        measurement_setup=H.b64(bonn.get("measurement_setup", ""), "bonn.measurement_setup", 80),
+        image_sensor=H.b64(bonn.get("image_sensor", ""), "bonn.image_sensor", 80),
+        light_source=H.b64(bonn.get("light_source", ""), "bonn.light_source", 80),
+        rgb_scale_factor=tuple(H.reals(bonn.get("rgb_scale_factor", [1, 1, 1]), "bonn.rgb_scale_factor",
+                                       (3,)).tolist()),
+        xml=H.b64(bonn.get("xml", ""), "bonn.xml"),
+        channel_names=bonn_names,
+        rotations=H.reals(bonn.get("rotations", []), "bonn.rotations", (-1, 3, 3)).astype(np.float32),
+        colour_mean=tuple(H.reals(bonn.get("colour_mean", [0, 0, 0]), "bonn.colour_mean", (3,)).tolist()),
+        colour_matrix=H.reals(bonn.get("colour_matrix", np.eye(3).tolist()), "bonn.colour_matrix",
+                              (3, 3)).astype(np.float32),
+        fmf_header_version=H.int(bonn.get("fmf_header_version", 2), "bonn.fmf_header_version", 0, 2),
+        height_map=None if hm_name is None else np.asarray(arr(hm_name, "bonn.height_map", "f", 2)),
+        scalar_sizes=sizes, transposed=transposed)
+
     im_meta = meta.get("index_map")
     kwargs = {}
     if im_meta is not None:
-        kwargs = dict(index_map=arr(_get(im_meta, "array", str, path, "index_map.array"), "index_map"),
-                      sample_width=_get(im_meta, "sample_width", int, path, "index_map.sample_width"),
-                      sample_height=_get(im_meta, "sample_height", int, path, "index_map.sample_height"))
+        H.dict(im_meta, "index_map")
+        kwargs = dict(index_map=arr(H.get(im_meta, "array", "index_map.array"), "index_map.array", "iu", 1),
+                      sample_width=H.int(H.get(im_meta, "sample_width", "index_map.sample_width"),
+                                         "index_map.sample_width", 1, MAX_SIDE),
+                      sample_height=H.int(H.get(im_meta, "sample_height", "index_map.sample_height"),
+                                          "index_map.sample_height", 1, MAX_SIDE))
     try:
-        return CompressedBTF(
-            _get(meta, "layout", str, path), factors, _get(meta, "width", int, path), _get(meta, "height", int, path),
-            sampling("lights"), sampling("views"), colour_model=_get(meta, "colour_model", int, path),
-            dynamic_range=_get(meta, "dynamic_range", int, path), cosine_flag=_get(meta, "cosine_flag", bool, path),
-            ppmm=_get(meta, "ppmm", float, path), channel_names=tuple(_get(meta, "channel_names", list, path)),
-            header=header, source=path, **kwargs)
+        return CompressedBTF(layout, factors, width, height, lights, views, colour_model=colour_model,
+                             dynamic_range=dynamic_range, cosine_flag=cosine_flag, ppmm=ppmm,
+                             channel_names=tuple(names), header=header, source=path, **kwargs)
     except BTFValueError as e:
         raise BTFFormatError(str(e), path, "header") from None

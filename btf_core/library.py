@@ -56,6 +56,7 @@ from pathlib import Path
 
 from . import __version__
 from .errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
+from .publish import adopt, atomic_file, foreign_files, output_set
 
 MANIFEST = "library.json"
 CATS_FILE = "blender_assets.cats.txt"
@@ -63,6 +64,7 @@ MANIFEST_VERSION = 1
 #: namespace of the catalog UUIDs: uuid5(CATALOG_NAMESPACE, path) is the same on every rebuild
 CATALOG_NAMESPACE = uuid.uuid5(uuid.NAMESPACE_URL, "https://btf-extrapolation/asset-catalog")
 HASH_BLOCK = 1 << 20  # bytes read at a time
+MAX_CATALOG_BYTES = 16 << 20  # thousands of materials; bounds what parsing it takes
 
 ENTRY_KEYS = {"name", "category", "tags", "author", "licence", "license", "copyright", "description",
               "btf", "scans", "colorchecker", "scanset", "extrapolated", "prepare", "extrapolate", "fit"}
@@ -146,7 +148,7 @@ class Catalog:
 
 def _typed(catalog, name, table_name, table, spec) -> dict:
     if not isinstance(table, dict):
-        raise EntryError(catalog, name, f"[{table_name}] must be a table, not {table!r}")
+        raise EntryError(catalog, name, f"[{table_name}] must be a table, not {table!r:.80}")
     out = {}
     for key, value in table.items():
         if key not in spec:
@@ -155,23 +157,27 @@ def _typed(catalog, name, table_name, table, spec) -> dict:
         target, kind = spec[key]
         ok = (isinstance(value, bool) if kind is bool else
               isinstance(value, str) if kind is str else
-              isinstance(value, int) and not isinstance(value, bool) if kind is int else
-              isinstance(value, (int, float)) and not isinstance(value, bool))
+              isinstance(value, int) and not isinstance(value, bool) and abs(value) < 2**63 if kind is int else
+              isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) < 1e300)  # NaN fails
         if not ok:
-            raise EntryError(catalog, name, f"invalid parameter {table_name}.{key} = {value!r}; expected "
-                                            f"{ {bool: 'true or false', str: 'a string', int: 'an integer', float: 'a number'}[kind] }")
+            raise EntryError(catalog, name, f"invalid parameter {table_name}.{key} = {value!r:.80}; expected "
+                                            f"{ {bool: 'true or false', str: 'a string', int: 'an integer', float: 'a finite number'}[kind] }")
         out[target] = float(value) if kind is float else value
     return out
 
 
 def _path(catalog, name, base: Path, role, value) -> Path:
-    if not isinstance(value, str) or not value:
-        raise EntryError(catalog, name, f"{role} = {value!r}; expected a file path")
-    p = Path(value).expanduser()
-    p = p if p.is_absolute() else base / p
-    if not p.exists():
-        raise EntryError(catalog, name, f"{role}: {p} does not exist")
-    return p.resolve()
+    if not isinstance(value, str) or not value or "\0" in value:
+        raise EntryError(catalog, name, f"{role} = {value!r:.80}; expected a file path")
+    try:
+        p = Path(value).expanduser()
+        p = p if p.is_absolute() else base / p
+        if not p.exists():
+            raise EntryError(catalog, name, f"{role}: {p} does not exist")
+        return p.resolve()
+    except (OSError, RuntimeError) as e:  # a name too long, ~nosuchuser
+        raise EntryError(catalog, name, f"{role} = {value!r:.80}: {getattr(e, 'strerror', None) or e}; "
+                                        "expected a file path") from None
 
 
 def parse_entry(raw: dict, catalog, defaults: dict | None = None) -> Entry:
@@ -282,11 +288,26 @@ def load_catalog(path) -> Catalog:
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        with open(path, "rb") as fp:
+            size = os.fstat(fp.fileno()).st_size
+            text = fp.read() if size <= MAX_CATALOG_BYTES else b""  # read(n) allocates n bytes up front
     except OSError as e:
         raise BTFFormatError(f"cannot read the catalog ({e.strerror})", path) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise BTFFormatError(f"not a TOML catalog ({e})", path) from None
+    # tomllib makes a list object (56 bytes and more) of every two-byte "[]" and recurses once per level
+    containers = text.count(b"[") + text.count(b"{")
+    if size > MAX_CATALOG_BYTES or containers > 256 + len(text) // 8:
+        raise BTFFormatError(f"{size} bytes with {containers} arrays and tables; expected a catalog of at most "
+                             f"{MAX_CATALOG_BYTES} bytes with a few tables per material", path)
+    try:
+        data = tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise BTFFormatError(f"byte {e.start} is not UTF-8 text; expected a TOML catalog", path) from None
+    except RecursionError:
+        raise BTFFormatError("nested deeper than the parser allows (about a thousand levels); expected a TOML "
+                             "catalog", path) from None
+    except ValueError as e:  # TOMLDecodeError, or an integer beyond Python's 4300-digit limit
+        msg = "a number of more than 4300 digits" if "integer string conversion" in str(e) else str(e)
+        raise BTFFormatError(f"not a TOML catalog ({msg})", path) from None
     unknown = sorted(set(data) - {"material", "defaults"})
     if unknown:
         raise BTFFormatError(f"unknown table {', '.join(unknown)}; expected [defaults] and [[material]]", path)
@@ -298,6 +319,10 @@ def load_catalog(path) -> Catalog:
         raise BTFFormatError("[defaults] must be a table without a name", path)
     entries, problems, slugs = [], [], {}
     for i, raw in enumerate(mats):
+        if not isinstance(raw, dict):
+            problems.append((f"#{i + 1}", str(EntryError(path, f"#{i + 1}", f"{raw!r:.60}; expected a "
+                                                                             "[[material]] table"))))
+            continue
         label = raw.get("name") if isinstance(raw.get("name"), str) and raw.get("name") else f"#{i + 1}"
         try:
             e = parse_entry(raw, path, defaults)
@@ -385,11 +410,18 @@ def read_manifest(library_dir) -> dict:
 def write_manifest(library_dir, manifest: dict) -> Path:
     """Write the manifest atomically (temporary name, then rename)."""
     path = Path(library_dir) / MANIFEST
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(dict(manifest, tool=__version__), indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(dict(manifest, tool=__version__), indent=1, sort_keys=True))
     return path
+
+
+def has_work(catalog_path, library_dir, *, pack: bool = False) -> bool:
+    """Whether a build of ``catalog_path`` into ``library_dir`` has anything to build (core or Blender
+    part); invalid entries do not count."""
+    cat = load_catalog(catalog_path)
+    lib = Path(library_dir)
+    items = plan(cat, read_manifest(lib), library_dir=lib, pack=pack)
+    return any(it.action != "skip" for it in items)
 
 
 @dataclass
@@ -470,10 +502,8 @@ def write_catalogs(library_dir, paths) -> Path:
     text = ["# Blender asset catalogs, written by btf library build (btf_core %s)." % __version__,
             "# Lines: UUID:catalog/path:simple-name. Catalogs added here by hand are kept.",
             "", "VERSION 1", "", *ours, *kept, ""]
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp.write_text("\n".join(text), encoding="utf-8")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        tmp.write_text("\n".join(text), encoding="utf-8")
     return path
 
 
@@ -496,6 +526,25 @@ def read_catalogs(path) -> dict:
 
 # ---- the core part -------------------------------------------------------------------------------
 
+def check_material_folder(entry: Entry, folder) -> None:
+    """Refuse to build into ``LIBRARY_DIR/<slug>/`` when it holds an input of the entry or a file this
+    tool did not write: the folder is the tool's, and it never deletes or overwrites a user's file."""
+    folder = Path(folder)
+    inputs = [p for v in entry.inputs.values() for p in (v if isinstance(v, (list, tuple)) else [v]) if p]
+    top = folder.resolve()
+    for p in inputs:
+        q = Path(p).resolve()
+        if q == top or top in q.parents:
+            raise BTFValueError(f"{p}: an input of {entry.name!r} lies inside its library folder {folder}, "
+                                "which the build writes; move the captures out of the library folder (e.g. "
+                                "beside it) and point the catalog there")
+    foreign = foreign_files(folder)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise BTFValueError(f"{folder}: holds files this tool did not write ({shown}); move them out of the "
+                            "library's material folder, nothing was changed")
+
+
 def build_core(entry: Entry, library_dir, *, progress=None, cancel=None, log=None) -> dict:
     """Prepare, extrapolate and fit one entry into ``LIBRARY_DIR/<slug>/`` (replaced atomically).
 
@@ -508,7 +557,9 @@ def build_core(entry: Entry, library_dir, *, progress=None, cancel=None, log=Non
     fit_kw = dict(entry.fit)
     fmt = fit_kw.pop("format", "png")
     steps = {}
-    with workflow.atomic_folder(lib / entry.slug) as tmp:
+    folder = lib / entry.slug
+    check_material_folder(entry, folder)
+    with output_set(folder, "material") as tmp:
         if entry.kind == "extrapolated":
             btf = entry.inputs["extrapolated"]
         else:
@@ -637,6 +688,9 @@ def record_asset(library_dir, slug: str, *, seconds: float) -> None:
     """Mark the Blender part of ``slug`` as done in the manifest (called by the Blender side)."""
     m = read_manifest(library_dir)
     rec = m["materials"][slug]
+    blend = Path(library_dir) / rec["blend"]
+    if blend.is_file():  # written by the Blender part: recorded as ours, so a rebuild may replace it
+        adopt(blend.parent, "blend", [blend.name])
     rec["asset_key"] = rec.pop("pending_asset_key", rec.get("asset_key"))
     rec["asset_seconds"] = round(seconds, 2)
     write_manifest(library_dir, m)

@@ -47,6 +47,8 @@ def blender_command(blender: str | None, args: list, *, factory: bool = True) ->
 def cmd_build(args) -> int:
     from . import library
     t0 = time.perf_counter()
+    if args.register or library.has_work(args.catalog, args.output, pack=args.pack):
+        blender_command(args.blender, [])  # no Blender: say so before the core part runs for minutes
     report = library.build(args.catalog, args.output, pack=args.pack,
                            progress=lambda done, total, name: name and print(f"[{done + 1}/{total}] {name}",
                                                                             flush=True),

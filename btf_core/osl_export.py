@@ -58,6 +58,7 @@ import numpy as np
 from . import colour
 from .errors import BTFFormatError, BTFUnsupportedError, BTFValueError
 from .interp import DirectionInterpolator, parabolic_projection
+from .publish import image_write_error
 from .util import atomic_output
 
 __all__ = ["FORMAT", "VERSION", "KMAX", "DirectionTable", "direction_table", "table_weights", "export_osl",
@@ -280,7 +281,7 @@ def _write_exr(path: Path, data: np.ndarray, attributes: dict | None = None) -> 
             spec.attribute(k, v)
         if not out.open(str(tmp), spec) or not out.write_image(np.ascontiguousarray(data, np.float32)) \
                 or not out.close():
-            raise BTFValueError(f"{path}: writing failed ({out.geterror()})")
+            raise image_write_error(path, out.geterror())
 
 
 def _pad4(a: np.ndarray) -> np.ndarray:

@@ -1,14 +1,10 @@
-"""Small shared helpers: atomic outputs, fast finiteness checks, progress bars."""
+"""Small shared helpers: fast finiteness checks, worker threads, progress bars, the atomic writer."""
 
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -104,47 +100,14 @@ def map_threads(fn, items, *, threads: int | None = None, done=None) -> list:
     return [f.result() for f in futures]
 
 
-@contextlib.contextmanager
-def atomic_output(path):
+def atomic_output(path, *, fsync: bool = True):
     """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds.
 
-    The temporary name keeps the extension last (``.name.tmp123.exr``), because OpenImageIO picks
-    the image format from it.
+    The one atomic writer of the tool: :func:`btf_core.publish.atomic_file` (a full disk becomes one
+    error naming the file; the temporary keeps the extension last, for OpenImageIO).
     """
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
-
-
-@contextlib.contextmanager
-def atomic_folder(path):
-    """Yield a temporary folder beside ``path`` that replaces ``path`` when the block succeeds.
-
-    On an error or a cancel the temporary folder is removed and ``path`` (if it existed) is untouched.
-    """
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp", dir=out.parent))
-    try:
-        yield tmp
-        if out.exists():
-            old = out.with_name(f".{out.name}.old{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    from .publish import atomic_file
+    return atomic_file(path, fsync=fsync)
 
 
 class Progress:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import BTFCancelled, BTFFormatError, BTFValueError
-from .util import atomic_folder, map_threads
+from .util import map_threads
 
 #: the scan file names that ``btf synth`` writes, in the order taken
 SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
@@ -110,6 +110,26 @@ def find_scans(folder) -> tuple[list[Path], Path | None]:
                          "the angle", folder)
 
 
+def settle_inputs(*paths) -> None:
+    """Finish any publish that a killed run committed where the inputs lie (see btf_core.publish), so
+    a step never reads half of a set."""
+    from .publish import settle
+    for p in paths:
+        if p:
+            settle(p)
+
+
+def scanset_files(folder) -> list:
+    """The files of a prepared scan set (inputs of a step: never to be written over)."""
+    folder = Path(folder)
+    try:
+        names = json.loads((folder / "scanset.json").read_text()).get("files", [])
+    except (OSError, ValueError, AttributeError, RecursionError):  # damaged: its reader says how
+        names = []
+    names = names if isinstance(names, list) else []
+    return [folder / "scanset.json", *(folder / n for n in names if isinstance(n, str) and "\0" not in n)]
+
+
 # ---- steps ---------------------------------------------------------------------------------------
 
 def synth_example(output, material: str = "leather", *, size=(160, 160), sample_size=(48, 48),
@@ -128,9 +148,7 @@ def synth_example(output, material: str = "leather", *, size=(160, 160), sample_
         if progress is not None:
             progress(done, total)
 
-    # into a temporary sibling, renamed at the end: a cancelled run leaves no half-written capture
-    with atomic_folder(output) as tmp:
-        synthesize(material, tmp, opts, progress=prog, log=lambda line: None)
+    synthesize(material, output, opts, progress=prog, log=lambda line: None)  # published as one set
     out = Path(output)
     scans, cc = find_scans(out)
     return StepResult(outputs={"folder": str(out), "btf": str(out / "sample.btf"), "scans": [str(s) for s in scans],
@@ -194,6 +212,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     from .prepare.pipeline import FLOW_SPACING_MM, prepare_scans, write_scanset
     from .prepare.scans import load_scan
     t0 = time.perf_counter()
+    settle_inputs(btf, *([scans] if isinstance(scans, (str, os.PathLike)) else scans))
     scans, colorchecker, lamp_azimuth_deg, lamp_angle_deg = resolve_scans(
         scans, colorchecker, correction, lamp_azimuth_deg, lamp_angle_deg)
     sample = read(btf)
@@ -212,9 +231,9 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                        reference=reference, lamp_azimuth_deg=lamp_azimuth_deg, lamp_angle_deg=lamp_angle_deg,
                        nonrigid=nonrigid, allow_mirror=mirror, crop=crop,
                        flow_spacing_mm=FLOW_SPACING_MM if flow_spacing_mm is None else flow_spacing_mm,
-                       names=[str(s) for s in scans],
+                       names=[str(s) for s in scans], sample=sample,
                        progress=progress, cancel=cancel, log=log)
-    out = write_scanset(ss, output)
+    out = write_scanset(ss, output, inputs=[*scans, btf, *([colorchecker] if colorchecker else [])])
     r = ss.record
     data = {"record": r, "lamp_azimuths_deg": list(ss.lamp_azimuths_deg), "scans": scans,
             "colorchecker": colorchecker}
@@ -258,6 +277,7 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
     elif isinstance(params, dict):
         params = ExtrapolationParams(**params)
     params.validate()
+    settle_inputs(btf, scans)
     sample = read(btf)
 
     def part(offset):  # the search counts as 0.8 of the step, the writing as 0.2
@@ -276,7 +296,8 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
         else:
             result = run(sample, s, params, progress=part(0), cancel=cancel, log=log, **extra)
     t1 = time.perf_counter()
-    paths = write_extrapolation(result, output, format=format, progress=part(0.8), cancel=cancel)
+    paths = write_extrapolation(result, output, format=format, progress=part(0.8), cancel=cancel,
+                                inputs=[btf, *scanset_files(scans)])
     r = result.record
     w, h = r["target"]["size_texels"]
     figures = {"size_texels": f"{w} x {h}", "distance_median": r["distance"]["median"],
@@ -319,10 +340,11 @@ def fit(btf, output, name: str | None = None, *, sheen: str = "off", format: str
     t0 = time.perf_counter()
     path = Path(btf)
     opts = options or FitOptions(sheen=sheen)
+    settle_inputs(path)
     result = fit_btf(read(path), opts, path=path, progress=progress, cancel=cancel, log=log)
     if cancel is not None and cancel():
         raise BTFCancelled("fit cancelled")
-    rec = write_texture_set(result, output, name or path.stem, fmt=format, source=path)
+    rec = write_texture_set(result, output, name or path.stem, fmt=format, source=path, inputs=[path])
     st = result.stats
     hold = st["holdout"] if st["holdout"]["values"] else st["train"]
     files = [Path(output) / f for f in rec["maps"].values()] + [Path(rec["json"])]

@@ -12,9 +12,11 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,8 @@ import pytest
 from btf_core.capture import acquire, devices
 from btf_core.capture.acquire import OptionInfo, Scanner, choose_off_value, parse_option_value, thumbnail
 from btf_core.capture.errors import CaptureError, ScannerError
-from btf_core.capture.session import STEPS, CaptureSession, read_capture, write_manifest_for_files
+from btf_core.capture.session import (STEPS, CaptureSession, read_capture, remove_stale_temporaries,
+                                      write_manifest_for_files)
 from btf_core.cli import main
 from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
 
@@ -258,14 +261,18 @@ def test_guided_capture_cli_scripted_answers(tmp_path, sane_config):
     assert [m["scans"][s.name]["rotation_deg"] for s in STEPS] == [0, 90, 180, 270, None]
     assert all(m["scans"][s.name]["finished"] >= m["scans"][s.name]["started"] for s in STEPS)
     assert m["lamp"]["azimuth_deg"] is None and "unknown" in m["lamp"]["note"]
-    # btf prepare takes the folder: it finds and loads all five files; the test picture has no grey
-    # patches, so the ColorChecker fit refuses it, naming the file
+    # btf prepare takes the folder: it finds and loads all five files. The test backend's frames are
+    # all one picture, without grey patches, so prepare refuses them, naming a file of the folder: as
+    # copies of one scan (prepare's plausibility check), or, where that check passes, at the
+    # ColorChecker fit
     btf = tmp_path / "s.btf"
     assert main(["example", "-o", str(btf), "--size", "16x16"]) == 0
     p = run_btf(["prepare", out, "--btf", btf, "-o", tmp_path / "prep"], sane_config)
     assert p.returncode == 2
     assert "scan_0.tif, scan_90.tif, scan_180.tif, scan_270.tif, colorchecker.tif" in p.stdout
-    assert f"{out / 'colorchecker.tif'}: no uniform square patches found; expected 6 grey patches" in p.stderr
+    assert (f"{out / 'scan_90.tif'}: the same pixels as {out / 'scan_0.tif'}" in p.stderr
+            or f"{out / 'colorchecker.tif'}: no uniform square patches found; expected 6 grey patches" in p.stderr), \
+        p.stderr
     assert not (tmp_path / "prep").exists()
 
 
@@ -490,6 +497,183 @@ def test_disk_full_at_our_write_boundary(tmp_path, monkeypatch):
         assert session.captured_files == ["scan_0.tif"]
         monkeypatch.setattr(acquire, "write_scan", real)
         assert session.scan(90).is_file()
+
+
+# ---- Ctrl-C -----------------------------------------------------------------------------------
+
+def _sigint_default():
+    # Started from a shell's background job, the test would inherit SIGINT ignored; btf keeps an
+    # ignored SIGINT ignored (nohup), so give the child the default disposition a terminal gives it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+class LiveBtf:
+    """``btf`` in a subprocess whose stdout is read as it comes, to send SIGINT at a chosen moment."""
+
+    def __init__(self, args, config: Path):
+        env = dict(os.environ, SANE_CONFIG_DIR=str(config), PYTHONUNBUFFERED="1")
+        self.p = subprocess.Popen([sys.executable, "-m", "btf_core", *map(str, args)], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT,
+                                  preexec_fn=_sigint_default)
+        self._out = bytearray()
+        # the prompts end without a newline, so read bytes, not lines
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        while chunk := os.read(self.p.stdout.fileno(), 4096):
+            self._out += chunk
+
+    @property
+    def stdout(self) -> str:
+        return self._out.decode(errors="replace")
+
+    def wait_for(self, text: str, timeout: float = 60):
+        end = time.monotonic() + timeout
+        while text not in self.stdout:
+            assert self.p.poll() is None, f"btf ended ({self.p.returncode}) before {text!r}:\n{self.stdout}"
+            assert time.monotonic() < end, f"no {text!r} after {timeout} s:\n{self.stdout}"
+            time.sleep(0.01)
+
+    def send(self, text: str):
+        self.p.stdin.write(text.encode())
+        self.p.stdin.flush()
+
+    def interrupt(self) -> tuple[int, list[str], float]:
+        """SIGINT; return the exit status, the lines of stderr and the seconds it took to exit."""
+        t0 = time.monotonic()
+        self.p.send_signal(signal.SIGINT)
+        err = self.p.stderr.read().decode(errors="replace")
+        rc = self.p.wait(60)
+        self._reader.join(10)
+        return rc, err.strip().splitlines(), time.monotonic() - t0
+
+
+def assert_interrupted(rc, lines, folder):
+    assert rc == 130, lines
+    assert len(lines) == 1 and lines[0].startswith("btf capture: ") and "interrupt" in lines[0], lines
+    assert no_temp_files(folder), sorted(p.name for p in folder.iterdir())
+
+
+def test_ctrl_c_at_every_moment_of_btf_capture_then_resume(tmp_path, sane_config):
+    """Ctrl-C at a prompt before the first scan, between scans, during a scan and while a file is
+    written: exit 130, one line on stderr, no temporary; the scans completed before it stay, and
+    the same command resumes to the end (removing what a killed run left)."""
+    out = tmp_path / "cap"
+    # 40 x 20 mm at 300 dpi: the test backend sends it in about a dozen buffers, which its read
+    # delay (150 ms after each) stretches to about 2 s of scanning
+    args = ["capture", "-d", "test:0", "-o", out, "--dpi", 300, "--area", "0,0,40,20",
+            "--option", "test-picture=Solid white"]
+    slow = ["--option", "read-delay=yes", "--option", "read-delay-duration=150000"]
+
+    # at the prompt before the first scan
+    b = LiveBtf(args, sane_config)
+    b.wait_for("Press Enter to scan scan_000")
+    rc, lines, _ = b.interrupt()
+    assert_interrupted(rc, lines, out)
+    assert list(out.iterdir()) == []
+
+    # between scans: at the prompt after the first one
+    b = LiveBtf(args, sane_config)
+    b.wait_for("Press Enter to scan scan_000")
+    b.send("\n")
+    b.wait_for("Press Enter to scan scan_090")
+    rc, lines, _ = b.interrupt()
+    assert_interrupted(rc, lines, out)
+    assert sorted(p.name for p in out.iterdir()) == ["capture.json", "scan_0.tif"]
+    kept = digest(out / "scan_0.tif")
+    assert "1 of 5 captured (scan_0.tif); run the same command again to continue" in b.stdout
+
+    # during a scan (the second): the scan stops, nothing of it is written
+    b = LiveBtf([*args, *slow, "--yes"], sane_config)
+    b.wait_for("[2/5]")
+    time.sleep(0.7)
+    rc, lines, seconds = b.interrupt()
+    assert_interrupted(rc, lines, out)
+    assert "scan_090: scan cancelled; nothing was written for it" in b.stdout, b.stdout
+    assert seconds < 10  # promptly (about 0.7 s: a buffer's delay and the cancel's grace), not a timing
+    assert sorted(p.name for p in out.iterdir()) == ["capture.json", "scan_0.tif"] and digest(out / "scan_0.tif") == kept
+    assert sorted(json.loads((out / "capture.json").read_text())["scans"]) == ["scan_000"]
+
+    # what killed runs left: removed at the start when their process is gone; a live run's and
+    # files that are not this tool's stay
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = [f".scan_180.tmp{dead.pid}.tif", f".capture.tmp{dead.pid}.140001.json"]
+    live, foreign = f".scan_270.tmp{os.getpid()}.tif", f".notes.tmp{dead.pid}.txt"
+    for name in [*stale, live, foreign]:
+        (out / name).write_bytes(b"partial")
+    r = run_btf([*args, "--yes"], sane_config)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("wrote ") == 4 and "capture complete" in r.stdout and r.stderr == ""
+    assert f"removed what an earlier run that was killed left half-written: {', '.join(sorted(stale))}" in r.stdout
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == sorted([live, foreign])
+    assert digest(out / "scan_0.tif") == kept and read_capture(out).scans[0] == out / "scan_0.tif"
+
+
+def test_ctrl_c_while_a_scan_is_written(tmp_path, sane_config):
+    # 1200 dpi, 40 mm: a 21 MB TIFF, whose temporary is there long enough to be seen and interrupted
+    out = tmp_path / "cap"
+    args = ["capture", "-d", "test:0", "-o", out, "--dpi", 1200, "--area", "0,0,40,40",
+            "--option", "test-picture=Color pattern", "--yes"]
+    b = LiveBtf(args, sane_config)
+    b.wait_for("[1/5]")
+    end = time.monotonic() + 60
+    while not [p for p in out.glob(".scan_0.tmp*.tif")]:
+        assert b.p.poll() is None and time.monotonic() < end, b.stdout
+        time.sleep(0.001)
+    rc, lines, _ = b.interrupt()
+    assert_interrupted(rc, lines, out)
+    # either the stop came in time and nothing is there, or the file was complete: then it is
+    # recorded in the manifest, so that it is never a file that the capture does not know
+    names = sorted(p.name for p in out.iterdir())
+    assert names in ([], ["capture.json", "scan_0.tif"]), names
+    if names:
+        assert read_capture_scans(out) == ["scan_000"]
+    r = run_btf(args, sane_config)
+    assert r.returncode == 0 and r.stdout.count("wrote ") == 5 - len(names) // 2, r.stdout + r.stderr
+    assert no_temp_files(out)
+
+
+def read_capture_scans(folder) -> list[str]:
+    return sorted(json.loads((Path(folder) / "capture.json").read_text())["scans"])
+
+
+def test_write_scan_cancelled_removes_its_temporary(tmp_path):
+    a = np.zeros((20, 30, 3), np.uint16)
+    polls = []
+
+    def cancel_at(n):
+        def cancel():
+            polls.append(sorted(p.name for p in tmp_path.iterdir()))
+            return len(polls) >= n
+        return cancel
+
+    # polled before the file is created, between blocks of rows, and before the (slow) fsync
+    for n in (1, 2, 3):
+        polls.clear()
+        with pytest.raises(BTFCancelled, match="writing cancelled; the file was not written"):
+            acquire.write_scan(tmp_path / "s.tif", a, 300.0, cancel=cancel_at(n))
+        assert list(tmp_path.iterdir()) == []
+    assert polls[-1] == [f".s.tmp{os.getpid()}.tif"]  # the last poll: the pixels are in the temporary
+    assert acquire.write_scan(tmp_path / "s.tif", a, 300.0, cancel=lambda: False).is_file()
+
+
+def test_remove_stale_temporaries_only_ours_only_of_dead_processes(tmp_path):
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    names = {f".scan_0.tmp{dead.pid}.tif": False, f".colorchecker.tmp{dead.pid}.tif": False,
+             f".capture.tmp{dead.pid}.77.json": False, f".scan_90.tmp{os.getpid()}.tif": True,
+             f".scan_0.tmp{dead.pid}.json": True, f".other.tmp{dead.pid}.tif": True, "scan_0.tif": True,
+             f"scan_0.tmp{dead.pid}.tif": True}
+    for n in names:
+        (tmp_path / n).write_bytes(b"x")
+    (tmp_path / f".scan_180.tmp{dead.pid}.tif").mkdir()  # not a file this module writes: left alone
+    removed = remove_stale_temporaries(tmp_path)
+    assert sorted(removed) == sorted(n for n, keep in names.items() if not keep)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [n for n, keep in names.items() if keep] + [f".scan_180.tmp{dead.pid}.tif"])
+    assert remove_stale_temporaries(tmp_path / "missing") == []
 
 
 # ---- btf prepare on a capture folder ----------------------------------------------------------

@@ -11,6 +11,7 @@ import pytest
 from scipy import ndimage
 
 from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
+from btf_core.publish import verify
 from btf_core.evaluate import evaluate
 from btf_core.extrapolate.compare import tiling_index_map
 from btf_core.extrapolate.matching import btf_images, matching_lights
@@ -181,7 +182,9 @@ def test_cancel_leaves_nothing(parts, result, tmp_path):
     with pytest.raises(BTFCancelled):
         write_extrapolation(result, out, cancel=cancel_after(0))
     assert out.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in [out, *side_paths(out).values()])
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == \
+        sorted(p.name for p in [out, *side_paths(out).values()])
+    assert verify(tmp_path, "full").state == "complete"
 
 
 def test_bad_input(parts):

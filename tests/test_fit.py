@@ -276,7 +276,7 @@ def test_texture_set_round_trip(tmp_path, fmt):
     r = fake_result(sheen=True)
     rec = write_texture_set(r, tmp_path, "mat", fmt=fmt)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(list(map_files("mat", fmt=fmt, sheen=True).values())
-                                                              + ["mat_textureset.json"])
+                                                              + ["mat_textureset.json", ".mat_textureset.btfset.json"])
     disk = json.loads((tmp_path / "mat_textureset.json").read_text())
     assert disk["format"] == "btf-textureset" and disk["version"] == 1 and disk["size_mm"] == pytest.approx([0.6, 0.4])
     assert disk["colour_space"]["basecolor"] == ("sRGB" if fmt == "png" else "Linear Rec.709")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from btf_core import workflow
-from btf_core.util import atomic_folder
+from btf_core.publish import output_set
 from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
 
 
@@ -35,16 +35,17 @@ def test_find_scans_by_synth_names_and_by_angles(tmp_path):
         workflow.find_scans(tmp_path / "nowhere")
 
 
-def test_atomic_folder_replaces_only_on_success(tmp_path):
+def test_output_set_replaces_only_on_success(tmp_path):
     out = tmp_path / "out"
-    with atomic_folder(out) as tmp:
+    with output_set(out, "x") as tmp:
         (tmp / "a.txt").write_text("1")
     assert (out / "a.txt").read_text() == "1"
     with pytest.raises(RuntimeError):
-        with atomic_folder(out) as tmp:
+        with output_set(out, "x") as tmp:
             (tmp / "a.txt").write_text("2")
             raise RuntimeError("half way")
     assert (out / "a.txt").read_text() == "1" and os.listdir(tmp_path) == ["out"]
+    assert sorted(os.listdir(out)) == [".x.btfset.json", "a.txt"]
 
 
 def test_synth_example_cancelled_leaves_nothing(tmp_path):

@@ -558,7 +558,7 @@ def check_free_space(folder, nbytes: int, what: str):
                                     f"{free / 1e6:.1f} MB free", str(folder))
 
 
-def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = None) -> Path:
+def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = None, cancel=None) -> Path:
     """Write a scanner frame as a TIFF with its dpi, losslessly and atomically.
 
     Parameters
@@ -571,6 +571,9 @@ def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = No
         Written as XResolution/YResolution with ResolutionUnit inch.
     attributes : dict, optional
         More TIFF/OpenImageIO attributes (Make, Model, ImageDescription, DateTime ...).
+    cancel : callable() -> bool, optional
+        Polled between blocks of rows and before the rename; when it returns true the temporary is
+        removed and :class:`btf_core.errors.BTFCancelled` raised (``path`` is left as it was).
 
     The pixels go to a temporary name beside ``path``, are flushed to disk (``fsync``) and only then
     renamed, so a full disk or a crash leaves no partial file under the final name. Every OpenImageIO
@@ -587,7 +590,14 @@ def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = No
         raise BTFValueError(f"write_scan {path}: array {a.dtype} {a.shape}; expected (H, W, C) uint16 or uint8")
     h, w, c = a.shape
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+
+    def check_cancel():
+        if cancel is not None and cancel():
+            raise BTFCancelled(f"{path}: writing cancelled; the file was not written")
+
+    out = None
     try:
+        check_cancel()
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
             raise OSError(f"OpenImageIO cannot write {path.suffix} files ({oiio.geterror()})")
@@ -607,18 +617,24 @@ def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = No
         ok = True
         step = max(1, (32 << 20) // max(1, w * c * a.itemsize))  # about 32 MB per call
         for y0 in range(0, h, step):
+            check_cancel()
             if not out.write_scanlines(y0, min(h, y0 + step), 0, a[y0:y0 + step]):
                 ok = False
                 break
         msg = out.geterror()
-        ok = out.close() and ok
-        msg = msg or out.geterror()
+        closing, out = out, None
+        ok = closing.close() and ok
+        msg = msg or closing.geterror()
         if not ok:
             raise OSError(f"{path}: writing failed ({msg or 'no reason given'})")
+        check_cancel()  # the fsync is the slow part of a large scan; a stop asked before it is honoured
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
+        if out is not None:  # an open file would keep its blocks (Windows: refuse the unlink)
+            with contextlib.suppress(Exception):
+                out.close()
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
 import threading
 
@@ -58,31 +60,85 @@ def cmd_scanners(args) -> int:
 
 # ---- btf capture ------------------------------------------------------------------------------
 
-def _scan_in_worker(session, step, stream) -> object:
+class _Interrupt:
+    """SIGINT (Ctrl-C) for ``btf capture``: while a scan runs, it only asks the scan to stop.
+
+    Python's own handler raises KeyboardInterrupt wherever the main thread happens to be. Inside
+    ``Thread.join`` on Python 3.11 that marks the worker as finished while it still runs (CPython
+    gh-90882): the join returned with no result (issue 19's ``KeyError: 'path'``), and the
+    interpreter then exited with the worker inside SANE or OpenImageIO (its segfaults and aborts,
+    and the temporary TIFFs that nothing removed). So while a worker runs (:meth:`held`) the handler
+    only records the request, which is the scan's cancel flag; the main thread raises
+    KeyboardInterrupt itself once the worker is out, its temporaries removed. Elsewhere (at a prompt,
+    between scans) it raises at once, as Python's handler does: nothing there is half-done.
+    """
+
+    def __init__(self):
+        self.requested = threading.Event()
+        self._holding = False
+        self._old = None
+
+    def __enter__(self):
+        try:
+            old = signal.getsignal(signal.SIGINT)
+            # SIG_IGN: started in the background (nohup, `&`): stay immune, as the user asked.
+            # None: a handler set outside Python, which cannot be put back afterwards.
+            if old is not None and old != signal.SIG_IGN:
+                signal.signal(signal.SIGINT, self._on_sigint)
+                self._old = old
+        except ValueError:  # not the main thread (an embedding caller): signals never reach us there
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def _on_sigint(self, signum, frame):
+        self.requested.set()
+        if not self._holding:
+            if callable(self._old):  # the handler we replaced (Python's, or btf's entry point's) decides
+                self._old(signum, frame)
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def held(self):
+        self._holding = True
+        try:
+            yield
+        finally:
+            self._holding = False
+
+
+def _scan_in_worker(session, step, stream, interrupt: _Interrupt) -> object:
     """Run ``session.scan`` in a worker thread, as a UI would; Ctrl-C in the main thread cancels it.
 
-    Signals reach only the main thread, so the scan's own callbacks (inside python-sane's read loop)
-    never see a KeyboardInterrupt.
+    Signals reach only the main thread, so the scan's own callbacks (inside python-sane's read loop,
+    where an exception would crash python-sane) never see a KeyboardInterrupt. Returns when the
+    worker has ended, whatever happened: never while it is still inside SANE or writing a file.
     """
     from ..util import Progress
-    stop = threading.Event()
     result: dict = {}
     bar = Progress(step.name, stream=stream)
 
     def work():
         try:
-            result["path"] = session.scan(step, progress=bar, cancel=stop.is_set)
+            result["path"] = session.scan(step, progress=bar, cancel=interrupt.requested.is_set)
         except BaseException as e:  # noqa: BLE001 - handed to the main thread
             result["error"] = e
 
-    t = threading.Thread(target=work, name=f"btf-capture-{step.name}", daemon=True)
-    t.start()
+    # Not a daemon: if the main thread ever unwound early after all, the interpreter would wait for
+    # the scan to end at exit rather than finalise under a thread that is inside SANE.
+    t = threading.Thread(target=work, name=f"btf-capture-{step.name}")
     try:
-        while t.is_alive():
-            t.join(0.1)
-    except KeyboardInterrupt:
-        stop.set()
-        t.join()
+        with interrupt.held():
+            t.start()
+            # SIGINT cannot raise in here (held), so the join really waits for the end. In slices:
+            # the kernel may hand the signal to the worker, and Python runs handlers only in the main
+            # thread, so a join without a timeout could sleep through the request to stop.
+            while t.is_alive():
+                t.join(0.1)
     finally:
         bar.close()
     if "error" in result:
@@ -93,64 +149,84 @@ def _scan_in_worker(session, step, stream) -> object:
 def cmd_capture(args) -> int:
     from .session import CaptureSession
     out = sys.stdout
-    options = dict(args.option or [])
-    session = CaptureSession(args.device, args.output, dpi=args.dpi, depth=args.depth, area_mm=args.area,
-                             options=options, overwrite=args.overwrite, lamp_azimuth_deg=args.lamp_azimuth,
-                             lamp_angle_deg=args.lamp_angle, colour_correction_off=not args.keep_corrections)
+    with _Interrupt() as interrupt:
+        options = dict(args.option or [])
+        session = CaptureSession(args.device, args.output, dpi=args.dpi, depth=args.depth, area_mm=args.area,
+                                 options=options, overwrite=args.overwrite, lamp_azimuth_deg=args.lamp_azimuth,
+                                 lamp_angle_deg=args.lamp_angle, colour_correction_off=not args.keep_corrections)
+        with session:
+            try:
+                return _capture_steps(args, session, interrupt, out)
+            except KeyboardInterrupt:
+                # stderr gets btf's one "interrupted" line (btf_core.cli.main); how to go on goes here
+                have = session.captured_files
+                print(f"\n  interrupted: {len(have)} of {len(session.steps)} captured "
+                      f"({', '.join(have) or 'none'}); run the same command again to continue", file=out)
+                raise
+
+
+def _capture_steps(args, session, interrupt: _Interrupt, out) -> int:
     wanted = [session.step(s) for s in args.only] if args.only else list(session.steps)
     total = len(session.steps)
     shown = False
-    with session:
-        have = session.captured_files
-        if have:
-            print(f"{args.output}: {len(have)} of {total} captured ({', '.join(have)}); "
-                  + ("--overwrite: scanning all again" if args.overwrite else "skipping those"), file=out)
-        for step in wanted:
-            if session.captured(step) and not args.overwrite and not args.only:
+    if session.removed_temporaries:
+        print(f"{args.output}: removed what an earlier run that was killed left half-written: "
+              f"{', '.join(session.removed_temporaries)}", file=out)
+    have = session.captured_files
+    if have:
+        print(f"{args.output}: {len(have)} of {total} captured ({', '.join(have)}); "
+              + ("--overwrite: scanning all again" if args.overwrite else "skipping those"), file=out)
+    for step in wanted:
+        if session.captured(step) and not args.overwrite and not args.only:
+            continue
+        index = session.steps.index(step) + 1
+        print(f"\n[{index}/{total}] {step.title}\n  {step.instruction}", file=out)
+        if not args.yes:
+            print(f"  Press Enter to scan {step.name}, s to skip it, q to stop: ", end="", file=out, flush=True)
+            answer = sys.stdin.readline()
+            if not answer:  # end of input: stop rather than scan unattended
+                print("\n  (end of input)", file=out)
+                answer = "q"
+            answer = answer.strip().lower()
+            if answer in ("q", "quit", "stop"):
+                break
+            if answer in ("s", "skip"):
                 continue
-            index = session.steps.index(step) + 1
-            print(f"\n[{index}/{total}] {step.title}\n  {step.instruction}", file=out)
-            if not args.yes:
-                print(f"  Press Enter to scan {step.name}, s to skip it, q to stop: ", end="", file=out, flush=True)
-                answer = sys.stdin.readline()
-                if not answer:  # end of input: stop rather than scan unattended
-                    print("\n  (end of input)", file=out)
-                    answer = "q"
-                answer = answer.strip().lower()
-                if answer in ("q", "quit", "stop"):
-                    break
-                if answer in ("s", "skip"):
-                    continue
-                if answer not in ("", "y", "yes"):
-                    print(f"  {answer!r}: not an answer (Enter, s or q); stopping", file=out)
-                    break
-            try:
-                path = _scan_in_worker(session, step, sys.stderr)
-            except BTFCancelled as e:
-                print(f"btf capture: {e}", file=sys.stderr)
-                return 130
-            if not shown:  # the settings are the same for every scan of this run: say them once
-                shown = True
-                cfg = session.manifest().get("configuration") or {}
-                off = (cfg.get("colour_correction") or {}).get("switched_off") or {}
-                left = (cfg.get("colour_correction") or {}).get("left_on") or {}
-                print(f"  settings: {cfg.get('dpi'):g} dpi, {cfg.get('depth')}-bit, area {cfg.get('area_mm')} mm; "
-                      f"corrections switched off: {', '.join(f'{k}={v}' for k, v in off.items()) or 'none offered'}",
-                      file=out)
-                for k, v in left.items():
-                    print(f"  warning: {k} is {v!r} and has no value known to switch it off; set it with "
-                          f"--option {k}=VALUE (btf scanners --options {args.device} lists the values)", file=out)
-            rec = session.manifest()["scans"][step.name]
-            print(f"  wrote {path}: {rec['width']} x {rec['height']} pixels, {rec['bits']}-bit, {rec['dpi']:g} dpi "
-                  f"({rec['seconds']:.1f} s)", file=out)
-        if session.done:
-            print(f"\ncapture complete: {args.output} (capture.json). Next: btf prepare {args.output} --btf SAMPLE.btf "
-                  "-o PREPARED_DIR", file=out)
-            return 0
-        left = [s.name for s in session.pending]
-        print(f"\ncapture not finished: {', '.join(left)} still to scan; run the same command again to continue "
-              "(captured scans are skipped)", file=out)
-        return 1
+            if answer not in ("", "y", "yes"):
+                print(f"  {answer!r}: not an answer (Enter, s or q); stopping", file=out)
+                break
+        try:
+            path = _scan_in_worker(session, step, sys.stderr, interrupt)
+        except BaseException as e:
+            if interrupt.requested.is_set():
+                # whatever the cancel made the scan end with, the user asked to stop: no error on top
+                print(f"  {e}" if isinstance(e, BTFCancelled) else f"  {step.name}: stopped", file=out)
+                raise KeyboardInterrupt from None
+            raise
+        if not shown:  # the settings are the same for every scan of this run: say them once
+            shown = True
+            cfg = session.manifest().get("configuration") or {}
+            off = (cfg.get("colour_correction") or {}).get("switched_off") or {}
+            left = (cfg.get("colour_correction") or {}).get("left_on") or {}
+            print(f"  settings: {cfg.get('dpi'):g} dpi, {cfg.get('depth')}-bit, area {cfg.get('area_mm')} mm; "
+                  f"corrections switched off: {', '.join(f'{k}={v}' for k, v in off.items()) or 'none offered'}",
+                  file=out)
+            for k, v in left.items():
+                print(f"  warning: {k} is {v!r} and has no value known to switch it off; set it with "
+                      f"--option {k}=VALUE (btf scanners --options {args.device} lists the values)", file=out)
+        rec = session.manifest()["scans"][step.name]
+        print(f"  wrote {path}: {rec['width']} x {rec['height']} pixels, {rec['bits']}-bit, {rec['dpi']:g} dpi "
+              f"({rec['seconds']:.1f} s)", file=out)
+        if interrupt.requested.is_set():  # it came after the scan's file was complete: kept, then stop
+            raise KeyboardInterrupt
+    if session.done:
+        print(f"\ncapture complete: {args.output} (capture.json). Next: btf prepare {args.output} --btf SAMPLE.btf "
+              "-o PREPARED_DIR", file=out)
+        return 0
+    left = [s.name for s in session.pending]
+    print(f"\ncapture not finished: {', '.join(left)} still to scan; run the same command again to continue "
+          "(captured scans are skipped)", file=out)
+    return 1
 
 
 def add_parser(sub):

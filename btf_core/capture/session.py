@@ -24,7 +24,10 @@ only SANE, numpy and the files, and writes each TIFF under a temporary name that
 complete and flushed, then updates the manifest (``capture.json``) the same way. A failure (the scanner
 unplugged, a full disk) raises :class:`CaptureError` naming the step to repeat; the files already
 captured are never touched. A new session on the same folder skips what is captured, unless
-``overwrite``. Cancelling raises :class:`btf_core.errors.BTFCancelled` and writes nothing.
+``overwrite``, and removes the temporaries that killed runs left (:func:`remove_stale_temporaries`).
+Cancelling raises :class:`btf_core.errors.BTFCancelled` and writes nothing. A process that exits
+(Ctrl-C) must first wait for a scan's thread to end: leaving while it is inside SANE or the TIFF
+writer crashes the interpreter and leaves the temporary behind (``btf capture`` does so).
 
 Files (the names ``btf synth`` writes and ``btf prepare`` reads): ``scan_0.tif``, ``scan_90.tif``,
 ``scan_180.tif``, ``scan_270.tif``, ``colorchecker.tif`` (16-bit RGB TIFF, XResolution/YResolution in
@@ -45,6 +48,7 @@ import copy
 import datetime as _dt
 import json
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -136,6 +140,50 @@ def write_json_atomic(path, data: dict) -> Path:
     return path
 
 
+#: What a killed run (SIGKILL, a power cut) can leave: acquire.write_scan's ``.<stem>.tmp<pid><suffix>``
+#: and write_json_atomic's ``.<stem>.tmp<pid>.<thread><suffix>``.
+_TEMPORARY = re.compile(r"^\.(?P<stem>[^/]+?)\.tmp(?P<pid>\d+)(?:\.\d+)?(?P<suffix>\.[A-Za-z]+)$")
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    if os.name != "posix":  # there os.kill(pid, 0) would end the process instead of probing it
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: another user's process
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder) -> list[str]:
+    """Remove the temporaries that capture runs killed before they could clean up left in ``folder``.
+
+    Only the names this module writes (a step's file or the manifest, as temporaries) and only those
+    of processes that no longer exist: a capture still running into the same folder keeps its own.
+    Returns the names removed.
+    """
+    ours = {(Path(n).stem, Path(n).suffix) for n in [*(s.filename for s in STEPS), MANIFEST]}
+    removed = []
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return removed
+    for name in names:
+        m = _TEMPORARY.match(name)
+        if m is None or (m["stem"], m["suffix"]) not in ours or _process_alive(int(m["pid"])):
+            continue
+        try:
+            os.unlink(Path(folder) / name)
+        except (FileNotFoundError, IsADirectoryError, PermissionError):
+            continue
+        removed.append(name)
+    return removed
+
+
 def _step_of(step) -> Step:
     if isinstance(step, Step):
         return step
@@ -192,6 +240,8 @@ class CaptureSession:
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise BTFValueError(f"{self.out_dir}: exists and is not a folder; expected a capture folder")
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        #: temporaries of earlier runs that were killed, removed now (:func:`remove_stale_temporaries`)
+        self.removed_temporaries = remove_stale_temporaries(self.out_dir)
         self.settings = ScanSettings(dpi=float(dpi), depth=int(depth), area_mm=area_mm, options=dict(options or {}),
                                      colour_correction_off=bool(colour_correction_off))
         self.overwrite = bool(overwrite)
@@ -286,7 +336,8 @@ class CaptureSession:
         progress : callable(done, total), optional
             Scan lines received and expected (``total`` may be None); called from this thread.
         cancel : callable() -> bool, optional
-            Polled during the scan; returning true stops it (BTFCancelled, nothing written).
+            Polled during the scan and while its file is written; returning true stops it
+            (BTFCancelled, nothing written). Once the file is complete the step finishes.
 
         Raises
         ------
@@ -313,6 +364,10 @@ class CaptureSession:
         return CaptureError(f"{s.name} ({s.title}) failed: {what}. {kept_txt} Repeat {s.name}: {advice}",
                             s.name, kept, self.out_dir)
 
+    def _cancelled(self, s: Step) -> BTFCancelled:
+        return BTFCancelled(f"{s.name}: scan cancelled; nothing was written for it, captured files are kept "
+                            f"({', '.join(self.captured_files) or 'none yet'})")
+
     def _scan_locked(self, s: Step, progress, cancel) -> Path:
         reconnect = ("check that the scanner is connected and switched on (`btf scanners`), then scan it again "
                      "(btf capture with the same -o resumes and skips the captured scans)")
@@ -333,8 +388,7 @@ class CaptureSession:
         try:
             image = self._scanner.acquire(progress=progress, cancel=cancel)
         except BTFCancelled:
-            raise BTFCancelled(f"{s.name}: scan cancelled; nothing was written for it, captured files are kept "
-                               f"({', '.join(self.captured_files) or 'none yet'})") from None
+            raise self._cancelled(s) from None
         except ScannerError as e:
             # A failed device is closed, so the next scan opens it afresh (after a replug, too).
             self._drop_scanner()
@@ -343,12 +397,18 @@ class CaptureSession:
         if image.ndim != 3 or image.shape[1] != config.width or image.shape[2] != 3:
             raise self._fail(s, f"the scanner returned a frame of shape {image.shape}; expected "
                                 f"({config.height}, {config.width}, 3) for a colour scan", reconnect)
+        if cancel is not None and cancel():  # asked while the last lines came in: not worth writing
+            raise self._cancelled(s)
         attrs = {"Make": self._scanner.info.vendor, "Model": self._scanner.info.model,
                  "Software": f"btf capture {__version__}", "DateTime": _dt.datetime.fromisoformat(started).strftime("%Y:%m:%d %H:%M:%S"),
                  "ImageDescription": f"{s.name}: {s.title}; SANE device {self.device}"}
         try:
-            acquire.write_scan(path, image, config.dpi, attrs)
+            # Cancellable until the file is complete; after its rename the manifest is updated even
+            # when a stop was asked meanwhile, so the folder never holds a scan the manifest lacks.
+            acquire.write_scan(path, image, config.dpi, attrs, cancel=cancel)
             header = acquire.read_scan_header(path)
+        except BTFCancelled:
+            raise self._cancelled(s) from None
         except OSError as e:
             raise self._fail(s, f"writing {path} failed: {e}", "free some space (or choose another -o), check "
                                 "the folder is writable, then scan it again") from None

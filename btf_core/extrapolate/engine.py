@@ -362,18 +362,21 @@ def read_index_map(path, sample_width: int) -> np.ndarray:
 
 
 def write_extrapolation(result: Extrapolation, output, *, format: str | None = None, progress=None,
-                        cancel=None) -> dict:
+                        cancel=None, inputs=()) -> dict:
     """Write the extrapolated BTF to ``output`` and, beside it, ``<stem>_index.png`` (the index map:
     16-bit RGB, R = sample column, G = sample row), ``<stem>_distance.exr`` (constraint distance)
-    and ``<stem>.json`` (the record). Every file is written under a temporary name and renamed; a
-    cancel leaves none of them behind half-written. Returns the paths.
+    and ``<stem>.json`` (the record). The four are one output set (:func:`btf_core.publish.output_set`,
+    manifest ``.<stem>.btfset.json``): they appear together or not at all, a side file this tool did
+    not write is never replaced, and ``inputs`` (the sample, the scan set) are never written over.
+    Returns the paths.
 
     A blended result (``params.blend``) is written with its materialised eigentextures (any format;
     the native one then has no ``index_map``); its index map image holds the nearest texel of each
     blend, for inspection."""
     from .. import files
     from ..imageio import write_image_rows
-    from ..util import atomic_output
+    from ..publish import output_set
+    output = Path(output)
     paths = side_paths(output)
     sw = result.btf.sample_width or result.btf.width
     sh = result.btf.sample_height or result.btf.height
@@ -382,6 +385,8 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
         sw, sh = (int(v) for v in result.record["sample"]["size_texels"])
     if max(sw, sh) > 65535:
         raise BTFValueError(f"sample of {sw} x {sh} texels: the 16-bit index map image holds at most 65535")
+    if any(p.parent != output.parent for p in paths.values()):
+        raise BTFValueError(f"{output}: expected a file name (the side files go beside it)")
 
     def prog(done, total):
         if cancel is not None and cancel():
@@ -390,19 +395,19 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
             progress(done, total)
 
     t0 = time.perf_counter()
-    # the side files go to temporary names and are renamed only after the BTF itself has been
-    # written (and renamed) completely: a cancel leaves the previous outputs, if any, as they were
-    with atomic_output(paths["index"]) as tmp_index, atomic_output(paths["distance"]) as tmp_distance, \
-            atomic_output(paths["record"]) as tmp_record:
+    with output_set(output.parent, output.stem, named={output.name}, inputs=inputs) as tmp:
         H = result.index_map.shape[0]
-        write_image_rows(tmp_index, result.index_map.shape[1], H, 3,
+        write_image_rows(tmp / paths["index"].name, result.index_map.shape[1], H, 3,
                          ((y, index_map_image(result.index_map[y:y + 256], sw)) for y in range(0, H, 256)))
-        write_image_rows(tmp_distance, result.distance.shape[1], H, 1,
+        write_image_rows(tmp / paths["distance"].name, result.distance.shape[1], H, 1,
                          ((y, result.distance[y:y + 256, :, None]) for y in range(0, H, 256)), dtype="float")
-        written = files.write(result.btf, output, format=format, progress=prog)
+        staged = files.write(result.btf, tmp / output.name, format=format, progress=prog)
+        written = output.parent / Path(staged).name
         rec = dict(result.record, output={"file": str(written), "format": format or "default",
                                           "index_map": paths["index"].name, "distance": paths["distance"].name})
         rec["timing_s"] = dict(rec.get("timing_s", {}), write_s=round(time.perf_counter() - t0, 3))
-        tmp_record.write_text(json.dumps(rec, indent=1))
+        (tmp / paths["record"].name).write_text(json.dumps(rec, indent=1))
+        if cancel is not None and cancel():
+            raise BTFCancelled("writing cancelled")
     result.record = rec
     return {"btf": written, **paths}

@@ -56,7 +56,9 @@ def cmd_fit(args) -> int:
     from ..util import Progress
     from .fit import FitOptions, fit_btf
     from .textureset import write_texture_set
+    from ..workflow import settle_inputs
     path = Path(args.file)
+    settle_inputs(path)
     btf = read(path)
     name = args.name if args.name is not None else path.stem
     if args.format not in ("png", "exr"):
@@ -66,7 +68,7 @@ def cmd_fit(args) -> int:
     t0 = time.perf_counter()
     with Progress("fit") as bar:
         result = fit_btf(btf, opts, path=path, progress=bar, log=print)
-    rec = write_texture_set(result, args.output, name, fmt=args.format, source=path)
+    rec = write_texture_set(result, args.output, name, fmt=args.format, source=path, inputs=[path])
     st = result.stats
     hold = st["holdout"] if st["holdout"]["values"] else st["train"]
     print(f"{rec['json']}: {result.width} x {result.height} texels ({st['texels_fitted']} fitted, "

@@ -35,7 +35,6 @@ failure never leaves a half-written set that looks complete.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 from dataclasses import dataclass
@@ -45,7 +44,6 @@ import numpy as np
 
 from ..colour import linear_to_srgb
 from ..errors import BTFFormatError, BTFValueError
-from ..util import atomic_output
 
 __all__ = ["MAP_SUFFIXES", "FORMAT", "VERSION", "TextureSet", "map_files", "write_texture_set",
            "read_texture_set", "srgb_to_linear"]
@@ -80,24 +78,9 @@ def _check_name(name: str) -> str:
 
 
 def _write(path: Path, data: np.ndarray, dtype: str) -> None:
-    """Write (H, W) or (H, W, 3) ``data`` through OpenImageIO; grey images get channel 'Y'."""
-    import OpenImageIO as oiio
-    a = np.asarray(data, np.float32)
-    if a.ndim == 2:
-        a = a[:, :, None]
-    h, w, c = a.shape
-    types = {"uint16": oiio.UINT16, "half": oiio.HALF, "float": oiio.FLOAT}
-    if dtype == "uint16":
-        buf = np.round(np.clip(a, 0.0, 1.0) * 65535.0).astype(np.uint16)
-    else:
-        buf = a
-    out = oiio.ImageOutput.create(str(path))
-    if out is None:
-        raise BTFValueError(f"{path}: OpenImageIO cannot write this file type ({oiio.geterror()})")
-    spec = oiio.ImageSpec(w, h, c, types[dtype])
-    spec.channelnames = ("R", "G", "B") if c == 3 else ("Y",)
-    if not out.open(str(path), spec) or not out.write_image(buf) or not out.close():
-        raise BTFValueError(f"{path}: writing failed ({out.geterror()})")
+    """Write (H, W) or (H, W, 3) ``data``; grey images get OpenImageIO's channel name 'Y'."""
+    from ..imageio import write_image
+    write_image(path, data, dtype=dtype)
 
 
 def _source_record(path) -> dict | None:
@@ -119,14 +102,18 @@ def _source_record(path) -> dict | None:
     return rec
 
 
-def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=None) -> dict:
+def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=None, inputs=()) -> dict:
     """Write a :class:`~btf_core.fit.fit.FitResult` as a texture set; returns the JSON record
-    (with ``"json"``: the record file's path, not stored in it)."""
+    (with ``"json"``: the record file's path, not stored in it).
+
+    The maps and the record are one output set (:func:`btf_core.publish.output_set`, named
+    ``<name>_textureset``): they appear together or not at all, and a file in the folder that this
+    tool did not write (``inputs`` among them) is never replaced."""
+    from ..publish import output_set
     _check_name(name)
     if fmt not in FORMATS:
         raise BTFValueError(f"texture format {fmt!r}; expected one of {', '.join(FORMATS)}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     sheen = result.sheen is not None
     files = map_files(name, fmt=fmt, sheen=sheen)
     png = fmt == "png"
@@ -151,13 +138,10 @@ def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=No
         "fit": dict(result.stats),
     }
     json_path = out / f"{name}_textureset.json"
-    with contextlib.ExitStack() as stack:
-        # entered first, renamed last: the record appears only once every map is in place
-        tmp_json = stack.enter_context(atomic_output(json_path))
+    with output_set(out, f"{name}_textureset", inputs=inputs) as tmp:
         for key, fname in files.items():
-            tmp = stack.enter_context(atomic_output(out / fname))
-            _write(tmp, data[key], "float" if key == "height" else ("uint16" if png else "half"))
-        tmp_json.write_text(json.dumps(record, indent=1))
+            _write(tmp / fname, data[key], "float" if key == "height" else ("uint16" if png else "half"))
+        (tmp / json_path.name).write_text(json.dumps(record, indent=1))
     return dict(record, json=str(json_path))
 
 
@@ -187,24 +171,23 @@ class TextureSet:
 def read_texture_set(json_path) -> TextureSet:
     """Read ``<name>_textureset.json`` and its maps; errors name the file and the field."""
     from ..imageio import read_image
+    from ..jsonfile import Fields, read_json
     p = Path(json_path)
-    try:
-        rec = json.loads(p.read_text())
-    except OSError as e:
-        raise BTFFormatError(f"cannot read it ({e.strerror or e})", p) from None
-    except ValueError as e:
-        raise BTFFormatError(f"not JSON ({e})", p) from None
+    rec = read_json(p, what=f"a texture-set record ({FORMAT} version {VERSION})")
+    F = Fields(p)
     if not isinstance(rec, dict) or rec.get("format") != FORMAT:
-        raise BTFFormatError(f"format {rec.get('format') if isinstance(rec, dict) else rec!r}; expected {FORMAT!r}",
-                             p, "format")
+        F.fail("format", rec.get("format") if isinstance(rec, dict) else rec, repr(FORMAT))
     if rec.get("version") != VERSION:
-        raise BTFFormatError(f"version {rec.get('version')!r}; expected {VERSION}", p, "version")
-    try:
-        W, H = int(rec["width"]), int(rec["height"])
-        maps = dict(rec["maps"])
-        spaces = dict(rec["colour_space"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise BTFFormatError(f"missing or malformed {e}", p) from None
+        F.fail("version", rec.get("version"), str(VERSION))
+    W = F.int(F.get(rec, "width", "width"), "width", 1, 1 << 24)
+    H = F.int(F.get(rec, "height", "height"), "height", 1, 1 << 24)
+    maps = F.dict(F.get(rec, "maps", "maps"), "maps")
+    for key, name in maps.items():
+        F.file_name(name, f"maps.{key}")
+    spaces = F.dict(rec.get("colour_space", {}), "colour_space")
+    F.str(spaces.get("basecolor", "sRGB"), "colour_space.basecolor", ("sRGB", "Linear Rec.709", "Linear"))
+    for i, v in enumerate(F.list(F.get(rec, "texel_mm", "texel_mm"), "texel_mm", 2, 2)):
+        F.real(v, f"texel_mm[{i}]", 1e-9, 1e9, "a texel size in mm")
     arrays = {}
     for key in ("basecolor", "normal", "roughness", "specular", "height", "ao", "sheen"):
         if key not in maps:
@@ -222,6 +205,8 @@ def read_texture_set(json_path) -> TextureSet:
         want = 3 if key in ("basecolor", "normal") else 1
         if img.shape[2] < want:
             raise BTFFormatError(f"{img.shape[2]} channels; expected {want}", f)
+        if not np.all(np.isfinite(img)):
+            raise BTFFormatError("non-finite pixel values; expected finite map values", f)
         arrays[key] = img[:, :, :3] if want == 3 else img[:, :, 0]
     base = arrays["basecolor"].astype(np.float64)
     if spaces.get("basecolor") == "sRGB":

@@ -13,7 +13,6 @@ The common frame is scan 0's: x to the right, y up in the image, azimuths counte
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,7 +20,7 @@ import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
 from ..util import map_threads
-from . import colour_fit, register, resample
+from . import checks, colour_fit, register, resample
 
 FORMAT = "btf-scanset"
 VERSION = 1
@@ -136,7 +135,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                   correction=None, reference: str = "paper", lamp_azimuth_deg: float = 90.0,
                   lamp_angle_deg: float = 30.0, nonrigid: bool = False, allow_mirror: bool = False,
                   crop: str = "material", flow_spacing_mm: float = FLOW_SPACING_MM, names=None, progress=None,
-                  cancel=None, log=None) -> ScanSet:
+                  cancel=None, log=None, sample=None) -> ScanSet:
     """Prepare four scans given as arrays (the library form of ``btf prepare``).
 
     Parameters
@@ -154,6 +153,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     crop : "material" (the largest rectangle of material that all four scans cover) or "overlap"
         (the largest rectangle that all four cover, background included).
     flow_spacing_mm : node spacing of the non-rigid flow (``nonrigid``), mm of the sample.
+    sample : the sample BTF (a CompressedBTF), optional: scan 0 is compared with it (:mod:`.checks`).
     """
     names = list(names or [f"scan {i}" for i in range(4)])
 
@@ -183,6 +183,11 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                                 f"{names[0]}: more than a turn and a small misregistration can explain")
     if not (np.isfinite(flow_spacing_mm) and flow_spacing_mm > 0):
         raise BTFValueError(f"flow spacing {flow_spacing_mm} mm: expected a positive number of millimetres")
+    # Refusals before any work; warnings go into the record and the log.
+    warnings, checked = checks.check_inputs(scans, dpis, pitch_mm, lamp_azimuth_deg=lamp_azimuth_deg,
+                                            lamp_angle_deg=lamp_angle_deg, flow_spacing_mm=flow_spacing_mm,
+                                            names=names, sample_shape=None if sample is None else
+                                            (sample.height, sample.width))
     # At least three nodes across the shorter side.
     spacing_px = min(flow_spacing_mm * dpis[0] / 25.4, (min(shapes[0][:2]) - 1) / 2.0)
     total = 8
@@ -207,6 +212,14 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                                                 "--correction for a measured response"}
     lin = map_threads(lambda s: colour_fit.apply_correction(np.asarray(s, np.float32), o, m, g).astype(np.float32),
                       scans)
+    if sample is not None and getattr(sample, "n_channels", 3) == 3:
+        w, checked["sample"] = checks.check_against_sample(sample, lin[0], dpis[0], pitch_mm, lamp_azimuth_deg,
+                                                           lamp_angle_deg, names[0],
+                                                           calibrated=colour_rec["method"] != "none")
+        warnings += w
+    if log is not None:
+        for w in warnings:
+            log(f"warning: {w}")
 
     # 2. registration onto scan 0: the three are independent, and OpenCV and numpy release the GIL
     # (1200 dpi, 2 cores: 17 s one after another, 11.4 s side by side, the same matrices).
@@ -310,6 +323,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     cons = photometric_consistency([w[y0:y0 + hpx, x0:x0 + wpx] for w in warped])
     record = {
         "format": FORMAT, "version": VERSION,
+        "warnings": warnings, "checks": checked,
         "pitch_mm": pitch_mm, "size_texels": [out_w, out_h], "files": list(IMAGE_NAMES),
         "sources": names, "source_dpi": dpis[0],
         "frame": "scan 0's image frame: x right, y up; azimuths counter-clockwise from +x, degrees",
@@ -331,13 +345,14 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     return ScanSet(images, az, float(lamp_angle_deg), float(pitch_mm), record)
 
 
-def write_scanset(scanset: ScanSet, out_dir) -> Path:
-    """Write the images (linear float EXR) and ``scanset.json`` into ``out_dir``, atomically: the
-    folder appears complete or not at all."""
+def write_scanset(scanset: ScanSet, out_dir, *, inputs=()) -> Path:
+    """Write the images (linear float EXR) and ``scanset.json`` into ``out_dir`` as one output set
+    (:func:`btf_core.publish.output_set`, named ``scanset``): they appear together or not at all, and
+    files in the folder that this tool did not write (``inputs`` among them) are never replaced."""
     from ..imageio import write_image
-    from ..util import atomic_folder
+    from ..publish import output_set
     out = Path(out_dir)
-    with atomic_folder(out) as tmp:
+    with output_set(out, "scanset", inputs=inputs) as tmp:
         for name, img in zip(IMAGE_NAMES, scanset.images):
             write_image(tmp / name, img, dtype="float")
         rec = dict(scanset.record, lamp_azimuths_deg=list(scanset.lamp_azimuths_deg),
@@ -348,22 +363,37 @@ def write_scanset(scanset: ScanSet, out_dir) -> Path:
 
 
 def _read_record(folder: Path):
+    """The record of a scan set and the fields every reader uses, each checked for type and range: a
+    damaged or hand-edited ``scanset.json`` is one error naming the field, never a Python exception."""
+    from ..jsonfile import Fields, read_json
     path = folder / "scanset.json"
-    try:
-        rec = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise BTFFormatError("no scanset.json: not a folder written by btf prepare", folder) from None
-    except json.JSONDecodeError as e:
-        raise BTFFormatError(f"not valid JSON ({e})", path) from None
+    if not path.is_file():
+        raise BTFFormatError("no scanset.json: not a folder written by btf prepare", folder)
+    rec = read_json(path, what="the record of a scan set written by btf prepare")
+    F = Fields(path)
+    F.dict(rec, None)
     if rec.get("format") != FORMAT:
-        raise BTFFormatError(f"format {rec.get('format')!r}; expected {FORMAT!r}", path, "format")
-    try:
-        files, az = rec["files"], [float(a) for a in rec["lamp_azimuths_deg"]]
-        pitch, angle = float(rec["pitch_mm"]), float(rec["lamp"]["angle_deg"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise BTFFormatError(f"missing or malformed field ({e})", path) from None
-    if len(files) != 4 or len(az) != 4:
-        raise BTFFormatError(f"{len(files)} images and {len(az)} lamp azimuths; expected four of each", path)
+        F.fail("format", rec.get("format"), repr(FORMAT))
+    F.int(rec.get("version", VERSION), "version", 1, VERSION)
+    files = F.list(F.get(rec, "files", "files"), "files", 4, 4)
+    for i, name in enumerate(files):
+        F.file_name(name, f"files[{i}]")
+    az = F.reals(F.get(rec, "lamp_azimuths_deg", "lamp_azimuths_deg"), "lamp_azimuths_deg", (4,), -360.0, 360.0,
+                 "lamp azimuths in degrees").tolist()
+    pitch = F.real(F.get(rec, "pitch_mm", "pitch_mm"), "pitch_mm", 1e-6, 1e6, "a texel pitch in mm")
+    lamp = F.dict(F.get(rec, "lamp", "lamp"), "lamp")
+    angle = F.real(F.get(lamp, "angle_deg", "lamp.angle_deg"), "lamp.angle_deg", 0.0, 89.9,
+                   "a lamp angle from the surface normal in degrees")
+    # read by btf evaluate and btf render to place the texels in the ground truth
+    if "size_texels" in rec:
+        for i, n in enumerate(F.list(rec["size_texels"], "size_texels", 2, 2)):
+            F.int(n, f"size_texels[{i}]", 1, 1 << 24)
+    if "source_dpi" in rec:
+        F.real(rec["source_dpi"], "source_dpi", 1e-3, 1e6, "a scan resolution in dpi")
+    if "crop_px" in rec:
+        crop = F.dict(rec["crop_px"], "crop_px")
+        for key in ("x0", "y0", "width", "height"):
+            F.int(F.get(crop, key, f"crop_px.{key}"), f"crop_px.{key}", 0, 1 << 31)
     return rec, files, az, pitch, angle
 
 

@@ -12,6 +12,8 @@ from ..imageio import dpi_from_attributes
 # Pixel formats a flatbed scanner or an image editor writes; anything else (32-bit integers,
 # 1-bit, double) is far more likely a mistake than a scan.
 ACCEPTED_FORMATS = {"uint8", "uint16", "half", "float"}
+#: A scan whose brightest pixel is darker than this (of full scale) shows nothing: all black.
+BLANK_MAX = 1.0 / 1024
 
 
 def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:
@@ -44,5 +46,9 @@ def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:
         raise BTFValueError(f"dpi {dpi}: expected a positive resolution")
     if not np.all(np.isfinite(img)):
         raise BTFFormatError("non-finite pixel values", path, "pixels")
+    lo, hi = float(img.min()), float(img.max())
+    if hi - lo <= 0 or hi < BLANK_MAX:  # registration and the colour fit would divide by its zero contrast
+        raise BTFFormatError(f"pixel values from {lo:.4g} to {hi:.4g}: a blank scan (lamp off, empty bed?); expected "
+                             "a scan of the material", path, "pixels")
     return np.ascontiguousarray(img, dtype=np.float32), float(dpi), {"format": fmt, "file_dpi": file_dpi,
                                                                      "channels": nch}

@@ -24,7 +24,6 @@ from ..build import build_compressed
 from ..errors import BTFValueError
 from ..io_bonn import write_btf
 from ..sampling import sampling_by_name
-from ..util import atomic_output
 from . import materials as mat
 from . import scanner as scn
 
@@ -105,11 +104,19 @@ def decoded_error(btf, source, *, seed: int = 0, n: int = 256) -> float:
 
 def synthesize(family: str, out_dir, options: SynthOptions | None = None, *, preview: bool = False,
                progress=None, log=print) -> dict:
-    """Write a synthetic capture of material ``family`` to ``out_dir``; returns the truth record."""
+    """Write a synthetic capture of material ``family`` to ``out_dir``; returns the truth record.
+
+    The files are one output set (:func:`btf_core.publish.output_set`, named ``capture``): a cancel or
+    an error leaves the folder as it was, and files in it that this tool did not write are kept.
+    """
+    from ..publish import output_set
     o = options or SynthOptions()
     o.validate()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with output_set(out_dir, "capture") as tmp:
+        return _synthesize(family, tmp, o, preview=preview, progress=progress, log=log)
+
+
+def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progress, log) -> dict:
     t_start = time.perf_counter()
     w, h = o.size
     size_mm = (w * o.pitch_mm, h * o.pitch_mm)
@@ -166,8 +173,7 @@ def synthesize(family: str, out_dir, options: SynthOptions | None = None, *, pre
         "colorchecker": {"file": "colorchecker.tif", **cc.to_json()},
         "timing_s": {"sample": round(t_btf, 2), "scans": round(t_scan, 2)},
     }
-    with atomic_output(out / "truth.json") as tmp:
-        tmp.write_text(json.dumps(truth, indent=1))
+    (out / "truth.json").write_text(json.dumps(truth, indent=1))
     if preview:
         from .preview import contact_sheet
         contact_sheet(out, out / "preview.png")

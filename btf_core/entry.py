@@ -1,0 +1,46 @@
+"""The ``btf`` command's entry point: Ctrl-C at any moment, the imports included, ends with one line
+and exit status 130.
+
+It imports nothing heavy before it owns SIGINT: an interrupt during the imports (numpy, OpenImageIO,
+OpenCV take a second or more) would otherwise print a traceback, or be swallowed by a library's
+``except`` and let the command run to the end with status 0.
+"""
+
+import signal
+import sys
+
+INTERRUPTED = 130
+
+
+def main(argv=None) -> int:
+    hits = []
+
+    def on_sigint(signum, frame):
+        hits.append(signum)
+        raise KeyboardInterrupt
+
+    # an ignored SIGINT (a background job of a shell, nohup) stays ignored
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, on_sigint)
+    args = sys.argv[1:] if argv is None else list(argv)
+    command = f"btf {args[0]}" if args and not args[0].startswith("-") else "btf"
+    try:
+        from .cli import main as run
+        if hits:  # swallowed inside an import
+            raise KeyboardInterrupt
+        code = run(argv)
+    except BaseException as e:
+        # an interrupt inside a C extension's import surfaces as an ImportError (numpy's says "do not
+        # import numpy from its source directory"): after a Ctrl-C, whatever ends the run is the Ctrl-C
+        if not (hits or isinstance(e, KeyboardInterrupt)):
+            raise
+        code = None
+    if code is None or (hits and code != INTERRUPTED):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the message
+        print(f"{command}: interrupted; no output was left half-written", file=sys.stderr)
+        return INTERRUPTED
+    return int(code)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
