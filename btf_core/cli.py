@@ -215,7 +215,8 @@ def cmd_synth(args) -> int:
                      pitch_mm=args.pitch, sampling=args.sampling, k=tuple(args.k), colour_model=args.colour_model,
                      dpi=args.dpi,
                      lamp_angle_deg=args.lamp_angle, supersample=args.supersample, lamp_samples=args.lamp_samples,
-                     warp=args.warp, fiducial=args.fiducial, noise=not args.no_noise, seed=args.seed)
+                     warp=args.warp, fiducial=args.fiducial, fill=args.fill, noise=not args.no_noise,
+                     seed=args.seed, colorchecker_crop=args.colorchecker_crop)
     t0 = time.perf_counter()
     with Progress("sample BTF") as bar:
         synthesize(args.material, args.output, o, preview=args.preview, progress=bar)
@@ -243,7 +244,7 @@ def cmd_prepare(args) -> int:
                                correction=args.correction, reference=args.reference,
                                lamp_azimuth_deg=args.lamp_azimuth, lamp_angle_deg=args.lamp_angle, dpi=args.dpi,
                                nonrigid=args.nonrigid, mirror=args.mirror, crop=args.crop,
-                               flow_spacing_mm=args.flow_spacing, progress=bar)
+                               flow_spacing_mm=args.flow_spacing, debug_dir=args.debug_dir, progress=bar)
     r, used = res.data["record"], res.data["scans"]
     print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "
           f"({res.seconds:.1f} s)")
@@ -543,8 +544,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lamp-samples", type=int, default=8, help="directional samples along the line lamp")
     s.add_argument("--warp", action="store_true", help="add a smooth non-rigid warp to each scan")
     s.add_argument("--fiducial", action="store_true", help="put the sample on a printed fiducial carrier")
+    s.add_argument("--fill", action="store_true",
+                   help="the material fills the scans (the scan area lies inside the sample, no lid visible)")
     s.add_argument("--no-noise", action="store_true", help="noise-free scans")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--colorchecker-crop", choices=("tight", "card", "chart"), default="card",
+                   help="framing of colorchecker.tif: tight (the six grey patches only, touching the border), "
+                        "card (the grey-row card, default) or chart (a whole 4x6 ColorChecker)")
     s.add_argument("--preview", action="store_true", help="also write preview.png, a contact sheet")
     s.set_defaults(func=cmd_synth)
 
@@ -570,6 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--flow-spacing", type=float, default=None, metavar="MM",
                    help="node spacing of the non-rigid flow, mm of the sample (default 4.5)")
     s.add_argument("--mirror", action="store_true", help="also consider mirrored scans")
+    s.add_argument("--debug-dir", default=None, metavar="DIR",
+                   help="write diagnostic images here (the ColorChecker's candidate patches)")
     s.add_argument("--crop", choices=("material", "overlap"), default="material",
                    help="crop to the material all scans cover (default) or to their whole overlap")
     s.add_argument("-o", "--output", required=True, help="output folder")

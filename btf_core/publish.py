@@ -237,6 +237,21 @@ def read_manifest(folder, name: str) -> dict | None:
     return m
 
 
+def manifests(folder) -> list:
+    """``(name, manifest)`` of the output sets whose manifests lie in ``folder`` (ours and readable)."""
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return []
+    out = []
+    for n in names:
+        if n.startswith(".") and n.endswith(SUFFIX):
+            m = read_manifest(folder, n[1:-len(SUFFIX)])
+            if m is not None:
+                out.append((n[1:-len(SUFFIX)], m))
+    return out
+
+
 def _owned(path: Path, entry) -> bool:
     """Whether the file at ``path`` is the one the manifest ``entry`` recorded (size and time, or hash)."""
     if not isinstance(entry, dict):
@@ -297,18 +312,7 @@ def owned_files(folder) -> set:
     """Relative paths (POSIX) of the files under ``folder`` that a manifest in it records as ours and
     that are unchanged since, with the manifests of nested sets that those list."""
     folder = Path(folder)
-    out = set()
-    if not folder.is_dir():
-        return out
-    for p in folder.iterdir():
-        if p.name.startswith(".") and p.name.endswith(SUFFIX):
-            m = read_manifest(folder, p.name[1:-len(SUFFIX)])
-            if m is None:
-                continue
-            for rel, e in m["files"].items():
-                if _owned(folder / rel, e):
-                    out.add(rel)
-    return out
+    return {rel for _, m in manifests(folder) for rel, e in m["files"].items() if _owned(folder / rel, e)}
 
 
 def foreign_files(folder) -> list:
@@ -329,12 +333,7 @@ def clean_temporaries(folder) -> list:
         names = os.listdir(folder)
     except OSError:
         return removed
-    needed = set()
-    for n in names:
-        if n.startswith(".") and n.endswith(SUFFIX):
-            m = read_manifest(folder, n[1:-len(SUFFIX)])
-            if m is not None and m.get("state") == "publishing":
-                needed.add(m.get("staging"))
+    needed = {m.get("staging") for _, m in manifests(folder) if m.get("state") == "publishing"}
     for n in names:
         if n in needed or not is_stale_temporary(n):
             continue
@@ -407,21 +406,14 @@ def recover(folder) -> list:
     """
     folder = Path(folder)
     done = []
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return done
-    for n in names:
-        if n.startswith(".") and n.endswith(SUFFIX):
-            name = n[1:-len(SUFFIX)]
-            m = read_manifest(folder, name)
-            if m is not None and m.get("state") == "publishing" and _abandoned(folder / n, m):
-                try:
-                    with deferred_interrupts():
-                        _finish(folder, name, m)
-                    done.append(name)
-                except OSError:
-                    pass
+    for name, m in manifests(folder):
+        if m.get("state") == "publishing" and _abandoned(manifest_path(folder, name), m):
+            try:
+                with deferred_interrupts():
+                    _finish(folder, name, m)
+                done.append(name)
+            except OSError:
+                pass
     clean_temporaries(folder)
     return done
 
@@ -605,5 +597,5 @@ def check_not_inside(folder, paths, what: str = "input") -> None:
 
 
 __all__ = ["BTFWriteError", "SetState", "adopt", "atomic_file", "check_not_inside", "clean_temporaries",
-           "deferred_interrupts", "foreign_files", "is_temporary", "output_set", "owned_files", "read_manifest", "recover",
+           "deferred_interrupts", "foreign_files", "is_temporary", "manifests", "output_set", "owned_files", "read_manifest", "recover",
            "settle", "verify", "write_error", "write_json"]

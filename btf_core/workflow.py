@@ -192,7 +192,7 @@ def resolve_scans(scans, colorchecker=None, correction=None, lamp_azimuth_deg=No
 def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference: str = "paper",
             lamp_azimuth_deg: float | None = None, lamp_angle_deg: float | None = None, dpi: float | None = None,
             nonrigid: bool = False, mirror: bool = False, crop: str = "material", flow_spacing_mm: float | None = None,
-            progress=None, cancel=None, log=None) -> StepResult:
+            debug_dir=None, progress=None, cancel=None, log=None) -> StepResult:
     """``btf prepare`` on files: register, colour-correct and resample four scans to the BTF's pitch.
 
     scans : four paths (0, 90, 180, 270 degrees) or one folder: a ``btf capture`` folder (its scans,
@@ -204,6 +204,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     lamp_azimuth_deg, lamp_angle_deg : the lamp in the first scan (None: the capture's record, else 90
         and 30 degrees).
     flow_spacing_mm : node spacing of the non-rigid flow (None: the library's default).
+    debug_dir : a folder for diagnostic images (the ColorChecker's candidate patches), or None.
 
     ``data["record"]`` holds the scan set's record, ``data["lamp_azimuths_deg"]`` the derived azimuths.
     """
@@ -231,7 +232,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                        reference=reference, lamp_azimuth_deg=lamp_azimuth_deg, lamp_angle_deg=lamp_angle_deg,
                        nonrigid=nonrigid, allow_mirror=mirror, crop=crop,
                        flow_spacing_mm=FLOW_SPACING_MM if flow_spacing_mm is None else flow_spacing_mm,
-                       names=[str(s) for s in scans], sample=sample,
+                       names=[str(s) for s in scans], sample=sample, debug_dir=debug_dir,
                        progress=progress, cancel=cancel, log=log)
     out = write_scanset(ss, output, inputs=[*scans, btf, *([colorchecker] if colorchecker else [])])
     r = ss.record

@@ -1,6 +1,7 @@
 """Grey-patch detection and the eq. 2 colour fit (btf_core.prepare.colour_fit), on simulated scans."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -104,6 +105,82 @@ def test_find_patches_errors(case):
     with pytest.raises(BTFValueError, match=expect) as e:
         find_grey_patches(img, source="chart.tif")
     assert "chart.tif" in str(e.value)
+
+
+@pytest.fixture(scope="module")
+def framed_scans():
+    m = ScannerModel(dpi=DPI)
+    return m, {crop: colorchecker_scan(m, seed=13, crop=crop) for crop in ("tight", "card", "chart")}
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+@pytest.mark.parametrize("flip", [False, True], ids=["dark-to-light", "light-to-dark"])
+@pytest.mark.parametrize("crop", ["tight", "card", "chart"])
+def test_any_framing_recovers_paper_response(framed_scans, crop, flip, k):
+    # Users crop to the patches, keep the card, or scan the whole chart; any side may be up.
+    m, scans = framed_scans
+    r = scans[crop]
+    lab = truth_labels(m, r.image.shape, crop=crop)
+    img = r.image[:, ::-1] if flip else r.image
+    lab = lab[:, ::-1] if flip else lab
+    p = find_grey_patches(np.rot90(img, k))
+    check_boxes(p, np.rot90(lab, k))
+    assert p.axis == ("horizontal" if k % 2 == 0 else "vertical")
+    f = fit_response(p.means)
+    for got, want in ((f.offset, m.response_offset), (f.gain, m.response_gain), (f.gamma, m.response_gamma)):
+        np.testing.assert_array_equal(round2(got), want)
+    assert f.max_dL < 0.5
+
+
+def test_framings_as_generated():
+    m = ScannerModel(dpi=100)
+    tight = colorchecker_scan(m, seed=0, crop="tight")
+    # Tight: nothing but the patches and the card between them; the end patches touch the border.
+    assert np.all(tight.labels == sc.LABEL_MATERIAL)
+    (r0, r1, c0, _), (*_, c1) = tight.extra["patches"][0]["box"], tight.extra["patches"][5]["box"]
+    h, w = tight.image.shape[:2]
+    assert c0 - 0 == w - c1 == r0 == h - r1  # the boxes' inset, the same from every border
+    chart = colorchecker_scan(m, seed=0, crop="chart")
+    assert chart.extra["chart"]["rows"] == 4 and chart.extra["chart"]["grey_row"] == 3
+    other = np.array(chart.extra["chart"]["other_rows_linear_rgb"])
+    assert other.shape == (3, 6, 3) and np.all(np.ptp(other, axis=2) > 0.05)  # coloured, not grey
+    with pytest.raises(BTFValueError, match="expected one of tight, card, chart"):
+        colorchecker_scan(m, seed=0, crop="loose")
+
+
+def test_failure_says_what_was_seen(tmp_path):
+    # Bands only: flat regions, none of them square.
+    img = np.full((120, 400, 3), 0.1, np.float32)
+    img[20:40, 10:390] = 0.6
+    img[70:100, 10:390] = 0.3
+    img += np.random.default_rng(0).normal(0, 0.002, img.shape).astype(np.float32)
+    with pytest.raises(BTFValueError, match="no uniform square patches found") as e:
+        find_grey_patches(img, source="cc.tif", debug_dir=tmp_path / "dbg")
+    msg = str(e.value)
+    assert "3 flat regions" in msg and "expected 6 grey patches" in msg
+    assert re.search(r"3 elongated \(400x120, \d+x\d+, \d+x\d+ px\)", msg), msg
+    out = tmp_path / "dbg" / "cc_candidates.png"
+    assert str(out) in msg
+    from btf_core.imageio import read_image
+    pic, _ = read_image(out)
+    assert pic.shape == (120, 400, 3)
+    # Too few patches: the squares seen are listed with their sizes, and drawn.
+    r = colorchecker_scan(ScannerModel(dpi=DPI), seed=1, reflectances=PAPER_GREYS[1:], crop="tight")
+    with pytest.raises(BTFValueError, match=r"found 5 grey patches .*seen: .* 5 square \(\d+x\d+") as e:
+        find_grey_patches(r.image, debug_dir=tmp_path)
+    assert (tmp_path / "colorchecker_candidates.png").exists()
+
+
+def test_synth_colorchecker_crop_option():
+    from btf_core.cli import build_parser
+    from btf_core.synth.generate import SynthOptions
+    parse = build_parser().parse_args
+    assert parse(["synth", "leather", "-o", "x"]).colorchecker_crop == "card"
+    assert parse(["synth", "leather", "-o", "x", "--colorchecker-crop", "chart"]).colorchecker_crop == "chart"
+    with pytest.raises(SystemExit):
+        parse(["synth", "leather", "-o", "x", "--colorchecker-crop", "loose"])
+    with pytest.raises(BTFValueError, match="colorchecker_crop 'loose'"):
+        SynthOptions(colorchecker_crop="loose").validate()
 
 
 def test_five_patches_on_a_big_card():

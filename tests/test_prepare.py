@@ -33,8 +33,17 @@ def prepared(request, tmp_path_factory):
                log=lambda *a: None)
     s = d / "synth"
     run("prepare", *(s / n for n in SCAN_NAMES), "--btf", s / "sample.btf", "--colorchecker", s / "colorchecker.tif",
-        "-o", d / "prepared")
+        "-o", d / "prepared", "--debug-dir", d / "debug")
     return request.param, s, d / "prepared"
+
+
+def test_debug_dir_marks_the_colorchecker_candidates(prepared):
+    from btf_core.imageio import read_image
+    _, _, out = prepared
+    pngs = sorted((out.parent / "debug").glob("*_candidates.png"))
+    assert len(pngs) == 1
+    img, _ = read_image(pngs[0])
+    assert img.shape[0] > 20 and img.shape[2] >= 3 and float(img.std()) > 0
 
 
 def _true_mapping_error(truth, record, k):
@@ -231,3 +240,73 @@ def test_cancel_while_registering_writes_nothing(prepared, tmp_path):
                          colorchecker=synth / "colorchecker.tif", cancel=cancel, log=logged.append)
     assert not (tmp_path / "out").exists()
     assert not any("resampling" in m for m in logged)
+
+
+# ---- small captures (issue 20, sections 2 and 4) ---------------------------------------------
+# 12.8 mm of material at 300 dpi: the size at which the opposite lamp's correlation fell to 0.50.
+SMALL = dict(size=(128, 128), sample_size=(32, 32), pitch_mm=0.1, sampling="small0", k=(4, 2, 2), dpi=300.0,
+             supersample=1, lamp_samples=3)
+
+
+def _prepare_folder(folder, **kw):
+    from btf_core.prepare.pipeline import prepare_scans
+    from btf_core.synth.scanner import read_scan_tiff
+    scans = [read_scan_tiff(folder / n) for n in SCAN_NAMES]
+    pitch = json.loads((folder / "truth.json").read_text())["pitch_mm"]
+    return prepare_scans([s[0] for s in scans], [s[1] for s in scans], pitch,
+                         colorchecker=read_scan_tiff(folder / "colorchecker.tif")[0], **kw)
+
+
+@pytest.fixture(scope="session")
+def small_captures(tmp_path_factory):
+    d = tmp_path_factory.mktemp("small")
+    for fam in ("leather", "wallpaper", "wood", "cloth", "fibre"):
+        synthesize(fam, d / fam, SynthOptions(**SMALL, seed=0), log=lambda *a: None)
+    return d
+
+
+@pytest.mark.parametrize("family", ["leather", "wallpaper", "wood", "cloth", "fibre"])
+def test_small_capture_of_every_family_prepares(small_captures, family):
+    s = _prepare_folder(small_captures / family)
+    regs = s.record["registration"][1:]
+    assert all(r["residual_px"] < 1.0 for r in regs), regs
+    truth = json.loads((small_captures / family / "truth.json").read_text())
+    for k in (1, 2, 3):
+        assert _true_mapping_error(truth, s.record, k) < 1.0, (family, k)
+    assert s.record["crop_px"]["coverage"]["lid_visible"]
+
+
+def test_small_capture_refuses_another_sample_and_a_wrong_shift(small_captures, tmp_path):
+    import cv2
+    from btf_core.prepare import register as R
+    from btf_core.synth.scanner import read_scan_tiff
+    ref = read_scan_tiff(small_captures / "leather" / SCAN_NAMES[0])[0]
+    # Another sample of the same family: the hardest case for a correlation figure.
+    synthesize("leather", tmp_path / "b", SynthOptions(**SMALL, seed=7), log=lambda *a: None)
+    for path in (tmp_path / "b" / SCAN_NAMES[2], small_captures / "wood" / SCAN_NAMES[2]):
+        with pytest.raises(BTFError, match="do not match"):
+            R.register(ref, read_scan_tiff(path)[0])
+    # The right sample, registered and then forced 8 px (about 7 texels) off.
+    img = read_scan_tiff(small_captures / "leather" / SCAN_NAMES[2])[0]
+    reg = R.register(ref, img)
+    w, v = R.warp(img, reg, ref.shape[:2], interpolation="linear")
+    m = np.float32([[1, 0, 8], [0, 1, 0]])
+    w = cv2.warpAffine(w, m, w.shape[1::-1])
+    v = cv2.warpAffine(v.astype(np.uint8), m, w.shape[1::-1]).astype(bool) & v
+    r, _, null = R._match_correlation(R._grey(ref), R._grey(w), v, with_null=True)
+    assert not R.correlation_accepted(r, null), (r, null)
+
+
+def test_material_filling_the_scan_keeps_the_common_coverage(tmp_path):
+    o = SynthOptions(**dict(SMALL, pitch_mm=0.2, dpi=254.0), fill=True, seed=3)
+    synthesize("wallpaper", tmp_path / "f", o, log=lambda *a: None)
+    lines = []
+    s = _prepare_folder(tmp_path / "f", log=lines.append)
+    cov = s.record["crop_px"]["coverage"]
+    assert not cov["lid_visible"] and cov["kept_fraction"] >= 0.95, cov
+    assert any(line.startswith("crop:") and "no lid visible" in line for line in lines), lines
+
+
+def test_fill_refuses_a_fiducial():
+    with pytest.raises(BTFError, match="fill and fiducial"):
+        SynthOptions(fill=True, fiducial=True).validate()

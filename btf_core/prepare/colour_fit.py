@@ -209,8 +209,15 @@ class _Blob:
     area: int
 
 
+@dataclass
+class _Region:
+    box: tuple  # (row0, row1, col0, col1)
+    area: int
+    kind: str  # "square" (a candidate patch), "elongated", "hollow" (a frame: card, lid), "small"
+
+
 def _candidates(g, name):
-    """Flat, square, filled regions of the grey image ``g`` that do not touch its border."""
+    """Flat, square, filled regions of the grey image ``g``, and every flat region seen (for messages)."""
     H, W = g.shape
     # Noise from second differences: edges are rare, so their median absolute value is the noise's.
     d2 = g[:, 2:] - 2 * g[:, 1:-1] + g[:, :-2]
@@ -231,23 +238,32 @@ def _candidates(g, name):
     thresh = max(5.0 * noise * gain, 0.01 * (hi - lo) * peak)
     labels, n = ndimage.label(grad < thresh)
     min_area = max(36.0, 5e-4 * H * W)
-    blobs = []
+    blobs, regions = [], []
+    kinds = np.zeros(n + 1, np.uint8)  # per label: 0 noise speck, 1 flat but rejected, 2 candidate
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
         if sl is None:
             continue
         (r0, r1), (c0, c1) = (sl[0].start, sl[0].stop), (sl[1].start, sl[1].stop)
-        if r0 == 0 or c0 == 0 or r1 == H or c1 == W:  # lid or card reaching out of the picture
-            continue
         h, w = r1 - r0, c1 - c0
-        if h * w < min_area or max(h, w) > 1.5 * min(h, w):
+        if h * w < min_area:
             continue
-        filled = ndimage.binary_fill_holes(labels[sl] == k)
+        # Regions touching the border are kept: in a tight crop every patch touches it, and the lid
+        # or card reaching out of the picture is a frame or of another size, which the tests below
+        # and the row's size check reject.
+        own = labels[sl] == k
+        filled = ndimage.binary_fill_holes(own)
         area = int(filled.sum())
-        if area < min_area or area < 0.7 * h * w:  # the card (a frame) and odd shapes fail this
+        # A card or lid framing other regions is solid once filled: its own pixels give it away.
+        hollow = area < 0.7 * h * w or own.sum() < 0.7 * area
+        kind = ("small" if area < min_area else "elongated" if max(h, w) > 1.5 * min(h, w)
+                else "hollow" if hollow else "square")
+        regions.append(_Region((r0, r1, c0, c1), area, kind))
+        kinds[k] = 2 if kind == "square" else 1
+        if kind != "square":
             continue
         yy, xx = np.nonzero(filled)
         blobs.append(_Blob(r0 + float(yy.mean()), c0 + float(xx.mean()), h, w, area))
-    return blobs, noise
+    return blobs, noise, (labels, kinds, regions, min_area)
 
 
 def _rows(blobs):
@@ -297,7 +313,9 @@ def _extend(img, g, axis, run, noise, n_max):
     size = float(np.median([math.sqrt(b.area) for b in run]))
     if len(run) >= 2:
         pitch = float(np.median(np.diff(along)))
-        slope = float(np.polyfit(along, cross, 1)[0])
+        # Least-squares slope written out: polyfit warns (rank) on a pair of blobs at one position.
+        da = np.asarray(along) - np.mean(along)
+        slope = float(da @ (np.asarray(cross) - np.mean(cross)) / (da @ da)) if da @ da > 1e-9 else 0.0
     else:
         return [(a, c) for a, c in zip(along, cross)], [False] * len(run)
     centres = [(a, c) for a, c in zip(along, cross)]
@@ -350,11 +368,106 @@ def _extend(img, g, axis, run, noise, n_max):
     return centres, inferred
 
 
-def find_grey_patches(image, *, n: int = 6, inset: float = 0.25, source: str | None = None) -> PatchMeasurement:
+
+def _on_line(centres, run, axis, size):
+    """Centres moved onto the straight, evenly stepped line that fits them best, and (excess, raw
+    positions along the row): excess > 0 when a centre lies further from its place than allowed.
+
+    A patch whose flat region runs on into card of its own brightness (Black on a black card in a
+    tight crop) has its centre shifted by up to half of that extension: it is tolerated, and the
+    robust (Theil-Sen) line keeps it from moving the others."""
+    a = np.array([c[0] for c in centres], dtype=np.float64)
+    c = np.array([c[1] for c in centres], dtype=np.float64)
+    if len(a) < 3:
+        return centres, (0.0, a)
+    pitch = float(np.median(np.diff(a)))
+    idx = np.round((a - a[0]) / pitch)
+    i, j = np.triu_indices(len(a), 1)
+    ok = idx[j] != idx[i]
+    slope_a = float(np.median((a[j] - a[i])[ok] / (idx[j] - idx[i])[ok]))
+    slope_c = float(np.median((c[j] - c[i])[ok] / (idx[j] - idx[i])[ok]))
+    fa = float(np.median(a - slope_a * idx)) + slope_a * idx
+    fc = float(np.median(c - slope_c * idx)) + slope_c * idx
+    ext = {round(b.cx if axis == 0 else b.cy, 6): (b.w if axis == 0 else b.h) for b in run}
+    med = float(np.median(list(ext.values())))
+    tol = np.array([0.15 * size + max(0.0, ext.get(round(v, 6), med) - med) / 2.0 for v in a])
+    excess = float(np.max(np.abs(a - fa) - tol))
+    return [(float(x), float(y)) for x, y in zip(fa, fc)], (max(excess, 0.0), a)
+
+
+def _centre_means(img, centres, axis, size):
+    """(k, 3) channel means of the central part of each patch."""
+    out = []
+    for al, cr in centres:
+        yx = (cr, al) if axis == 0 else (al, cr)
+        half = max(1.0, 0.2 * size)
+        r0, c0 = max(0, int(round(yx[0] - half))), max(0, int(round(yx[1] - half)))
+        r1, c1 = int(round(yx[0] + half)) + 1, int(round(yx[1] + half)) + 1
+        px = img[r0:r1, c0:c1].reshape(-1, 3)
+        out.append(px.mean(axis=0) if px.size else np.full(3, np.nan))
+    return np.array(out)
+
+
+def _seen_text(seen, limit=8):
+    """What the flat-region search saw, for messages: counts by kind and the largest sizes (W x H px)."""
+    _, _, regions, min_area = seen
+    if not regions:
+        return f"no flat region of at least {min_area:.0f} px"
+    parts = [f"{len(regions)} flat region{'s' if len(regions) != 1 else ''} of at least {min_area:.0f} px"]
+    for kind, label in (("square", "square"), ("elongated", "elongated"), ("hollow", "frame-like"),
+                        ("small", "too small once filled")):
+        rs = sorted((r for r in regions if r.kind == kind), key=lambda r: -r.area)
+        if not rs:
+            continue
+        sizes = ", ".join(f"{r.box[3] - r.box[2]}x{r.box[1] - r.box[0]}" for r in rs[:limit])
+        more = f", +{len(rs) - limit} more" if len(rs) > limit else ""
+        parts.append(f"{len(rs)} {label} ({sizes}{more} px)")
+    return "; ".join(parts)
+
+
+def _write_debug(debug_dir, g, seen, name, row=None):
+    """Write the diagnostic picture (see :func:`find_grey_patches`); returns its path or None."""
+    if debug_dir is None:
+        return None
+    from ..imageio import write_image
+    labels, kinds, _, _ = seen
+    lo, hi = np.percentile(g, (0.5, 99.5))
+    base = np.clip((g - lo) / max(hi - lo, 1e-12), 0, 1)
+    rgb = np.repeat(base[:, :, None], 3, axis=2) * 0.8
+    kind = kinds[labels]
+    edge = np.zeros(labels.shape, bool)
+    edge[:-1] |= labels[:-1] != labels[1:]
+    edge[1:] |= labels[:-1] != labels[1:]
+    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    edge[:, 1:] |= labels[:, :-1] != labels[:, 1:]
+    rgb[edge & (kind == 1)] = (0.2, 0.4, 1.0)
+    rgb[edge & (kind == 2)] = (0.1, 1.0, 0.2)
+    if row is not None:
+        axis, centres, size = row
+        H, W = g.shape
+        for al, cr in centres:
+            y, x = (cr, al) if axis == 0 else (al, cr)
+            h = 0.5 * size
+            r0, r1 = int(np.clip(round(y - h), 0, H - 1)), int(np.clip(round(y + h), 0, H - 1))
+            c0, c1 = int(np.clip(round(x - h), 0, W - 1)), int(np.clip(round(x + h), 0, W - 1))
+            for rr in (r0, r1):
+                rgb[rr, c0:c1 + 1] = (1.0, 0.1, 0.1)
+            for cc in (c0, c1):
+                rgb[r0:r1 + 1, cc] = (1.0, 0.1, 0.1)
+    folder = Path(debug_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = Path(name).stem if name and name != "image" else "colorchecker"
+    return str(write_image(folder / f"{stem}_candidates.png", rgb, dtype="uint8"))
+
+
+def find_grey_patches(image, *, n: int = 6, inset: float = 0.25, source: str | None = None,
+                      debug_dir=None) -> PatchMeasurement:
     """Find the grey patches of a scanned ColorChecker grey row and measure them.
 
     The patches must lie in one row, horizontal or vertical, in either direction, on a card or
-    background of any brightness; they are returned sorted by brightness, Black first. Patches are
+    background of any brightness, or cropped tightly so that they touch the image's border; other
+    rows of a whole chart may be in the picture (the grey row is the one whose channels all rise
+    together along it, the least coloured such row). They are returned sorted by brightness, Black first. Patches are
     flat regions bounded by edges; a patch with no visible edge against the card (Black on a black
     card, White on a white one) is placed from the row's spacing and kept when its mean differs
     significantly from the card next to it.
@@ -371,6 +484,10 @@ def find_grey_patches(image, *, n: int = 6, inset: float = 0.25, source: str | N
         misregistration: 0.25 measures the central half.
     source : str, optional
         Name of the file for error messages (default: the path, or "image").
+    debug_dir : path, optional
+        Folder (created) that receives ``<name>_candidates.png``: the image with every flat region
+        outlined (green: square candidates, blue: rejected) and the chosen row's patches in red.
+        Written on failure as on success; a failure's message names it.
 
     Returns
     -------
@@ -379,8 +496,9 @@ def find_grey_patches(image, *, n: int = 6, inset: float = 0.25, source: str | N
     Raises
     ------
     BTFValueError
-        When not exactly ``n`` evenly spaced patches are found, when their brightness does not rise
-        monotonically along the row, or when a patch is too non-uniform to be a grey patch.
+        When not exactly ``n`` evenly spaced patches are found (the message lists the flat regions
+        seen and their sizes), when their brightness does not rise monotonically along the row, or
+        when a patch is too non-uniform to be a grey patch.
 
     Examples
     --------
@@ -396,36 +514,46 @@ def find_grey_patches(image, *, n: int = 6, inset: float = 0.25, source: str | N
     if not (0.0 <= float(inset) < 0.5):
         raise BTFValueError(f"find_grey_patches: inset = {inset!r}; expected 0 <= inset < 0.5")
     g = img.mean(axis=2)
-    blobs, noise = _candidates(g, name)
+    blobs, noise, seen = _candidates(g, name)
+
+    def failed(what, expected, row=None):
+        where = _write_debug(debug_dir, g, seen, name, row)
+        note = f"; candidates marked in {where}" if where else ""
+        return BTFValueError(f"{name}: {what} (seen: {_seen_text(seen)}{note}); expected {expected}")
+
     if not blobs:
-        raise BTFValueError(f"{name}: no uniform square patches found; expected {n} grey patches in a row")
-    groups = _rows(blobs)
+        raise failed("no uniform square patches found", f"{n} grey patches in a row")
     best = None
-    for axis, run in groups:
+    for axis, run in _rows(blobs):
         # Up to n + 1, so that a seventh patch is an error rather than silently left out.
         centres, inferred = _extend(img, g, axis, run, noise, n + 1)
-        # Most patches wins; among full charts' rows the most neutral (the grey row).
         size = float(np.median([math.sqrt(b.area) for b in run]))
-        chroma = float(np.mean([np.ptp(img[int(b.cy) - 1:int(b.cy) + 2, int(b.cx) - 1:int(b.cx) + 2].mean(axis=(0, 1)))
-                                for b in run]))
-        key = (len(centres) == n, -abs(len(centres) - n), -chroma)
+        centres, off_line = _on_line(centres, run, axis, size)
+        vals = _centre_means(img, centres, axis, size)
+        # A chart's other rows are six evenly spaced squares too: the grey row is the one whose
+        # channels all rise (or all fall) together along it, and the least coloured among those.
+        d = np.diff(vals, axis=0)
+        monotonic = len(centres) >= 2 and bool(np.all(d > 0) or np.all(d < 0))
+        chroma = float(np.mean(np.ptp(vals, axis=1)))
+        key = (len(centres) == n, monotonic, -abs(len(centres) - n), -chroma)
         if best is None or key > best[0]:
-            best = (key, axis, centres, inferred, size)
-    _, axis, centres, inferred, size = best
+            best = (key, axis, centres, inferred, size, off_line)
+    _, axis, centres, inferred, size, off_line = best
     found = len(centres)
     axis_name = "horizontal" if axis == 0 else "vertical"
+    row = (axis, centres, size)
     if found != n:
         hint = (" (a patch as dark or as light as the card around it cannot be told from it)"
                 if found == n - 1 else "")
-        raise BTFValueError(f"{name}: found {found} grey patches in a {axis_name} row "
-                            f"({sum(inferred)} without a visible edge); expected {n}{hint}")
+        raise failed(f"found {found} grey patches in a {axis_name} row ({sum(inferred)} without a visible edge)",
+                     f"{n}{hint}", row)
     # Even spacing: the centres must lie on a line at equal steps (a stray square in line fails).
-    a = np.array([c[0] for c in centres])
+    if off_line[0] > 0:
+        raise failed(f"the {n} patches found are not evenly spaced along the row (centres "
+                     f"{np.round(off_line[1], 1).tolist()} px)", "a ColorChecker grey row", row)
+    if debug_dir is not None:
+        _write_debug(debug_dir, g, seen, name, row)
     idx = np.arange(n)
-    fit = np.polyval(np.polyfit(idx, a, 1), idx)
-    if np.max(np.abs(a - fit)) > 0.15 * size:
-        raise BTFValueError(f"{name}: the {n} patches found are not evenly spaced along the row "
-                            f"(centres {np.round(a, 1).tolist()} px); expected a ColorChecker grey row")
     half = (0.5 - float(inset)) * size
     boxes, means, stds = [], [], []
     for (al, cr) in centres:

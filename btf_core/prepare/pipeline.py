@@ -94,16 +94,42 @@ def largest_rectangle(mask: np.ndarray) -> tuple[int, int, int, int]:
     return best
 
 
-def material_mask(image: np.ndarray, fiducial: np.ndarray | None = None, *, tol: float = 0.06) -> np.ndarray:
-    """Pixels of the material: not the lid (the uniform background touching the image border) and
-    not the printed carrier. ``image`` is linear (H, W, 3)."""
+# Least share of the image's border that must look like one uniform lid for the border to be taken
+# as the lid: a lid surrounds the sample, so it covers nearly all of the border (measured 1.0 on the
+# synthetic captures with a lid); material filling the scan leaves only its own flat spots there
+# (0.67 of the border on the embossed wallpaper, whose flat ground is wide).
+LID_BORDER_FRACTION = 0.85
+
+
+def _lid_like(lum, tol):
     from scipy import ndimage
-    lum = image.mean(axis=2)
     border = np.concatenate([lum[0], lum[-1], lum[:, 0], lum[:, -1]])
     bg = float(np.median(border))
     smooth = ndimage.uniform_filter(lum, 5)
     local_sd = np.sqrt(np.maximum(ndimage.uniform_filter(lum ** 2, 5) - smooth ** 2, 0))
-    like_bg = (np.abs(smooth - bg) < tol * max(bg, 1e-3) + 0.01) & (local_sd < 0.02 + 0.05 * bg)
+    return (np.abs(smooth - bg) < tol * max(bg, 1e-3) + 0.01) & (local_sd < 0.02 + 0.05 * bg)
+
+
+def lid_border_fraction(image: np.ndarray, *, tol: float = 0.06) -> float:
+    """Share of the image's border pixels that look like a uniform lid (see :func:`material_mask`)."""
+    like_bg = _lid_like(np.asarray(image).mean(axis=2), tol)
+    return float(np.concatenate([like_bg[0], like_bg[-1], like_bg[:, 0], like_bg[:, -1]]).mean())
+
+
+def material_mask(image: np.ndarray, fiducial: np.ndarray | None = None, *, tol: float = 0.06) -> np.ndarray:
+    """Pixels of the material: not the lid (the uniform background touching the image border) and
+    not the printed carrier. ``image`` is linear (H, W, 3). When no lid is visible (under
+    ``LID_BORDER_FRACTION`` of the border lid-like: the material fills the scan), every pixel off
+    the carrier is material: the border's median is then a material value, and taking its flat
+    neighbourhood for the lid cut the crop to 127 x 183 of about 560 x 560 texels."""
+    from scipy import ndimage
+    lum = image.mean(axis=2)
+    like_bg = _lid_like(lum, tol)
+    if np.concatenate([like_bg[0], like_bg[-1], like_bg[:, 0], like_bg[:, -1]]).mean() < LID_BORDER_FRACTION:
+        mat = np.ones(lum.shape, bool)
+        if fiducial is not None:
+            mat &= ~ndimage.binary_dilation(fiducial, iterations=3)
+        return mat
     lab, _ = ndimage.label(like_bg)
     edge_labels = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
     background = np.isin(lab, edge_labels[edge_labels > 0])
@@ -135,7 +161,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                   correction=None, reference: str = "paper", lamp_azimuth_deg: float = 90.0,
                   lamp_angle_deg: float = 30.0, nonrigid: bool = False, allow_mirror: bool = False,
                   crop: str = "material", flow_spacing_mm: float = FLOW_SPACING_MM, names=None, progress=None,
-                  cancel=None, log=None, sample=None) -> ScanSet:
+                  cancel=None, log=None, sample=None, debug_dir=None) -> ScanSet:
     """Prepare four scans given as arrays (the library form of ``btf prepare``).
 
     Parameters
@@ -194,7 +220,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # 1. colour
     step(0, total, "colour correction")
     if colorchecker is not None:
-        patches = colour_fit.find_grey_patches(np.asarray(colorchecker, np.float32), source=colorchecker_name)
+        patches = colour_fit.find_grey_patches(np.asarray(colorchecker, np.float32), source=colorchecker_name,
+                                               debug_dir=debug_dir)
         refl = colour_fit.REFERENCES.get(reference)
         if refl is None:
             raise BTFValueError(f"grey reference {reference!r}; expected one of {', '.join(colour_fit.REFERENCES)}")
@@ -304,6 +331,25 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     x0, y0, wpx, hpx = cx * f, cy * f, cw * f, ch * f
     if wpx * hpx == 0:
         raise BTFValueError("the four scans have no common material region; check that they show the same sample")
+    # What the crop kept of what all four scans cover, so that no material is dropped unsaid.
+    cov = all_valid[: all_valid.shape[0] // f * f, : all_valid.shape[1] // f * f]
+    cov = cov.reshape(cov.shape[0] // f, f, cov.shape[1] // f, f).all(axis=(1, 3))
+    vx, vy, vw, vh = (v * f for v in largest_rectangle(cov))
+    lid_frac = lid_border_fraction(ref)
+    lid_seen = lid_frac >= LID_BORDER_FRACTION
+    kept = wpx * hpx / max(vw * vh, 1)
+    if crop == "overlap":
+        why = "crop 'overlap': the largest rectangle all four scans cover"
+    elif not lid_seen:
+        why = (f"no lid visible ({lid_frac:.0%} of {names[0]}'s border lid-like, under "
+               f"{LID_BORDER_FRACTION:.0%}): the material fills the scans, cropped to what all four cover")
+    else:
+        why = "lid around the sample: the largest rectangle of material that all four scans cover"
+    coverage = {"common_px": {"x0": vx, "y0": vy, "width": vw, "height": vh},
+                "kept_fraction": round(float(kept), 4), "lid_visible": bool(lid_seen),
+                "lid_border_fraction": round(lid_frac, 4), "reason": why}
+    if log is not None:
+        log(f"crop: {wpx} x {hpx} px kept of the {vw} x {vh} px that all four scans cover ({kept:.0%}); {why}")
 
     # 4. resample to the BTF pitch
     step(5, total, "resampling")
@@ -330,7 +376,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         "lamp": {"azimuth_deg_in_scan_0": float(lamp_azimuth_deg), "angle_deg": float(lamp_angle_deg)},
         "lamp_azimuths_deg": az,
         "registration": [{"method": "reference"}] + [r.to_json() for r in regs[1:]],
-        "crop_px": {"x0": x0, "y0": y0, "width": wpx, "height": hpx, "mode": crop},
+        "crop_px": {"x0": x0, "y0": y0, "width": wpx, "height": hpx, "mode": crop, "coverage": coverage},
         "colour": colour_rec,
         "quality": {"photometric_consistency": cons,
                     "worst_residual_px": max(r.residual_px for r in regs[1:]),

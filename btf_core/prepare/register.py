@@ -71,6 +71,17 @@ __all__ = ["Registration", "find_rotation", "register", "refine_flows", "warp", 
 #: Default lowest acceptable :attr:`Registration.correlation`. Scans of the same sample measured
 #: 0.78-1.0 on the synthetic families, different samples of one family and size -0.2-0.34.
 MIN_CORRELATION = 0.6
+# A correlation below MIN_CORRELATION is still accepted when it stands out from the same images'
+# correlation at wrong positions (_match_correlation's null) by this much, and is at least this share
+# of MIN_CORRELATION. Small pieces need it: a 12.8 mm leather at 300-600 dpi measured 0.50 under the
+# opposite lamp (its groove shading reverses, and the level's 2 px blur is only 0.2 mm there against
+# 0.5 mm on a 51 mm piece), 0.10 above its null median (0.37-0.34 under the side lamps); other samples,
+# of the same family or another, scored -0.16-0.13, within 0.01 of theirs (0.06 on a level of 100 px).
+_NULL_MARGIN = 0.07
+_NULL_FLOOR = 0.75
+# Shifts (level pixels) at which the null is measured, 8 directions each: several blur widths, and
+# not multiples of one another, so that a periodic texture cannot line up at most of them.
+_NULL_RADII = (6, 9, 13)
 #: Default largest acceptable :attr:`Registration.residual_px` on the printed carrier, pixels.
 MAX_RESIDUAL_PX = 0.3
 #: The same without a carrier, where local shifts of gradient magnitude also carry the shading's bias.
@@ -804,7 +815,31 @@ def _sample_interior(grey: np.ndarray, exclude=None, margin: int = 10) -> np.nda
     return inner
 
 
-def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELATION_SIDE):
+def _shifted_pearson(a, b, m, dx, dy):
+    h, w = a.shape
+    ys, yd = slice(max(0, dy), h + min(0, dy)), slice(max(0, -dy), h + min(0, -dy))
+    xs, xd = slice(max(0, dx), w + min(0, dx)), slice(max(0, -dx), w + min(0, -dx))
+    mm = m[ys, xs] & m[yd, xd]
+    return _pearson(a[ys, xs], b[yd, xd], mm) if mm.sum() >= 64 else float("nan")
+
+
+def correlation_accepted(correlation: float, null_median: float, min_correlation: float = MIN_CORRELATION) -> bool:
+    """Whether :func:`register`'s match figures say "the same sample, in place".
+
+    ``correlation`` at or above ``min_correlation`` passes as before; below it, it must lie
+    ``_NULL_MARGIN`` above ``null_median`` (the median correlation of the same two images with one
+    shifted by several blur widths: what this material and lamp give by chance, which a small piece
+    with few independent texture cells puts high) and be at least ``_NULL_FLOOR`` of the minimum.
+    """
+    if not np.isfinite(correlation):
+        return False
+    if correlation >= min_correlation:
+        return True
+    return bool(np.isfinite(null_median) and correlation >= _NULL_FLOOR * min_correlation
+                and correlation - null_median >= _NULL_MARGIN)
+
+
+def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELATION_SIDE, with_null=False):
     """Pearson correlation of the aligned scans' grey values, smoothed over 2 px of a level whose
     longer side is at most ``side``, over the textured interior of the sample (outline, lid and
     carrier left out). Returns (correlation, number of pixels).
@@ -817,6 +852,10 @@ def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELA
     groove walls swap light and shadow). Smoothing over 1 % of the image's side keeps that
     figure independent of the resolution (2 px at full resolution gave 0.4 for the same leather
     at 300 dpi). With no usable interior (tiny images) the whole overlap is used.
+
+    With ``with_null`` also returns the median correlation at 24 wrong positions (the warped image
+    shifted by ``_NULL_RADII`` level pixels in 8 directions): what :func:`correlation_accepted`
+    compares with.
     """
     factor = max(1.0, max(ref_grey.shape) / side)
     size = _level_size(ref_grey.shape, factor)
@@ -833,9 +872,16 @@ def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELA
         if exclude is not None:
             m &= ~exclude
     if m.sum() < 64:
-        return float("nan"), int(m.sum())
+        return (float("nan"), int(m.sum())) + ((float("nan"),) if with_null else ())
     a, b = cv2.GaussianBlur(a, (0, 0), 2.0), cv2.GaussianBlur(b, (0, 0), 2.0)
-    return _pearson(a, b, m), int(m.sum())
+    r = _pearson(a, b, m)
+    if not with_null:
+        return r, int(m.sum())
+    null = [_shifted_pearson(a, b, m, int(round(rad * math.cos(t))), int(round(rad * math.sin(t))))
+            for rad in _NULL_RADII for t in (rad + np.arange(8) * (math.pi / 4))]
+    null = np.asarray(null, np.float64)
+    null = null[np.isfinite(null)]
+    return r, int(m.sum()), float(np.median(null)) if null.size >= 8 else float("nan")
 
 
 def _split_residual(ref_img, warped_img, kind, ref_mask, valid, factor=1.0, iterations=10, frac=0.35):
@@ -1852,7 +1898,8 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
 
     # 5. quality figures on the aligned images, and the checks
     overlap = float(valid.mean())
-    correlation, n_corr = _match_correlation(ref_grey, _grey(warped), valid, fid_ref)
+    correlation, n_corr, null_median = _match_correlation(ref_grey, _grey(warped), valid, fid_ref, with_null=True)
+    details["correlation_null_median"] = null_median
     details["gradient_correlation_overlap"] = (_pearson(_gradmag(ref_grey, 1.0), _gradmag(_grey(warped), 1.0), valid)
                                                if valid.sum() >= 256 else float("nan"))
     details["correlation_pixels"] = n_corr
@@ -1866,13 +1913,15 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
                     "scale": sv.tolist()})
     max_res = float(max_residual_px) if max_residual_px is not None else (
         MAX_RESIDUAL_PX if use_fid else MAX_RESIDUAL_GRADIENT_PX)
-    figures = (f"correlation {correlation:.3f} (min {min_correlation:g}), residual {residual:.3f} px "
+    figures = (f"correlation {correlation:.3f} (min {min_correlation:g}, or {_NULL_FLOOR * min_correlation:g} and "
+               f"{_NULL_MARGIN:g} above {null_median:.3f} at wrong positions), residual {residual:.3f} px "
                f"(max {max_res:g}, {nq} boxes), ECC cc {ccs[-1]:.3f} on {kind}, rotation k={k}"
                f"{' mirrored' if mirrored else ''} score {best['score']:.3f}, overlap {overlap:.2f}, "
                f"scale {sv[0]:.4f}/{sv[1]:.4f}, method {method}")
     details["figures"] = figures
-    if not np.isfinite(correlation) or correlation < min_correlation:
-        raise BTFValueError(f"register: the scans do not match well enough: {figures}")
+    if not correlation_accepted(correlation, null_median, min_correlation):
+        raise BTFValueError(f"register: the scans do not match well enough: {figures}; expected scans of one "
+                            f"sample (check the files and their order)")
     if not np.isfinite(residual) or residual > max_res:
         raise BTFValueError(f"register: alignment residual too large or not measurable: {figures}")
     if sv.min() < 0.8 or sv.max() > 1.25:

@@ -50,8 +50,10 @@ class SynthOptions:
     lamp_samples: int = 8
     warp: bool = False
     fiducial: bool = False
+    fill: bool = False  # the material fills the scans: no lid visible (scanner.scan's ``fill``)
     noise: bool = True
     seed: int = 0
+    colorchecker_crop: str = "card"  # framing of colorchecker.tif: tight, card or chart
     material_overrides: dict = field(default_factory=dict)
 
     def validate(self):
@@ -65,6 +67,11 @@ class SynthOptions:
             raise BTFValueError(f"sample position ({x0}, {y0}) with size {sw} x {sh} lies outside {w} x {h}")
         if self.pitch_mm <= 0:
             raise BTFValueError(f"pitch {self.pitch_mm} mm: expected > 0")
+        if self.colorchecker_crop not in ("tight", "card", "chart"):
+            raise BTFValueError(f"colorchecker_crop {self.colorchecker_crop!r}; expected tight, card or chart")
+        if self.fill and self.fiducial:
+            raise BTFValueError("fill and fiducial together; expected one of them (a scan inside the sample "
+                                "cannot show the carrier around it)")
 
     def sample_origin(self) -> tuple[int, int]:
         if self.sample_pos is not None:
@@ -148,10 +155,10 @@ def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progr
     scans = []
     for r, name in enumerate(SCAN_NAMES):
         res = scn.scan(material, r, model, seed=o.seed, warp=scn.Warp() if o.warp else None,
-                       fiducial=scn.Fiducial() if o.fiducial else None)
+                       fiducial=scn.Fiducial() if o.fiducial else None, fill=o.fill)
         scn.write_scan_tiff(out / name, res)
         scans.append({"file": name, "rotation_deg_clockwise": 90 * r, **res.to_json()})
-    cc = scn.colorchecker_scan(model, seed=o.seed)
+    cc = scn.colorchecker_scan(model, seed=o.seed, crop=o.colorchecker_crop)
     scn.write_scan_tiff(out / "colorchecker.tif", cc)
     t_scan = time.perf_counter() - t0
     log(f"scans: 4 x {'x'.join(map(str, scans[0]['image_size']))} at {o.dpi:g} dpi + colorchecker.tif ({t_scan:.1f} s)")
