@@ -384,7 +384,7 @@ def run_cli(argv, limit: float, *, call=None, strict_json=False, catalog=False) 
     entries_refused = catalog and rc == 1 and all(line.startswith(("skipped:", "failed:")) for line in lines)
     if rc == 2 and len(lines) == 1 or entries_refused:
         return Result("refused", first or out.getvalue().strip().splitlines()[-1][:300], dt, peak)
-    if rc == 0 and not lines:
+    if rc == 0 and (not lines or len(lines) == 1 and ": warning: " in first):  # no output, or one clear line
         if strict_json:
             try:
                 json.loads(out.getvalue(), parse_constant=_not_json)
@@ -416,7 +416,8 @@ def _binary(data: bytes, rng, size_fields=()) -> tuple[bytes, str]:
         return bytes(b), f"bits flipped at {sorted(int(p) for p in pos)}"
     if kind == "insert":
         pos, k = int(rng.integers(0, n + 1)), int(rng.choice([1, 2, 4, 8, 64, 4096]))
-        return data[:pos] + rng.integers(0, 256, k, dtype=np.uint8).tobytes() + data[pos:], f"{k} bytes inserted at {pos}"
+        extra = rng.integers(0, 256, k, dtype=np.uint8).tobytes()
+        return data[:pos] + extra + data[pos:], f"{k} bytes inserted at {pos}"
     if kind == "delete":
         pos, k = int(rng.integers(0, n)), int(rng.choice([1, 2, 4, 8, 64]))
         return data[:pos] + data[pos + k:], f"{k} bytes deleted at {pos}"
@@ -675,7 +676,8 @@ def fuzz(formats=FORMATS, mutants=10_000, seed=0, limit=5.0, base=BASE_BYTES, jo
 
 def _fuzz(formats, mutants, seed, limit, base, jobs, keep, log):
     chunk = max(1, min(500, -(-mutants // max(1, jobs * 2))))
-    tasks = [(f, s, min(s + chunk, mutants), seed, limit, base, keep) for f in formats for s in range(0, mutants, chunk)]
+    tasks = [(f, s, min(s + chunk, mutants), seed, limit, base, keep)
+             for f in formats for s in range(0, mutants, chunk)]
     stats = {f: {"counts": dict.fromkeys(OUTCOMES, 0), "examples": {}, "valid_peak": 0, "size": 0, "seconds": 0.0}
              for f in formats}
 
@@ -710,7 +712,7 @@ def _fuzz(formats, mutants, seed, limit, base, jobs, keep, log):
     return stats
 
 
-def table(stats, mutants) -> str:
+def table(stats) -> str:
     cols = ("format", "mutants", *OUTCOMES, "ms/mutant", "valid peak")
     rows = [cols]
     for f, st in stats.items():
@@ -755,7 +757,7 @@ def main(argv=None) -> int:
                  Path(a.keep) if a.keep else None, log=lambda s: print(s, file=sys.stderr, flush=True))
     print(f"bench_fuzz: {a.mutants} mutants per format, seed {a.seed}, limit {a.timeout:g} s per command, "
           f"over-alloc above 2 x file + {a.base:g} MiB, {a.jobs} jobs, {time.perf_counter() - t0:.0f} s")
-    print(table(stats, a.mutants))
+    print(table(stats))
     for f, st in stats.items():
         for outcome in ("traceback", "hang", "over-alloc", "other"):
             for key, (what, detail) in st["examples"].get(outcome, {}).items():

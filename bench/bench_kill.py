@@ -81,7 +81,7 @@ def make_cases(work: Path) -> list:
     for v in (0, 1):  # two catalogs whose fits differ, so the old material folder tells from the new
         (work / f"catalog{v}.toml").write_text(
             f'[[material]]\nname = "Leather"\nbtf = "{cap / "sample.btf"}"\nscanset = "{prep}"\n'
-            f'[material.fit]\niterations = {3 + v}\n')
+            f'[material.fit]\niterations = {2 + v}\npairs = 96\nholdout = 32\n')
     cases = [
         Case("extrapolate", full, "full",
              lambda v: btf("extrapolate", "--btf", cap / "sample.btf", "--scans", prep, "-o", full / "full.btf",
@@ -90,7 +90,8 @@ def make_cases(work: Path) -> list:
              lambda v: btf("prepare", cap, "--btf", cap / "sample.btf", "-o", work / "prep_out",
                            "--lamp-angle", 30 + v)),
         Case("fit", work / "tex", "sample_textureset",
-             lambda v: btf("fit", cap / "sample.btf", "-o", work / "tex", "--iterations", 3 + v)),
+             lambda v: btf("fit", cap / "sample.btf", "-o", work / "tex", "--iterations", 2 + v, "--pairs", 96,
+                           "--holdout", 32)),
         # the library's core part (prepare, extrapolate, fit into LIBRARY_DIR/<slug>/); its Blender part
         # writes one .blend by rename and is not part of this bench
         Case("library", work / "lib" / "leather", "material",
@@ -106,14 +107,15 @@ def run(argv, timeout=600) -> subprocess.CompletedProcess:
 
 
 def bench_case(case: Case, kills: int, rng) -> dict:
-    # the previous set, and how long a run takes
+    # the previous set, and how long a run that changes it takes (an unchanged library entry is skipped)
     r = run(case.argv(0))
     assert r.returncode == 0, r.stderr
     t0 = time.perf_counter()
-    r = run(case.argv(0))
+    r = run(case.argv(1))
     duration = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr
     counts = {"kills": 0, "old": 0, "new": 0, "pending": 0, "mixed": 0, "none": 0, "temps_left": 0}
-    variant = 0
+    variant = 1
     for _ in range(kills):
         old = hashes(case.folder, case.name)
         variant = 1 - variant

@@ -127,15 +127,20 @@ def cmd_decode(args) -> int:
     vt, vp = np.radians(args.view)
     ldir = spherical_to_cartesian(lt, lp)
     vdir = spherical_to_cartesian(vt, vp)
-    if args.nearest:
-        li, vi = int(btf.lights.nearest(ldir)), int(btf.views.nearest(vdir))
-        img = btf.decode_image(li, vi)
-        print(f"light {li} ({np.degrees(btf.lights.theta[li]):.1f}, {np.degrees(btf.lights.phi[li]):.1f}) "
-              f"view {vi} ({np.degrees(btf.views.theta[vi]):.1f}, {np.degrees(btf.views.phi[vi]):.1f})")
-    else:
-        img = btf.decode_image_at(ldir, vdir)
-    if Path(args.output).suffix.lower() in (".png", ".jpg", ".jpeg"):
-        img = colour.linear_to_srgb(img * args.exposure)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflows are counted below, once
+        if args.nearest:
+            li, vi = int(btf.lights.nearest(ldir)), int(btf.views.nearest(vdir))
+            img = btf.decode_image(li, vi)
+            print(f"light {li} ({np.degrees(btf.lights.theta[li]):.1f}, {np.degrees(btf.lights.phi[li]):.1f}) "
+                  f"view {vi} ({np.degrees(btf.views.theta[vi]):.1f}, {np.degrees(btf.views.phi[vi]):.1f})")
+        else:
+            img = btf.decode_image_at(ldir, vdir)
+        if Path(args.output).suffix.lower() in (".png", ".jpg", ".jpeg"):
+            img = colour.linear_to_srgb(img * args.exposure)
+    bad = int(np.count_nonzero(~np.isfinite(img)))
+    if bad:  # a damaged or extreme file: say it once instead of numpy's warnings
+        print(f"btf decode: warning: {bad} values overflowed (not finite); the file's factors are extreme",
+              file=sys.stderr)
     write_image(args.output, img)
     print(f"wrote {args.output} ({btf.width} x {btf.height}, min {img.min():.4g}, max {img.max():.4g})")
     return 0
@@ -343,25 +348,30 @@ def scanset_geometry(btf_path, scans=None) -> dict:
         path = Path(scans) / "scanset.json"
     else:
         path = side_paths(btf_path)["record"]
-    try:
-        rec = json.loads(Path(path).read_text())
-    except FileNotFoundError:
+    from .jsonfile import read_json
+    if not Path(path).is_file():
         raise BTFFormatError("not found; give --scans PREPARED_DIR (the scan set the BTF was extrapolated from)",
-                             path) from None
-    except json.JSONDecodeError as e:
-        raise BTFFormatError(f"not valid JSON ({e})", path) from None
-    return rec if scans else rec.get("scanset", {})
+                             path)
+    rec = read_json(path, what="a scan set record" if scans else "the record of btf extrapolate")
+    if not isinstance(rec, dict):
+        raise BTFFormatError(f"a JSON {type(rec).__name__}; expected an object", path)
+    out = rec if scans else rec.get("scanset", {})
+    if not isinstance(out, dict):
+        raise BTFFormatError(f"scanset: a JSON {type(out).__name__}; expected an object", path)
+    return out
 
 
 def _params_of(btf_path) -> dict:
     """The extrapolation parameters recorded beside ``btf_path`` (defaults when there is no record)."""
     from .extrapolate.engine import ExtrapolationParams, side_paths
-    try:
-        rec = json.loads(side_paths(btf_path)["record"].read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+    from .jsonfile import read_json
+    path = side_paths(btf_path)["record"]
+    if not path.is_file():
         return {}
+    rec = read_json(path, what="the record of btf extrapolate")
+    params = rec.get("params", {}) if isinstance(rec, dict) else {}
     known = ExtrapolationParams.__dataclass_fields__
-    return {k: v for k, v in rec.get("params", {}).items() if k in known}
+    return {k: v for k, v in params.items() if k in known} if isinstance(params, dict) else {}
 
 
 def cmd_evaluate(args) -> int:

@@ -65,7 +65,8 @@ def parse_json(data: bytes, path, *, field: str | None = None, allow_nan: bool =
     try:
         return json.loads(text, parse_constant=None if allow_nan else _reject_constant)
     except RecursionError:
-        raise BTFFormatError(f"nested deeper than the parser allows (about a thousand levels); expected {what}", path, field) from None
+        raise BTFFormatError(f"nested deeper than the parser allows (about a thousand levels); expected {what}",
+                             path, field) from None
     except ValueError as e:  # JSONDecodeError, NaN when refused, integers beyond Python's digit limit
         msg = ("a number of more than 4300 digits" if "integer string conversion" in str(e) else
                str(e).splitlines()[0][:200])

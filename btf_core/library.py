@@ -160,8 +160,9 @@ def _typed(catalog, name, table_name, table, spec) -> dict:
               isinstance(value, int) and not isinstance(value, bool) and abs(value) < 2**63 if kind is int else
               isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) < 1e300)  # NaN fails
         if not ok:
+            expected = {bool: "true or false", str: "a string", int: "an integer", float: "a finite number"}[kind]
             raise EntryError(catalog, name, f"invalid parameter {table_name}.{key} = {value!r:.80}; expected "
-                                            f"{ {bool: 'true or false', str: 'a string', int: 'an integer', float: 'a finite number'}[kind] }")
+                                            f"{expected}")
         out[target] = float(value) if kind is float else value
     return out
 

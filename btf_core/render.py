@@ -640,10 +640,11 @@ def add_parser(sub):
 
 
 def _read_json(path):
-    try:
-        return json.loads(Path(path).read_text())
-    except json.JSONDecodeError as e:
-        raise BTFFormatError(f"not valid JSON ({e})", path) from None
+    from .jsonfile import read_json
+    rec = read_json(path, what="a JSON record")
+    if not isinstance(rec, dict):
+        raise BTFFormatError(f"a JSON {type(rec).__name__}; expected an object", path)
+    return rec
 
 
 def _scanset_record(args, size) -> dict | None:

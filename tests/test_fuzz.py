@@ -128,10 +128,9 @@ def test_fuzz_bench_at_ci_size(fmt):
     # the mutations reach both sides: refused files and files that still read (flips in the data, in
     # informative fields) -- a bench that only truncated would pass the line above trivially
     assert c["refused"] >= n // 4 and c["accepted"] >= n // 20, c
-    # where data and header are finite the commands print one line or none; only decoding can warn
-    # (a flipped exponent bit makes a huge value that the log colour models overflow)
-    for what, detail in (st["examples"].get("other") or {}).values():
-        assert fmt in ("dfmf", "fmf", "native") and "RuntimeWarning: overflow" in detail, (what, detail)
+    # a command prints one line or none: a flipped exponent bit that makes the log colour models
+    # overflow in btf decode is one warning line, not numpy's
+    assert c["other"] == 0, shown["other"]
     assert st["valid_peak"] < bench_fuzz.BASE_BYTES / 4  # the base of the over-allocation limit is ample
 
 

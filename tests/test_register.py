@@ -430,7 +430,8 @@ def test_mirrored_scan_detected(leather):
 def test_unrelated_content_raises_with_the_figures(leather):
     other = scan(make_material("leather", seed=2, size_mm=SIZE), 1, MODEL, seed=SEED)
     # Same family, size and outline: only the texture tells them apart.
-    with pytest.raises(BTFValueError, match=r"correlation -?[0-9.]+ \(min 0\.6\).*residual"):
+    expected = r"correlation -?[0-9.]+ \(min 0\.6, or 0\.45 and 0\.07 above -?[0-9.]+ at wrong positions\).*residual"
+    with pytest.raises(BTFValueError, match=expected):
         register(leather[0].image, other.image)
     noise = np.random.default_rng(5).random(leather[1].image.shape).astype(np.float32)
     with pytest.raises(BTFValueError, match="correlation"):
