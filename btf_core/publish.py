@@ -93,13 +93,23 @@ def is_temporary(name: str) -> bool:
     return bool(_TEMP.match(name) or _LEGACY.match(name))
 
 
-def is_stale_temporary(name: str) -> bool:
-    """Whether ``name`` is a temporary of this tool left by a dead process of this host."""
+def legacy_target(name: str) -> str:
+    """The file an earlier version's temporary ``.<stem>.tmp<pid><suffix>`` was to become (nested ones
+    too: ``..full_index.tmp12.tmp12.png`` -> ``full_index.png``)."""
+    return re.sub(r"\.tmp\d+", "", name[1:]).lstrip(".")
+
+
+def is_stale_temporary(name: str, ours=None) -> bool:
+    """Whether ``name`` is a temporary of this tool left by a dead process of this host.
+
+    The earlier versions' names (``.<stem>.tmp<pid><suffix>``) are plain enough for a user's file to
+    have one, so they count only when the file they were to become is in ``ours`` (names this tool
+    recorded in the folder's manifests)."""
     m = _TEMP.match(name)
     if m:
         return m["host"] == _HOST and not _alive(int(m["pid"]))
     m = _LEGACY.match(name)
-    return bool(m) and not _alive(int(m["pid"]))
+    return bool(m) and ours is not None and legacy_target(name) in ours and not _alive(int(m["pid"]))
 
 
 def write_error(path, err: OSError) -> BTFWriteError:
@@ -333,9 +343,11 @@ def clean_temporaries(folder) -> list:
         names = os.listdir(folder)
     except OSError:
         return removed
-    needed = {m.get("staging") for _, m in manifests(folder) if m.get("state") == "publishing"}
+    found = manifests(folder)
+    needed = {m.get("staging") for _, m in found if m.get("state") == "publishing"}
+    ours = {rel for _, m in found for rel in m["files"]}
     for n in names:
-        if n in needed or not is_stale_temporary(n):
+        if n in needed or not is_stale_temporary(n, ours):
             continue
         p = folder / n
         try:
@@ -503,6 +515,7 @@ def output_set(folder, name: str, *, named=(), inputs=(), fsync: bool = True):
                 _write_manifest(folder, name, m)
                 committed = True
                 _finish(folder, name, m)
+            clean_temporaries(folder)  # an earlier version's temporaries of the members just recorded
         except BTFError as e:
             if committed or str(staging) not in str(e):
                 raise

@@ -149,16 +149,19 @@ def test_stale_temporaries_of_dead_runs_are_removed_and_live_ones_kept(tmp_path)
     dead = subprocess.run([PY, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     pid = int(dead.stdout)
     from btf_core.publish import _HOST
+    # an earlier version's temporaries of the set's members, and this version's
     names = [f".full.tmp{pid}.btf", f"..full_index.tmp{pid}.tmp{pid}.png", f".x.tmp-{_HOST}-{pid}-1.exr"]
     for n in names:
         (tmp_path / n).write_text("stale")
     (tmp_path / f".s.staging-{_HOST}-{pid}-abcd").mkdir()
     (tmp_path / f".y.tmp-{_HOST}-{os.getpid()}-1.exr").write_text("live")  # this process: still running
     (tmp_path / f".z.tmp-otherhost-{pid}-1.exr").write_text("another machine's")
+    (tmp_path / f".notes.tmp{pid}.txt").write_text("the user's, named like an old temporary")
     (tmp_path.parent / f".{tmp_path.name}.tmpx9g3ahi5").mkdir(exist_ok=True)  # an older version's
-    publish(tmp_path, "s", {"a.txt": "1"})
+    publish(tmp_path, "full", {"full.btf": "1", "full_index.png": "1"})
     left = sorted(p.name for p in tmp_path.iterdir() if is_temporary(p.name))
-    assert left == sorted([f".y.tmp-{_HOST}-{os.getpid()}-1.exr", f".z.tmp-otherhost-{pid}-1.exr"])
+    assert left == sorted([f".y.tmp-{_HOST}-{os.getpid()}-1.exr", f".z.tmp-otherhost-{pid}-1.exr",
+                           f".notes.tmp{pid}.txt"])
     assert not (tmp_path.parent / f".{tmp_path.name}.tmpx9g3ahi5").exists()
 
 
