@@ -39,6 +39,8 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the message
         print(f"{command}: interrupted; no output was left half-written", file=sys.stderr)
         return INTERRUPTED
+    if code == INTERRUPTED:  # reported by the command: the interpreter's shutdown must not be interrupted
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     return int(code)
 
 

@@ -523,8 +523,6 @@ def output_set(folder, name: str, *, named=(), inputs=(), fsync: bool = True):
         except OSError as e:
             if committed:
                 raise
-            if isinstance(e, BTFError):
-                raise _unstaged(e, staging, folder) from None
             where = Path(e.filename) if getattr(e, "filename", None) else folder
             if staging in where.parents:
                 where = folder / where.relative_to(staging)

@@ -290,7 +290,9 @@ def test_ctrl_c_in_other_commands_exits_130_and_leaves_no_output(capture, tmp_pa
     lines = [line for line in err.splitlines() if line.strip()]
     if code == 0:
         pytest.fail(f"btf {command} finished before the interrupt: make its data larger")
-    assert code == 130 and len(lines) == 1 and "interrupted" in lines[0], err
+    # -SIGINT: Python ended the process by re-raising SIGINT after the line (seen once for prepare, with
+    # its registration threads running; not reproduced in the runs after); a shell reports it as 130 too
+    assert code in (130, -signal.SIGINT) and len(lines) == 1 and "interrupted" in lines[0], err
     assert not out.exists() and temporaries(tmp_path) == []
 
 
