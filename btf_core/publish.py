@@ -183,14 +183,6 @@ def atomic_file(path, *, fsync: bool = True):
         raise
 
 
-def write_json(path, data, *, fsync: bool = True) -> Path:
-    """Write ``data`` as JSON to ``path`` atomically (no NaN: it is not JSON)."""
-    text = json.dumps(data, indent=1, allow_nan=False)
-    with atomic_file(path, fsync=fsync) as tmp:
-        Path(tmp).write_text(text, encoding="utf-8")
-    return Path(path)
-
-
 def _unlink(p) -> None:
     with contextlib.suppress(FileNotFoundError, IsADirectoryError, PermissionError):
         os.unlink(p)
@@ -597,16 +589,6 @@ def adopt(folder, name: str, members) -> None:
                                    "files": files})
 
 
-def check_not_inside(folder, paths, what: str = "input") -> None:
-    """Refuse when any of ``paths`` lies inside ``folder`` (an output folder must not hold inputs)."""
-    top = Path(folder).resolve()
-    for p in paths:
-        q = Path(p).resolve()
-        if q == top or top in q.parents:
-            raise BTFValueError(f"{p}: the {what} lies inside the output folder {folder}, which this tool "
-                                "replaces; keep inputs outside it")
-
-
-__all__ = ["BTFWriteError", "SetState", "adopt", "atomic_file", "check_not_inside", "clean_temporaries",
-           "deferred_interrupts", "foreign_files", "is_temporary", "manifests", "output_set", "owned_files", "read_manifest", "recover",
-           "settle", "verify", "write_error", "write_json"]
+__all__ = ["BTFWriteError", "SetState", "adopt", "atomic_file", "clean_temporaries", "deferred_interrupts",
+           "foreign_files", "is_temporary", "manifests", "output_set", "owned_files", "read_manifest", "recover",
+           "settle", "verify", "write_error"]
