@@ -1,13 +1,17 @@
-"""Kill bench: SIGKILL at random moments of extrapolate, prepare, fit and the library build's core part.
+"""Kill bench: SIGKILL (or Ctrl-C's SIGINT) at random moments of extrapolate, prepare, fit and the
+library build's core part.
 
 After every kill the output folder must hold either the complete previous set or a complete new one
 (every member matches its manifest, :func:`btf_core.publish.verify`), or a committed publish that the
 next command finishes; after the next run no temporary of ours may survive.
 
     python bench/bench_kill.py [--kills 100] [--seed 0] [--work DIR] [--commands extrapolate,prepare,fit,library]
+                               [--signal kill|int]
 
 Prints one row per command: kills, how many left the previous set, a new set, a committed publish
 finished by the next run, a mixed set (a failure), and temporaries that survived the next run (a failure).
+With ``--signal int`` also how the run ended: exit 130 with one line, exit 0 (it had finished), or
+anything else (a failure: a traceback, death by the signal, a second line).
 """
 
 from __future__ import annotations
@@ -106,7 +110,7 @@ def run(argv, timeout=600) -> subprocess.CompletedProcess:
     return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
 
 
-def bench_case(case: Case, kills: int, rng) -> dict:
+def bench_case(case: Case, kills: int, rng, sig=signal.SIGKILL) -> dict:
     # the previous set, and how long a run that changes it takes (an unchanged library entry is skipped)
     r = run(case.argv(0))
     assert r.returncode == 0, r.stderr
@@ -114,16 +118,26 @@ def bench_case(case: Case, kills: int, rng) -> dict:
     r = run(case.argv(1))
     duration = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr
-    counts = {"kills": 0, "old": 0, "new": 0, "pending": 0, "mixed": 0, "none": 0, "temps_left": 0}
+    counts = {"kills": 0, "old": 0, "new": 0, "pending": 0, "mixed": 0, "none": 0, "temps_left": 0,
+              "exit_130": 0, "exit_0": 0, "exit_bad": 0}
     variant = 1
     for _ in range(kills):
         old = hashes(case.folder, case.name)
         variant = 1 - variant
-        p = subprocess.Popen(case.argv(variant), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        p = subprocess.Popen(case.argv(variant), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         time.sleep(float(rng.uniform(0.0, 1.1 * duration)))
-        p.send_signal(signal.SIGKILL)
-        p.wait()
+        p.send_signal(sig)
+        err = p.communicate()[1]
         counts["kills"] += 1
+        if sig == signal.SIGINT:
+            lines = [line for line in err.splitlines() if line.strip()]
+            if p.returncode == 130 and len(lines) == 1 and "interrupted" in lines[0]:
+                counts["exit_130"] += 1
+            elif p.returncode == 0:
+                counts["exit_0"] += 1
+            else:
+                counts["exit_bad"] += 1
+                print(f"{case.title}: Ctrl-C ended it with status {p.returncode}: {err.strip()!r}", file=sys.stderr)
         state = set_state(case.folder, case.name, old)
         counts[state] += 1
         # the next run finishes a committed publish, removes the dead run's temporaries and writes a set
@@ -147,25 +161,28 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="build/bench_kill")
     ap.add_argument("--commands", default="extrapolate,prepare,fit,library")
+    ap.add_argument("--signal", choices=("kill", "int"), default="kill", help="SIGKILL, or SIGINT (Ctrl-C)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
+    sig = signal.SIGINT if a.signal == "int" else signal.SIGKILL
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(a.seed)
     wanted = a.commands.split(",")
     rows = {}
     print(f"{'command':<12} {'run s':>6} {'kills':>6} {'old':>5} {'new':>5} {'pending':>8} {'mixed':>6} "
-          f"{'temps left':>10}")
+          f"{'temps left':>10}" + (f" {'exit 130':>8} {'exit 0':>6} {'other':>5}" if a.signal == "int" else ""))
     for case in make_cases(work):
         if case.title not in wanted:
             continue
-        c = bench_case(case, a.kills, rng)
+        c = bench_case(case, a.kills, rng, sig)
         rows[case.title] = c
         print(f"{case.title:<12} {c['run_s']:6.1f} {c['kills']:6d} {c['old']:5d} {c['new']:5d} {c['pending']:8d} "
-              f"{c['mixed']:6d} {c['temps_left']:10d}", flush=True)
+              f"{c['mixed']:6d} {c['temps_left']:10d}"
+              + (f" {c['exit_130']:8d} {c['exit_0']:6d} {c['exit_bad']:5d}" if a.signal == "int" else ""), flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
-    return 1 if any(c["mixed"] or c["temps_left"] for c in rows.values()) else 0
+    return 1 if any(c["mixed"] or c["temps_left"] or c["exit_bad"] for c in rows.values()) else 0
 
 
 if __name__ == "__main__":

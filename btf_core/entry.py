@@ -13,6 +13,8 @@ INTERRUPTED = 130
 
 
 def main(argv=None) -> int:
+    """Run the ``btf`` command line as a process's entry point (it leaves SIGINT ignored on return:
+    call :func:`btf_core.cli.main` to run a command inside a program of your own)."""
     hits = []
 
     def on_sigint(signum, frame):
@@ -33,14 +35,18 @@ def main(argv=None) -> int:
         # an interrupt inside a C extension's import surfaces as an ImportError (numpy's says "do not
         # import numpy from its source directory"): after a Ctrl-C, whatever ends the run is the Ctrl-C
         if not (hits or isinstance(e, KeyboardInterrupt)):
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # as below
             raise
         code = None
+    # The command is over, and a Ctrl-C can no longer change what it did: it must not interrupt the
+    # message, nor the interpreter's shutdown. There, Python puts SIG_DFL back in place of a Python
+    # handler, so that a Ctrl-C in the last few milliseconds of a finished run killed it by SIGINT,
+    # without a word and with its output complete (3 of 19 runs interrupted 1.4-1.5 s into a 3 s
+    # extrapolate).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if code is None or (hits and code != INTERRUPTED):
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not interrupt the message
         print(f"{command}: interrupted; no output was left half-written", file=sys.stderr)
         return INTERRUPTED
-    if code == INTERRUPTED:  # reported by the command: the interpreter's shutdown must not be interrupted
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
     return int(code)
 
 

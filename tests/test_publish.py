@@ -272,11 +272,24 @@ def test_ctrl_c_at_any_moment_exits_130_with_one_line(capture, tmp_path, delay_s
     if code == 0:  # it finished before the signal
         assert state.state == "complete"
         return
-    # known defect (issue 19 left open): about once in a few CI runs the process dies by SIGINT before
-    # btf's handler prints its line; the output set must still be untouched
-    assert code == 130 and len(lines) == 1 and "interrupted" in lines[0] or code == -signal.SIGINT, err
+    # a Ctrl-C during the shutdown of a finished run once killed it by SIGINT without a word (Python
+    # restores SIG_DFL there): btf_core.entry ignores SIGINT once the command has returned
+    assert code == 130 and len(lines) == 1 and "interrupted" in lines[0], (code, err)
     assert state.state == "complete" and {k: e["sha256"] for k, e in state.files.items()} == before
     assert temporaries(tmp_path) == []
+
+
+def test_a_ctrl_c_after_the_command_has_returned_changes_nothing(capture):
+    """A Ctrl-C in the interpreter's shutdown, once the run is complete: its status and output stand
+    (Python restores SIG_DFL there, which killed finished runs by SIGINT)."""
+    code = textwrap.dedent(f"""
+        import atexit, os, signal, sys, time
+        from btf_core.entry import main
+        atexit.register(lambda: (os.kill(os.getpid(), signal.SIGINT), time.sleep(0.2)))
+        sys.exit(main(["info", {str(capture / "sample.btf")!r}]))
+    """)
+    r = subprocess.run([PY, "-c", code], capture_output=True, text=True, preexec_fn=default_sigint, timeout=60)
+    assert r.returncode == 0 and r.stderr == "" and "texels" in r.stdout, (r.returncode, r.stderr)
 
 
 @pytest.mark.parametrize("command", ["prepare", "fit", "synth"])
@@ -292,9 +305,7 @@ def test_ctrl_c_in_other_commands_exits_130_and_leaves_no_output(capture, tmp_pa
     lines = [line for line in err.splitlines() if line.strip()]
     if code == 0:
         pytest.fail(f"btf {command} finished before the interrupt: make its data larger")
-    # -SIGINT: Python ended the process by re-raising SIGINT after the line (seen once for prepare, with
-    # its registration threads running; not reproduced in the runs after); a shell reports it as 130 too
-    assert code in (130, -signal.SIGINT) and len(lines) == 1 and "interrupted" in lines[0], err
+    assert code == 130 and len(lines) == 1 and "interrupted" in lines[0], (code, err)
     assert not out.exists() and temporaries(tmp_path) == []
 
 
