@@ -110,6 +110,18 @@ def run(argv, timeout=600) -> subprocess.CompletedProcess:
     return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
 
 
+def started(p, marker: str = "_multiarray_umath", timeout_s: float = 60.0) -> None:
+    """Wait until process ``p`` has loaded numpy (btf's Ctrl-C handler is in place by then)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end and p.poll() is None:
+        try:
+            if marker in Path(f"/proc/{p.pid}/maps").read_text():
+                return
+        except OSError:
+            pass
+        time.sleep(0.005)
+
+
 def bench_case(case: Case, kills: int, rng, sig=signal.SIGKILL) -> dict:
     # the previous set, and how long a run that changes it takes (an unchanged library entry is skipped)
     r = run(case.argv(0))
@@ -125,6 +137,10 @@ def bench_case(case: Case, kills: int, rng, sig=signal.SIGKILL) -> dict:
         old = hashes(case.folder, case.name)
         variant = 1 - variant
         p = subprocess.Popen(case.argv(variant), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if sig == signal.SIGINT:
+            # From the moment the program runs: a Ctrl-C in the interpreter's own start-up (its first
+            # few tens of milliseconds) ends as Python decides, before any program can catch it.
+            started(p)
         time.sleep(float(rng.uniform(0.0, 1.1 * duration)))
         p.send_signal(sig)
         err = p.communicate()[1]

@@ -221,7 +221,8 @@ def cmd_synth(args) -> int:
                      dpi=args.dpi,
                      lamp_angle_deg=args.lamp_angle, supersample=args.supersample, lamp_samples=args.lamp_samples,
                      warp=args.warp, fiducial=args.fiducial, fill=args.fill, noise=not args.no_noise,
-                     seed=args.seed, colorchecker_crop=args.colorchecker_crop)
+                     seed=args.seed, colorchecker_crop=args.colorchecker_crop, relief_slope_deg=args.relief,
+                     axis_scale=args.axis_scale)
     t0 = time.perf_counter()
     with Progress("sample BTF") as bar:
         synthesize(args.material, args.output, o, preview=args.preview, progress=bar)
@@ -249,7 +250,8 @@ def cmd_prepare(args) -> int:
                                correction=args.correction, reference=args.reference,
                                lamp_azimuth_deg=args.lamp_azimuth, lamp_angle_deg=args.lamp_angle, dpi=args.dpi,
                                nonrigid=args.nonrigid, mirror=args.mirror, crop=args.crop,
-                               flow_spacing_mm=args.flow_spacing, debug_dir=args.debug_dir, progress=bar)
+                               flow_spacing_mm=args.flow_spacing, debug_dir=args.debug_dir,
+                               max_residual_px=args.max_residual, region=args.region, progress=bar)
     r, used = res.data["record"], res.data["scans"]
     print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "
           f"({res.seconds:.1f} s)")
@@ -556,6 +558,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fiducial", action="store_true", help="put the sample on a printed fiducial carrier")
     s.add_argument("--fill", action="store_true",
                    help="the material fills the scans (the scan area lies inside the sample, no lid visible)")
+    s.add_argument("--relief", type=float, default=0.0, metavar="DEG",
+                   help="low-frequency wrinkles whose steepest slope is DEG degrees (about 40 for a hide lying "
+                        "unevenly), on top of the material's mesostructure; default 0 (flat)")
+    s.add_argument("--axis-scale", type=float, default=0.003, metavar="FRACTION",
+                   help="the scanner's carriage axis samples 1 + FRACTION times as many pixels per mm as its "
+                        "CCD axis (default 0.003)")
     s.add_argument("--no-noise", action="store_true", help="noise-free scans")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--colorchecker-crop", choices=("tight", "card", "chart"), default="card",
@@ -586,6 +594,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--flow-spacing", type=float, default=None, metavar="MM",
                    help="node spacing of the non-rigid flow, mm of the sample (default 4.5)")
     s.add_argument("--mirror", action="store_true", help="also consider mirrored scans")
+    s.add_argument("--max-residual", type=float, default=None, metavar="PX",
+                   help="accept registration residuals up to PX scan pixels (a known-imperfect capture; recorded "
+                        "in scanset.json); default: 1 px, 0.3 px on a printed carrier")
+    s.add_argument("--region", default=None, metavar="X,Y,W,H",
+                   help="register on this rectangle of scan 0 only (the sample, when it lies on a printed board "
+                        "or a lid reflects): pixels, or millimetres when it ends in mm (e.g. 5,5,40,40mm)")
     s.add_argument("--debug-dir", default=None, metavar="DIR",
                    help="write diagnostic images here (the ColorChecker's candidate patches)")
     s.add_argument("--crop", choices=("material", "overlap"), default="material",

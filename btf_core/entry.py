@@ -44,6 +44,11 @@ def main(argv=None) -> int:
     # without a word and with its output complete (3 of 19 runs interrupted 1.4-1.5 s into a 3 s
     # extrapolate).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # CPython (3.11, 3.12) marks a KeyboardInterrupt that ends code evaluated from a string (as the
+    # methods of dataclasses and namedtuples are built, on import) as unhandled even when it is caught,
+    # and under ``python -m`` then ends the process by SIGINT after our line and status (3 of 40 runs
+    # of bench_kill --signal int). The next string evaluation clears the mark.
+    exec("", {})
     if code is None or (hits and code != INTERRUPTED):
         print(f"{command}: interrupted; no output was left half-written", file=sys.stderr)
         return INTERRUPTED

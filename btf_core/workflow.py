@@ -18,6 +18,7 @@ in a worker thread and keep only the result.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import time
@@ -192,7 +193,8 @@ def resolve_scans(scans, colorchecker=None, correction=None, lamp_azimuth_deg=No
 def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference: str = "paper",
             lamp_azimuth_deg: float | None = None, lamp_angle_deg: float | None = None, dpi: float | None = None,
             nonrigid: bool = False, mirror: bool = False, crop: str = "material", flow_spacing_mm: float | None = None,
-            debug_dir=None, progress=None, cancel=None, log=None) -> StepResult:
+            debug_dir=None, max_residual_px: float | None = None, region=None, progress=None, cancel=None,
+            log=None) -> StepResult:
     """``btf prepare`` on files: register, colour-correct and resample four scans to the BTF's pitch.
 
     scans : four paths (0, 90, 180, 270 degrees) or one folder: a ``btf capture`` folder (its scans,
@@ -205,6 +207,10 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
         and 30 degrees).
     flow_spacing_mm : node spacing of the non-rigid flow (None: the library's default).
     debug_dir : a folder for diagnostic images (the ColorChecker's candidate patches), or None.
+    max_residual_px : accept registration residuals up to this many scan pixels (a known-imperfect
+        capture; recorded), or None for the method's limit.
+    region : register on this rectangle of scan 0 only: ``"X,Y,W,H"`` (pixels, or mm with a trailing
+        ``mm``) or a tuple (:func:`btf_core.prepare.checks.parse_region`); None: all of it.
 
     ``data["record"]`` holds the scan set's record, ``data["lamp_azimuths_deg"]`` the derived azimuths.
     """
@@ -212,7 +218,12 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     from .prepare import colour_fit
     from .prepare.pipeline import FLOW_SPACING_MM, prepare_scans, write_scanset
     from .prepare.scans import load_scan
+    from .prepare import checks
     t0 = time.perf_counter()
+    if isinstance(region, str):
+        region = checks.parse_region(region)
+    if max_residual_px is not None and not (math.isfinite(float(max_residual_px)) and float(max_residual_px) > 0):
+        raise BTFValueError(f"--max-residual {max_residual_px}; expected a positive number of scan pixels")
     settle_inputs(btf, *([scans] if isinstance(scans, (str, os.PathLike)) else scans))
     scans, colorchecker, lamp_azimuth_deg, lamp_angle_deg = resolve_scans(
         scans, colorchecker, correction, lamp_azimuth_deg, lamp_angle_deg)
@@ -233,6 +244,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                        nonrigid=nonrigid, allow_mirror=mirror, crop=crop,
                        flow_spacing_mm=FLOW_SPACING_MM if flow_spacing_mm is None else flow_spacing_mm,
                        names=[str(s) for s in scans], sample=sample, debug_dir=debug_dir,
+                       max_residual_px=None if max_residual_px is None else float(max_residual_px), region=region,
                        progress=progress, cancel=cancel, log=log)
     out = write_scanset(ss, output, inputs=[*scans, btf, *([colorchecker] if colorchecker else [])])
     r = ss.record

@@ -292,6 +292,24 @@ def test_a_ctrl_c_after_the_command_has_returned_changes_nothing(capture):
     assert r.returncode == 0 and r.stderr == "" and "texels" in r.stdout, (r.returncode, r.stderr)
 
 
+def test_a_ctrl_c_inside_string_evaluated_code_exits_130_under_python_m(tmp_path):
+    """A KeyboardInterrupt raised in code evaluated from a string (a dataclass being built on import)
+    and caught: CPython's ``python -m`` killed the process by SIGINT after btf's line."""
+    (tmp_path / "interrupted_btf").mkdir()
+    (tmp_path / "interrupted_btf" / "__main__.py").write_text(textwrap.dedent("""
+        import sys
+        import btf_core.cli
+        btf_core.cli.main = lambda argv=None: exec("raise KeyboardInterrupt", {})
+        from btf_core.entry import main
+        sys.exit(main(["info"]))
+    """))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    r = subprocess.run([PY, "-m", "interrupted_btf"], capture_output=True, text=True, env=env, cwd=tmp_path,
+                       preexec_fn=default_sigint, timeout=60)
+    assert r.returncode == 130 and r.stderr.strip() == "btf info: interrupted; no output was left half-written", \
+        (r.returncode, r.stderr)
+
+
 @pytest.mark.parametrize("command", ["prepare", "fit", "synth"])
 def test_ctrl_c_in_other_commands_exits_130_and_leaves_no_output(capture, tmp_path, command):
     out = tmp_path / "out"

@@ -86,6 +86,45 @@ def check_options(*, dpi=None, lamp_angle_deg=None, lamp_azimuth_deg=None, flow_
                                 f"number of millimetres")
 
 
+def parse_region(text: str) -> tuple:
+    """``"X,Y,W,H"`` with an optional unit, ``px`` (the default) or ``mm``: ``(x, y, w, h, unit)``.
+
+    >>> parse_region("10,12.5,30,30mm")
+    (10.0, 12.5, 30.0, 30.0, 'mm')
+    """
+    t = str(text).strip().lower().replace(" ", "")
+    unit = "px"
+    for u in ("mm", "px"):
+        if t.endswith(u):
+            t, unit = t[: -len(u)], u
+    try:
+        v = [float(x) for x in t.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 4 or not all(math.isfinite(x) for x in v) or v[2] <= 0 or v[3] <= 0 or v[0] < 0 or v[1] < 0:
+        raise BTFValueError(f"--region {text!r}; expected X,Y,W,H with a positive width and height and X, Y >= 0, "
+                            f"in scan 0's pixels or, ending in mm, millimetres (e.g. 5,5,40,40mm)")
+    return (*v, unit)
+
+
+def region_mask(region, shape, dpi: float, name: str) -> np.ndarray:
+    """The (H, W) bool mask of ``region`` (:func:`parse_region`'s tuple, or ``(x, y, w, h)`` in pixels)
+    in an image of ``shape``, refused when it reaches outside the image or is too small to register on."""
+    x, y, w, h, unit = (*region, "px") if len(region) == 4 else region
+    f = dpi / MM_PER_INCH if unit == "mm" else 1.0
+    x0, y0, x1, y1 = (int(round(c * f)) for c in (x, y, x + w, y + h))
+    H, W = shape[:2]
+    shown = f"{x:g},{y:g},{w:g},{h:g}{unit}"
+    if x1 > W or y1 > H:
+        raise BTFValueError(f"--region {shown}: reaches to pixel ({x1}, {y1}) of {name}, which has {W} x {H}; "
+                            f"expected a rectangle inside it")
+    if min(x1 - x0, y1 - y0) < 32:
+        raise BTFValueError(f"--region {shown}: {x1 - x0} x {y1 - y0} pixels of {name}; expected at least 32 x 32")
+    m = np.zeros((H, W), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
 def check_dpis(dpis, names) -> None:
     """Refuse a scan whose resolution (from its file or given) is not a flatbed's."""
     for n, d in zip(names, dpis):

@@ -21,6 +21,7 @@ import numpy as np
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
 from ..util import map_threads
 from . import checks, colour_fit, register, resample
+from . import lamp_matched as lamp_matched_mod
 
 FORMAT = "btf-scanset"
 VERSION = 1
@@ -161,7 +162,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                   correction=None, reference: str = "paper", lamp_azimuth_deg: float = 90.0,
                   lamp_angle_deg: float = 30.0, nonrigid: bool = False, allow_mirror: bool = False,
                   crop: str = "material", flow_spacing_mm: float = FLOW_SPACING_MM, names=None, progress=None,
-                  cancel=None, log=None, sample=None, debug_dir=None) -> ScanSet:
+                  cancel=None, log=None, sample=None, debug_dir=None, max_residual_px: float | None = None,
+                  region=None) -> ScanSet:
     """Prepare four scans given as arrays (the library form of ``btf prepare``).
 
     Parameters
@@ -180,6 +182,10 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         (the largest rectangle that all four cover, background included).
     flow_spacing_mm : node spacing of the non-rigid flow (``nonrigid``), mm of the sample.
     sample : the sample BTF (a CompressedBTF), optional: scan 0 is compared with it (:mod:`.checks`).
+    max_residual_px : the largest acceptable registration residual, scan pixels (None: the method's
+        default); a larger one accepts a known-imperfect capture, and the record says so.
+    region : ``(x, y, width, height)`` in scan 0's pixels, or :func:`.checks.parse_region`'s tuple
+        (pixels or mm), or None: register on this part of scan 0 only (the sample, when it lies on a printed board or under a lid with reflections).
     """
     names = list(names or [f"scan {i}" for i in range(4)])
 
@@ -253,15 +259,21 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     ref = lin[0]
     warped = [ref]
     valid = [np.ones(ref.shape[:2], bool)]
+    registration_region = region  # ("region" below is the crop's)
+    reg_mask = None if region is None else checks.region_mask(region, ref.shape[:2], dpis[0], names[0])
+    fid = register.detect_fiducial(ref)
+    # Without a carrier and a flow, the opposite scan is registered onto its prediction from the
+    # other three under its own lamp, and every scan is judged against its prediction (lamp_matched).
+    lamp_matched = fid is None and not nonrigid
     if log is not None:
-        log(f"registering {', '.join(names[1:])}")
+        log(f"registering {', '.join(names[1:])}" + (" (lamp-matched)" if lamp_matched else ""))
 
     def register_one(i):
         try:
             # With a non-rigid warp the affine alone leaves pixels of local misfit: the residual is
             # checked once the flows are final (below), not on the affine.
-            return register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror,
-                                     max_residual_px=float("inf") if nonrigid else None,
+            return register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror, mask=reg_mask,
+                                     max_residual_px=float("inf") if nonrigid else max_residual_px,
                                      flow_spacing_px=spacing_px, cancel=cancel)
         except BTFCancelled:
             raise
@@ -276,8 +288,14 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
 
     # Three threads even on two cores: the tasks are alike, and the third would otherwise run alone
     # (11.4 s against 13 s on two); fewer where free memory is short.
-    regs = [None] + map_threads(register_one, range(1, 4), threads=register.scan_threads(3, ref.shape),
-                                done=registered)
+    if lamp_matched:
+        regs, warped, valid = lamp_matched_mod.register_series(
+            lin, names, mask=reg_mask, allow_mirror=allow_mirror, cancel=cancel, max_residual_px=max_residual_px,
+            threads=register.scan_threads(3, ref.shape))
+        step(3, total, None)
+    else:
+        regs = [None] + map_threads(register_one, range(1, 4), threads=register.scan_threads(3, ref.shape),
+                                    done=registered)
     # Without a carrier the residual is measured on gradient magnitude, whose own lamp bias is a
     # length on the sample (tens of micrometres), and a warped sample keeps about that much after
     # the flow: the limit is half a texel of the output where that is more than the fixed one
@@ -310,14 +328,14 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                 raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: alignment residual "
                                     f"{r.residual_px:.3f} px (max {limit:.3g}) with the non-rigid flow, correlation "
                                     f"{r.correlation:.3f}, method {r.method}; {r.details.get('flow', '')}")
-    for w, v in map_threads(lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4)):
-        warped.append(w)
-        valid.append(v)
+    if not lamp_matched:
+        for w, v in map_threads(lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4)):
+            warped.append(w)
+            valid.append(v)
 
     # 3. crop
     step(4, total, "cropping")
     all_valid = np.logical_and.reduce(valid)
-    fid = register.detect_fiducial(ref)
     if crop == "material":
         region = material_mask(ref, fid) & all_valid
     elif crop == "overlap":
@@ -380,6 +398,9 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         "colour": colour_rec,
         "quality": {"photometric_consistency": cons,
                     "worst_residual_px": max(r.residual_px for r in regs[1:]),
+                    "max_residual_px": max_residual_px,  # given by the user (None: the method's default)
+                    "registration_region": None if registration_region is None else list(registration_region),
+                    "lamp_matched": lamp_matched,
                     # The output is read at the BTF's pitch: a residual matters as a share of a texel.
                     "source_px_per_texel": texel_px,
                     "worst_residual_texels": max(r.residual_px for r in regs[1:]) / texel_px,

@@ -469,7 +469,29 @@ def _phase_shift(a: np.ndarray, b: np.ndarray):
 # rotation search
 
 
-def _rotation_candidates(g_ref, g_img, allow_mirror, interior=None):
+def _align_candidate(f_ref, cand, interior):
+    """Euclidean alignment of one candidate turn at the rotation level, and its NCC over the interior."""
+    h, w = f_ref.shape
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-5)
+    t, peak = _phase_shift(f_ref, cand)
+    m = np.array([[1.0, 0, t[0]], [0, 1, t[1]]])
+    try:
+        _, me = cv2.findTransformECC(f_ref, cand, m.astype(np.float32), cv2.MOTION_EUCLIDEAN, crit, None, 3)
+        # Only a small turn: ECC could otherwise slide towards another quarter turn.
+        if (np.all(np.isfinite(me)) and abs(math.degrees(math.atan2(me[1, 0], me[0, 0]))) < 8.0
+                and math.hypot(me[0, 2] - t[0], me[1, 2] - t[1]) < 0.1 * max(h, w)):
+            m = me.astype(np.float64)
+    except cv2.error:
+        pass
+    aligned = cv2.warpAffine(cand, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    valid = cv2.warpAffine(np.ones(cand.shape, np.uint8), m, (w, h),
+                           flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP).astype(bool)
+    sel = valid & interior
+    ncc = _pearson(f_ref, aligned, sel) if sel.sum() >= 64 else -1.0
+    return m, peak, ncc, float(valid.mean())
+
+
+def _rotation_candidates(g_ref, g_img, allow_mirror, interior=None, chroma=None):
     """Score every quarter turn (and mirror) of ``g_img`` against ``g_ref``, best first.
 
     Each candidate's translation comes from phase correlation, refined by a Euclidean ECC at this
@@ -478,33 +500,27 @@ def _rotation_candidates(g_ref, g_img, allow_mirror, interior=None):
     the NCC over ``interior`` (the sample away from its outline): over the whole overlap a square
     outline matches in every turn, and ECC refined a wrong turn of leather to 0.915, the right one
     to 0.911; over the interior they scored 0.1 and 0.9.
+
+    ``chroma``: optional (reference, image) local contrasts of the chromaticity at the same level,
+    aligned and scored the same way; a candidate keeps the better of the two. Under the opposite
+    lamp the shading of a relief reverses: the right turn of a wrinkled leather (40 degree slopes)
+    correlated at -0.21 in grey (wrong turns up to 0.10), and the grey alignment locked half a grain
+    cell off; its chromaticity, which diffuse shading leaves alone, scored 0.21 (wrong turns 0.08).
     """
     h, w = g_ref.shape
     interior = np.ones((h, w), bool) if interior is None else interior
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-5)
     out = []
     for mirrored in ((False, True) if allow_mirror else (False,)):
         for k in range(4):
-            cand = _orient(g_img, k, mirrored)
-            t, peak = _phase_shift(g_ref, cand)
-            m = np.array([[1.0, 0, t[0]], [0, 1, t[1]]])
-            try:
-                _, me = cv2.findTransformECC(g_ref, cand, m.astype(np.float32), cv2.MOTION_EUCLIDEAN, crit, None, 3)
-                # Only a small turn: ECC could otherwise slide towards another quarter turn.
-                if (np.all(np.isfinite(me)) and abs(math.degrees(math.atan2(me[1, 0], me[0, 0]))) < 8.0
-                        and math.hypot(me[0, 2] - t[0], me[1, 2] - t[1]) < 0.1 * max(h, w)):
-                    m = me.astype(np.float64)
-            except cv2.error:
-                pass
-            aligned = cv2.warpAffine(cand, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-            valid = cv2.warpAffine(np.ones(cand.shape, np.uint8), m, (w, h),
-                                   flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP).astype(bool)
-            frac = float(valid.mean())
-            sel = valid & interior
-            ncc = _pearson(g_ref, aligned, sel) if sel.sum() >= 64 else -1.0
+            m, peak, ncc, frac = _align_candidate(g_ref, _orient(g_img, k, mirrored), interior)
+            feature = "grey"
+            if chroma is not None:
+                m_c, peak_c, ncc_c, frac_c = _align_candidate(chroma[0], _orient(chroma[1], k, mirrored), interior)
+                if ncc_c > ncc:
+                    m, peak, ncc, frac, feature = m_c, peak_c, ncc_c, frac_c, "chromaticity"
             # An overlap of a sliver can correlate by chance; weight the score by how much overlaps.
             score = ncc * min(1.0, frac / 0.5)
-            out.append({"k": k, "mirrored": mirrored, "matrix": m, "peak": peak, "ncc": ncc,
+            out.append({"k": k, "mirrored": mirrored, "matrix": m, "peak": peak, "ncc": ncc, "feature": feature,
                         "overlap": frac, "score": float(score)})
     out.sort(key=lambda c: -c["score"])
     return out
@@ -525,9 +541,14 @@ def _local_contrast(grey: np.ndarray, sigma: float = 8.0) -> np.ndarray:
     return d / (s + eps)
 
 
-def _rotation_level(ref_grey, img_grey, side=_ROTATION_SIDE):
+def _red_blue(a: np.ndarray) -> np.ndarray:
+    """(R - B) / (R + G + B): a chromaticity coordinate that shading (a factor) leaves unchanged."""
+    return ((a[..., 0] - a[..., 2]) / (a.sum(axis=-1) + 1e-6)).astype(np.float32)
+
+
+def _rotation_level(ref_grey, img_grey, side=_ROTATION_SIDE, ref_rgb=None, img_rgb=None):
     """Local-contrast images of both scans at one common level, the reference's interior mask
-    there, and the two level sizes."""
+    there, the two level sizes, and (for colour scans) the local contrasts of their chromaticity."""
     # One scale factor for both, so that the two downsampled images keep the same pixel pitch.
     factor = max(1.0, max(ref_grey.shape) / side)
     sr, si = _level_size(ref_grey.shape, factor), _level_size(img_grey.shape, factor)
@@ -535,7 +556,10 @@ def _rotation_level(ref_grey, img_grey, side=_ROTATION_SIDE):
     interior = _sample_interior(ref_l)
     if interior.mean() < 0.05:
         interior = None
-    return _local_contrast(ref_l), _local_contrast(_resize(img_grey, si)), interior, sr, si
+    chroma = None
+    if ref_rgb is not None and img_rgb is not None and ref_rgb.ndim == 3 and img_rgb.ndim == 3:
+        chroma = (_local_contrast(_resize(_red_blue(ref_rgb), sr)), _local_contrast(_resize(_red_blue(img_rgb), si)))
+    return _local_contrast(ref_l), _local_contrast(_resize(img_grey, si)), interior, sr, si, chroma
 
 
 def find_rotation(reference, image, *, allow_mirror: bool = False) -> tuple[int, bool, float]:
@@ -572,10 +596,10 @@ def find_rotation(reference, image, *, allow_mirror: bool = False) -> tuple[int,
     >>> find_rotation(ref, np.rot90(ref, 3))[:2]
     (1, False)
     """
-    ref = _grey(_check_image("reference", reference, "find_rotation"))
-    img = _grey(_check_image("image", image, "find_rotation"))
-    g_ref, g_img, interior, _, _ = _rotation_level(ref, img)
-    best = _rotation_candidates(g_ref, g_img, allow_mirror, interior)[0]
+    ref_c = _check_image("reference", reference, "find_rotation")
+    img_c = _check_image("image", image, "find_rotation")
+    g_ref, g_img, interior, _, _, chroma = _rotation_level(_grey(ref_c), _grey(img_c), ref_rgb=ref_c, img_rgb=img_c)
+    best = _rotation_candidates(g_ref, g_img, allow_mirror, interior, chroma)[0]
     return best["k"], best["mirrored"], float(best["score"])
 
 
@@ -1778,8 +1802,8 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     details: dict = {"timings_s": timings}
 
     # 1. quarter turn and coarse translation on downsampled local-contrast images
-    f_ref, f_img, interior, sr, si = _rotation_level(ref_grey, img_grey)
-    cands = _rotation_candidates(f_ref, f_img, allow_mirror, interior)
+    f_ref, f_img, interior, sr, si, chroma = _rotation_level(ref_grey, img_grey, ref_rgb=ref, img_rgb=img)
+    cands = _rotation_candidates(f_ref, f_img, allow_mirror, interior, chroma)
     best = cands[0]
     k, mirrored = best["k"], best["mirrored"]
     details["rotation_scores"] = [{"k": c["k"], "mirrored": c["mirrored"], "score": round(c["score"], 4)}

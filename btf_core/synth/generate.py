@@ -54,6 +54,8 @@ class SynthOptions:
     noise: bool = True
     seed: int = 0
     colorchecker_crop: str = "card"  # framing of colorchecker.tif: tight, card or chart
+    relief_slope_deg: float = 0.0  # low-frequency wrinkles this steep (materials' relief_slope_deg); 0: flat
+    axis_scale: float = 0.003  # the scanner's carriage axis has 1 + this many pixels per mm as its CCD axis
     material_overrides: dict = field(default_factory=dict)
 
     def validate(self):
@@ -69,6 +71,10 @@ class SynthOptions:
             raise BTFValueError(f"pitch {self.pitch_mm} mm: expected > 0")
         if self.colorchecker_crop not in ("tight", "card", "chart"):
             raise BTFValueError(f"colorchecker_crop {self.colorchecker_crop!r}; expected tight, card or chart")
+        if not 0.0 <= self.relief_slope_deg <= 70.0:
+            raise BTFValueError(f"relief {self.relief_slope_deg} degrees; expected 0 (flat) to 70")
+        if not -0.1 <= self.axis_scale <= 0.1:
+            raise BTFValueError(f"axis scale {self.axis_scale}; expected a fraction in [-0.1, 0.1] (0.003: 0.3 %)")
         if self.fill and self.fiducial:
             raise BTFValueError("fill and fiducial together; expected one of them (a scan inside the sample "
                                 "cannot show the carrier around it)")
@@ -127,7 +133,10 @@ def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progr
     t_start = time.perf_counter()
     w, h = o.size
     size_mm = (w * o.pitch_mm, h * o.pitch_mm)
-    material = mat.make_material(family, seed=o.seed, size_mm=size_mm, **o.material_overrides)
+    overrides = dict(o.material_overrides)
+    if o.relief_slope_deg:
+        overrides.setdefault("relief_slope_deg", o.relief_slope_deg)
+    material = mat.make_material(family, seed=o.seed, size_mm=size_mm, **overrides)
     s = sampling_by_name(o.sampling)
     x0, y0 = o.sample_origin()
     sw, sh = o.sample_size
@@ -151,7 +160,8 @@ def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progr
     # 2. four scans and the grey row
     t0 = time.perf_counter()
     model = scn.ScannerModel(dpi=o.dpi, lamp_angle_deg=o.lamp_angle_deg, supersampling=o.supersample,
-                             lamp_samples=o.lamp_samples, noise=o.noise)
+                             lamp_samples=o.lamp_samples, noise=o.noise,
+                             misregistration=scn.Misregistration(axis_scale=o.axis_scale))
     scans = []
     for r, name in enumerate(SCAN_NAMES):
         res = scn.scan(material, r, model, seed=o.seed, warp=scn.Warp() if o.warp else None,

@@ -76,6 +76,10 @@ _COMMON = {
     "shadow_soft_deg": 4.0,     # width of the shadow terminator (light source size + penumbra)
     "interreflection": 0.5,     # strength of the one-bounce term in concavities
     "parallax_steps": 128,      # most linear-search steps of the view ray (grazing views)
+    # Relief: low-frequency wrinkles (a hide lying unevenly) on top of any family's mesostructure;
+    # their steepest slope in the first 48 mm is relief_slope_deg. 0: flat, as measured samples are.
+    "relief_slope_deg": 0.0,
+    "relief_mm": 4.0,           # feature size of the wrinkles (about a third of their wavelength)
 }
 
 _DEFAULTS = {
@@ -659,6 +663,38 @@ class _Fibre:
 _GENERATORS = {"leather": _Leather, "wallpaper": _Wallpaper, "wood": _Wood, "cloth": _Cloth, "fibre": _Fibre}
 
 
+class _Relief:
+    """A family's generator with low-frequency wrinkles added to its heights.
+
+    Two octaves of gradient noise, scaled so that the steepest slope over the first 48 mm (sampled
+    every ``relief_mm / 16``) is ``relief_slope_deg``: slopes of up to about 40 degrees under a lamp
+    30 degrees from the normal shade whole wrinkles, and move shading edges with the lamp, which is
+    what biases a registration of scans under different lamps. Being part of the height field, the
+    wrinkles also tilt the normals, cast shadows (through the horizon maps) and appear in the
+    measured sample as they would on a real piece.
+    """
+
+    def __init__(self, base, p, seed):
+        self.base = base
+        self.scale = float(p["relief_mm"])
+        self.salt = _salt(seed, "relief")
+        step = self.scale / 16.0
+        g = np.arange(0.0, 48.0 + step, step)
+        U, V = np.meshgrid(g, g)
+        r = self._raw(U, V)
+        slope = np.hypot(*np.gradient(r, step))
+        self.amplitude_mm = math.tan(math.radians(float(p["relief_slope_deg"]))) / float(slope.max())
+        self.range_mm = (self.amplitude_mm * float(r.min()), self.amplitude_mm * float(r.max()))
+
+    def _raw(self, U, V):
+        return _noise(U, V, self.scale, self.salt, 2)
+
+    def __call__(self, U, V):
+        f = self.base(U, V)
+        f["h"] = f["h"] + self.amplitude_mm * self._raw(U, V)
+        return f
+
+
 # --------------------------------------------------------------------------------------------
 # The cached grid: heights and per-texel parameters at nodes, filled tile by tile on demand.
 # --------------------------------------------------------------------------------------------
@@ -956,10 +992,16 @@ class Material:
                                 f"{full['n_azimuths']!r} >= 4, parallax_steps {full['parallax_steps']!r} >= 1")
         if not full["shadow_soft_deg"] > 0:
             raise BTFValueError(f"{self.family} material: shadow_soft_deg {full['shadow_soft_deg']!r}; expected > 0")
+        if not (0.0 <= float(full["relief_slope_deg"]) <= 70.0 and float(full["relief_mm"]) > 0):
+            raise BTFValueError(f"{self.family} material: relief_slope_deg {full['relief_slope_deg']!r} must lie in "
+                                f"[0, 70] degrees and relief_mm {full['relief_mm']!r} be > 0")
         object.__setattr__(self, "seed", int(self.seed))
         object.__setattr__(self, "size_mm", (w, h))
         object.__setattr__(self, "params", full)
         gen = _GENERATORS[self.family](full, self.seed)
+        relief = _Relief(gen, full, self.seed) if float(full["relief_slope_deg"]) > 0 else None
+        if relief is not None:
+            gen = relief
         # Height offset (so the mean surface is z = 0) and bounds, from fixed clusters of points in
         # the first 48 mm: independent of size_mm, so a larger sample extends a smaller one.
         rng = np.random.default_rng([_salt(self.seed, "stats/" + self.family), 7])
@@ -974,6 +1016,10 @@ class Material:
         lo, hi = float(raw.min()) + offset, float(raw.max()) + offset
         pad = 0.2 * (hi - lo) + 1e-4
         lo, hi = lo - pad, hi + pad
+        if relief is not None:
+            # The clusters are too small to see the wrinkles' range: theirs is known.
+            r_lo, r_hi = relief.range_mm
+            lo, hi = lo + 1.2 * min(r_lo, 0.0), hi + 1.2 * max(r_hi, 0.0)
         horizon = float(np.clip((hi - lo) * math.tan(math.radians(80.0)), 0.3, 3.0))
         margin = min(horizon + max(-lo, hi) * _MAX_TAN_VIEW + 3 * g, 8.0)
         object.__setattr__(self, "_state", {"gen": gen, "offset": offset, "range": (lo, hi),

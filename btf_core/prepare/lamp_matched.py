@@ -1,0 +1,214 @@
+"""Registration and quality figures that the lamp cannot bias (METHOD.md 3; issue 20).
+
+Scan k is lit from azimuth ``phi - 90 k`` in the material's frame. Where the material reflects
+diffusely (linear values, shadows and highlights aside) a pixel's value is ``b . l_k``, with ``b``
+the albedo times the normal and ``l_k`` the lamp direction. The four lamps are two opposite pairs of
+one elevation, so ``l_0 + l_2 = l_1 + l_3``, and each scan is predicted by the other three::
+
+    I_k = I_(k+1) + I_(k-1) - I_(k+2)                       (linear values, scan indices mod 4)
+
+a prediction *under scan k's own lamp* (the leave-one-out photometric stereo solution for three
+unknowns from three scans, which is this sum). Matching a scan against its prediction compares
+like with like: no shading edge moves between the two.
+
+Used when there is no printed carrier (the carrier is flat, matte and lamp-independent) and no
+non-rigid flow (:func:`~btf_core.prepare.register.refine_flows` models the lamp there):
+
+* the two side scans (turned 90 and 270 degrees) are registered onto scan 0 as before; their lamps
+  are 90 degrees apart, and the shading's displacement of gradient features stays small
+  (0.02-0.08 texel measured on a leather with 40 degree wrinkles);
+* the opposite scan (180 degrees), whose shading reverses, is registered onto its prediction from
+  scan 0 and the two side scans. Registered onto scan 0 directly, that leather's opposite scan
+  locked onto the wrong quarter turn or 30 texels off; onto its prediction it was 0.03 texel off;
+* every scan's correlation and residual are measured against its own prediction (lamp-matched)
+  as well as against scan 0; the better correlation counts (a flat sample matches scan 0 best),
+  the residual reported is the lamp-matched one.
+
+Conventions as in :mod:`btf_core.prepare.register`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from ..errors import BTFCancelled, BTFError, BTFValueError
+from . import register as reg_mod
+
+__all__ = ["prediction", "opposite_and_sides", "register_opposite", "lamp_matched_figures", "accept",
+           "register_series"]
+
+
+def prediction(warped, valid, k: int):
+    """Scan ``k`` predicted from the other three under its own lamp, in the reference frame.
+
+    Parameters
+    ----------
+    warped : four (H, W, 3) float arrays
+        Linear scans resampled into the reference frame (scan 0 itself first).
+    valid : four (H, W) bool arrays
+        Where each holds data.
+    k : int in 0..3
+
+    Returns
+    -------
+    P : (H, W, 3) float32, clipped at 0
+    mask : (H, W) bool, where all three inputs hold data
+
+    Examples
+    --------
+    >>> a = [np.full((4, 4, 3), v, np.float32) for v in (0.2, 0.3, 0.4, 0.3)]
+    >>> P, m = prediction(a, [np.ones((4, 4), bool)] * 4, 2)
+    >>> float(P[0, 0, 0]), bool(m.all())
+    (0.4, True)
+    """
+    a, b, c = (k + 1) % 4, (k + 3) % 4, (k + 2) % 4
+    P = np.asarray(warped[a], np.float32) + np.asarray(warped[b], np.float32) - np.asarray(warped[c], np.float32)
+    return np.clip(P, 0.0, None), np.asarray(valid[a], bool) & np.asarray(valid[b], bool) & np.asarray(valid[c], bool)
+
+
+def opposite_and_sides(regs) -> tuple[int, tuple[int, int]] | None:
+    """Which of scans 1..3 is the opposite one (a half turn from scan 0) and which two are the sides,
+    from the quarter turns their pairwise registrations found; None unless two registered scans lie
+    a quarter turn either way (the opposite one may have failed or found a wrong turn: the shading
+    of a relief reverses under its lamp)."""
+    quarter = {i: r.rotation_k for i, r in enumerate(regs) if i > 0 and r is not None and not r.mirrored}
+    sides = sorted(i for i, k in quarter.items() if k in (1, 3))
+    if len(sides) != 2 or quarter[sides[0]] == quarter[sides[1]]:
+        return None
+    opposite = ({1, 2, 3} - set(sides)).pop()
+    return opposite, (sides[0], sides[1])
+
+
+def register_opposite(lin, warped, valid, opposite: int, *, mask=None, cancel=None, **kw):
+    """Register scan ``opposite`` onto its prediction from the other three (see the module notes).
+
+    ``warped`` / ``valid`` must hold scan 0 and the two side scans in the reference frame. Returns
+    the :class:`~btf_core.prepare.register.Registration`, its method ``"lamp-matched"``; its
+    correlation and residual are left to :func:`lamp_matched_figures`. ``kw`` goes to
+    :func:`~btf_core.prepare.register.register` (the checks are made by the caller).
+    """
+    P, m = prediction(warped, valid, opposite)
+    # Outside the side scans' cover the prediction is unknown: scan 0 stands in there, so that no
+    # artificial edge (a material filling the scans leaves one all round) draws the turn and the
+    # coarse levels; the mask keeps the fine fit on the prediction.
+    P[~m] = np.asarray(warped[0], np.float32)[~m]
+    if mask is not None:
+        m = m & mask
+    m = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    r = reg_mod.register(P, lin[opposite], mask=m, min_correlation=-np.inf, max_residual_px=np.inf,
+                         cancel=cancel, **kw)
+    return dataclasses.replace(r, method="lamp-matched", details={**r.details, "lamp_matched_onto": "prediction"})
+
+
+def lamp_matched_figures(warped, valid, k: int, *, mask=None, levels_factor: float = 1.0) -> dict:
+    """Correlation (with its null) and corner-box residual of scan ``k`` against its prediction.
+
+    Returns a dict: ``correlation``, ``correlation_null_median``, ``residual_px`` (RMS over the four
+    corner boxes of the translation left between the scan and its prediction, reference pixels;
+    never below half the largest of them) and ``residual_boxes``.
+    """
+    P, m = prediction(warped, valid, k)
+    v = m & np.asarray(valid[k], bool)
+    if mask is not None:
+        v &= mask
+    v = cv2.erode(v.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    out = {"correlation": float("nan"), "correlation_null_median": float("nan"), "residual_px": float("nan"),
+           "residual_boxes": 0}
+    if v.sum() < 256:
+        return out
+    Wk = np.asarray(warped[k], np.float32)
+    corr, _, null = reg_mod._match_correlation(reg_mod._grey(P), reg_mod._grey(Wk), v, with_null=True)
+    res, nq = reg_mod._split_residual(P, Wk, "gradient", None, v, levels_factor)
+    out.update(correlation=float(corr), correlation_null_median=float(null), residual_px=float(res),
+               residual_boxes=int(nq))
+    return out
+
+
+def accept(regs, lin, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN_CORRELATION,
+           max_residual_px=None):
+    """Figures and checks of scans 1..3 after the lamp-matched registration: returns the
+    registrations with ``correlation`` and ``residual_px`` replaced by the figures that count, or
+    raises BTFValueError naming them."""
+    limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
+    out = [None]
+    for k in range(1, 4):
+        r = regs[k]
+        f = lamp_matched_figures(warped, valid, k, mask=mask, levels_factor=r.details.get("ecc_levels", [1.0])[-1])
+        pair_null = r.details.get("correlation_null_median", float("nan"))
+        pair = (r.correlation, pair_null) if r.method != "lamp-matched" else (float("nan"), float("nan"))
+        # The better-matched comparison decides "same sample": scan 0 for a flat sample, the
+        # prediction for a relief (whose shading moves with the lamp).
+        corr, null = max([pair, (f["correlation"], f["correlation_null_median"])],
+                         key=lambda t: -np.inf if not np.isfinite(t[0]) else t[0])
+        residual = f["residual_px"]
+        figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
+                   f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
+                   f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), lamp-matched residual "
+                   f"{residual:.3f} px (max {limit:g}, {f['residual_boxes']} corner boxes), method {r.method}")
+        if not reg_mod.correlation_accepted(corr, null, min_correlation):
+            raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the scans do not match well "
+                                f"enough: {figures}; expected scans of one sample (check the files and their order)")
+        if not (np.isfinite(residual) and residual <= limit):
+            raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the alignment cannot be trusted: "
+                                f"{figures}. Register on the sample alone (--region X,Y,W,H), or accept a known "
+                                f"imperfect capture with --max-residual PX")
+        details = {**r.details, "pairwise_residual_px": r.residual_px, "pairwise_correlation": r.correlation,
+                   "lamp_matched": f, "figures": figures}
+        out.append(dataclasses.replace(r, residual_px=float(residual), correlation=float(corr), details=details))
+    return out
+
+
+def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, min_correlation=reg_mod.MIN_CORRELATION,
+                    max_residual_px=None, threads=None, **kw):
+    """Register scans 1..3 onto scan 0 (the lamp-matched series; module notes).
+
+    Returns ``(registrations, warped, valid)``: four entries each (None, scan 0, all-true first).
+    Raises BTFValueError naming the scan and the figures when a registration cannot be trusted.
+    """
+    from ..util import map_threads
+    ref = lin[0]
+    shape = ref.shape[:2]
+    errors = {}
+
+    def pairwise(i):
+        try:
+            return reg_mod.register(ref, lin[i], mask=mask, allow_mirror=allow_mirror, cancel=cancel,
+                                    min_correlation=-np.inf, max_residual_px=np.inf, **kw)
+        except BTFCancelled:
+            raise
+        except BTFError as e:
+            errors[i] = e
+            return None
+
+    regs = [None] + map_threads(pairwise, range(1, 4), threads=threads)
+    roles = opposite_and_sides(regs)
+    if roles is None:
+        i = min(errors) if errors else 1
+        detail = errors[i] if i in errors else "no two scans were found a quarter turn either way from scan 0"
+        raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {detail}")
+    opposite, sides = roles
+    warped = [ref, None, None, None]
+    valid = [np.ones(shape, bool), None, None, None]
+    for i in sides:
+        warped[i], valid[i] = reg_mod.warp(lin[i], regs[i], shape)
+    try:
+        regs[opposite] = register_opposite(lin, warped, valid, opposite, mask=mask, cancel=cancel,
+                                           allow_mirror=allow_mirror, **kw)
+    except BTFCancelled:
+        raise
+    except BTFError as e:
+        # The registration onto scan 0 is then judged by its lamp-matched figures like the others.
+        if regs[opposite] is None:
+            raise BTFValueError(f"{names[opposite]}: registration onto {names[0]} ({errors[opposite]}) and onto "
+                                f"its lamp-matched prediction from {names[0]}, {names[sides[0]]} and "
+                                f"{names[sides[1]]} ({e}) failed") from None
+        regs[opposite] = dataclasses.replace(regs[opposite], details={**regs[opposite].details,
+                                                                      "lamp_matched_failed": str(e)})
+    warped[opposite], valid[opposite] = reg_mod.warp(lin[opposite], regs[opposite], shape)
+    regs = accept(regs, lin, warped, valid, names, mask=mask, min_correlation=min_correlation,
+                  max_residual_px=max_residual_px)
+    return regs, warped, valid
+
