@@ -185,7 +185,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     max_residual_px : the largest acceptable registration residual, scan pixels (None: the method's
         default); a larger one accepts a known-imperfect capture, and the record says so.
     region : ``(x, y, width, height)`` in scan 0's pixels, or :func:`.checks.parse_region`'s tuple
-        (pixels or mm), or None: register on this part of scan 0 only (the sample, when it lies on a printed board or under a lid with reflections).
+        (pixels or mm), or None: register on this part of scan 0 only (the sample, when it lies on a
+        printed board or under a lid with reflections).
     """
     names = list(names or [f"scan {i}" for i in range(4)])
 
