@@ -61,7 +61,7 @@ def prediction(warped, valid, k: int):
     --------
     >>> a = [np.full((4, 4, 3), v, np.float32) for v in (0.2, 0.3, 0.4, 0.3)]
     >>> P, m = prediction(a, [np.ones((4, 4), bool)] * 4, 2)
-    >>> float(P[0, 0, 0]), bool(m.all())
+    >>> round(float(P[0, 0, 0]), 4), bool(m.all())
     (0.4, True)
     """
     a, b, c = (k + 1) % 4, (k + 3) % 4, (k + 2) % 4
