@@ -98,7 +98,7 @@ def cmd_info(args) -> int:
     print(f"  format      {d['format']} ({btf.layout.upper()})")
     print(f"  size        {btf.width} x {btf.height} texels"
           + (f" = {d['size_mm'][0]:.1f} x {d['size_mm'][1]:.1f} mm" if d["size_mm"] else ""))
-    print(f"  pitch       " + (f"{btf.ppmm:g} texels/mm ({btf.pitch_mm:.4f} mm per texel, "
+    print("  pitch       " + (f"{btf.ppmm:g} texels/mm ({btf.pitch_mm:.4f} mm per texel, "
                                f"{btf.ppmm * 25.4:.0f} dpi)" if btf.ppmm > 0 else "unknown (ppmm = 0)"))
     print(f"  directions  {btf.n_views} views x {btf.n_lights} lights ({btf.lights.name}), "
           f"up to {d['max_theta_deg']:.1f} deg")
@@ -237,7 +237,8 @@ def cmd_prepare(args) -> int:
     from .prepare.checks import CLI_NAMES, check_options
     # Before any file is read: a NaN dpi otherwise ends in a traceback, a tiny one in a huge allocation.
     # The flow spacing is checked where it is used (prepare_scans), in the library's words.
-    check_options(dpi=args.dpi, lamp_angle_deg=args.lamp_angle, lamp_azimuth_deg=args.lamp_azimuth, names=CLI_NAMES)
+    check_options(dpi=args.dpi, lamp_angle_deg=args.lamp_angle, lamp_azimuth_deg=args.lamp_azimuth,
+                  max_residual_px=args.max_residual, names=CLI_NAMES)
     scans = args.scans[0] if len(args.scans) == 1 and Path(args.scans[0]).is_dir() else list(args.scans)
     if isinstance(scans, list) and len(scans) != 4:
         raise BTFValueError(f"{len(scans)} scans given ({', '.join(scans) or 'none'}); expected four, "

@@ -18,7 +18,6 @@ in a worker thread and keep only the result.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import time
@@ -215,15 +214,12 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     ``data["record"]`` holds the scan set's record, ``data["lamp_azimuths_deg"]`` the derived azimuths.
     """
     from .files import read
-    from .prepare import colour_fit
+    from .prepare import checks, colour_fit
     from .prepare.pipeline import FLOW_SPACING_MM, prepare_scans, write_scanset
     from .prepare.scans import load_scan
-    from .prepare import checks
     t0 = time.perf_counter()
     if isinstance(region, str):
         region = checks.parse_region(region)
-    if max_residual_px is not None and not (math.isfinite(float(max_residual_px)) and float(max_residual_px) > 0):
-        raise BTFValueError(f"--max-residual {max_residual_px}; expected a positive number of scan pixels")
     settle_inputs(btf, *([scans] if isinstance(scans, (str, os.PathLike)) else scans))
     scans, colorchecker, lamp_azimuth_deg, lamp_angle_deg = resolve_scans(
         scans, colorchecker, correction, lamp_azimuth_deg, lamp_angle_deg)
@@ -244,7 +240,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                        nonrigid=nonrigid, allow_mirror=mirror, crop=crop,
                        flow_spacing_mm=FLOW_SPACING_MM if flow_spacing_mm is None else flow_spacing_mm,
                        names=[str(s) for s in scans], sample=sample, debug_dir=debug_dir,
-                       max_residual_px=None if max_residual_px is None else float(max_residual_px), region=region,
+                       max_residual_px=max_residual_px, region=region,
                        progress=progress, cancel=cancel, log=log)
     out = write_scanset(ss, output, inputs=[*scans, btf, *([colorchecker] if colorchecker else [])])
     r = ss.record

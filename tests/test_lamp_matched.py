@@ -85,6 +85,14 @@ def test_an_untrustworthy_registration_is_refused_with_what_to_do_and_max_residu
     assert json.loads((tmp_path / "b" / "scanset.json").read_text())["quality"]["max_residual_px"] == 5.0
 
 
+@pytest.mark.parametrize("value", ["0", "-1", "nan"])
+def test_a_bad_max_residual_is_refused_before_any_file_is_read(value, tmp_path):
+    r = subprocess.run([PY, "-m", "btf_core", "prepare", str(tmp_path / "missing"), "--btf", str(tmp_path / "x.btf"),
+                        "-o", str(tmp_path / "o"), "--max-residual", value], capture_output=True, text=True)
+    assert r.returncode == 2 and f"--max-residual {value} px: expected a positive" in r.stderr, r.stderr
+    assert not (tmp_path / "o").exists()
+
+
 def test_region_registers_on_part_of_scan_0_and_is_recorded(relief, tmp_path):
     truth = json.loads((relief / "truth.json").read_text())
     w, h = truth["scans"][0]["image_size"]

@@ -1,6 +1,5 @@
 """Output sets never lose a user's file and never leave a mix of two runs: kills, full disks, Ctrl-C."""
 
-import json
 import os
 import resource
 import signal
@@ -13,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from btf_core.errors import BTFValueError
-from btf_core.publish import (BTFWriteError, foreign_files, is_temporary, output_set, read_manifest, recover,
+from btf_core.publish import (foreign_files, is_temporary, output_set, read_manifest, recover,
                               verify)
 
 PY = sys.executable
@@ -242,14 +241,9 @@ def default_sigint():
 def interrupt_after(p, marker: str, seconds: float):
     """SIGINT ``seconds`` after the process has loaded the shared library ``marker`` (past Python's own
     start-up, in which no program can catch a Ctrl-C)."""
-    t_end = time.monotonic() + 60
-    while time.monotonic() < t_end and p.poll() is None:
-        try:
-            if marker in Path(f"/proc/{p.pid}/maps").read_text():
-                break
-        except OSError:
-            pass
-        time.sleep(0.005)
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_kill import started
+    started(p, marker)
     time.sleep(seconds)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)

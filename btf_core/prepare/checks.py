@@ -37,9 +37,9 @@ MM_PER_INCH = 25.4
 DPI_RANGE = (50.0, 25600.0)
 #: The names of the parameters in messages: the library's, and ``btf prepare``'s options.
 NAMES = {"dpi": "dpi", "lamp_angle_deg": "lamp angle", "lamp_azimuth_deg": "lamp azimuth",
-         "flow_spacing_mm": "flow spacing"}
+         "flow_spacing_mm": "flow spacing", "max_residual_px": "max residual"}
 CLI_NAMES = {"dpi": "--dpi", "lamp_angle_deg": "--lamp-angle", "lamp_azimuth_deg": "--lamp-azimuth",
-             "flow_spacing_mm": "--flow-spacing"}
+             "flow_spacing_mm": "--flow-spacing", "max_residual_px": "--max-residual"}
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
@@ -56,7 +56,7 @@ def _show(value) -> str:
 
 
 def check_options(*, dpi=None, lamp_angle_deg=None, lamp_azimuth_deg=None, flow_spacing_mm=None,
-                  names=None) -> None:
+                  max_residual_px=None, names=None) -> None:
     """Refuse a parameter that is not a finite number in its range (None: not given, not checked).
 
     ``names`` maps the keyword names to what the message calls them (:data:`CLI_NAMES` for the
@@ -84,6 +84,11 @@ def check_options(*, dpi=None, lamp_angle_deg=None, lamp_azimuth_deg=None, flow_
         if not (math.isfinite(f) and f > 0):
             raise BTFValueError(f"{names['flow_spacing_mm']} {_show(flow_spacing_mm)} mm: expected a positive, finite "
                                 f"number of millimetres")
+    if max_residual_px is not None:
+        r = _num(max_residual_px)
+        if not (math.isfinite(r) and r > 0):
+            raise BTFValueError(f"{names['max_residual_px']} {_show(max_residual_px)} px: expected a positive, finite "
+                                f"number of scan pixels")
 
 
 def parse_region(text: str) -> tuple:
@@ -516,11 +521,13 @@ def check_against_sample(sample, scan, dpi: float, pitch_mm: float, lamp_azimuth
 
 
 def check_inputs(scans, dpis, pitch_mm: float, *, lamp_azimuth_deg: float, lamp_angle_deg: float,
-                 flow_spacing_mm: float | None = None, names, sample_shape=None) -> tuple[list[str], dict]:
+                 flow_spacing_mm: float | None = None, max_residual_px: float | None = None, names,
+                 sample_shape=None) -> tuple[list[str], dict]:
     """The checks before any work: parameters, memory, plausibility of the dpi, distinct scans.
     Raises for a refusal; returns (warnings, figures)."""
     names = list(names)
-    check_options(lamp_angle_deg=lamp_angle_deg, lamp_azimuth_deg=lamp_azimuth_deg, flow_spacing_mm=flow_spacing_mm)
+    check_options(lamp_angle_deg=lamp_angle_deg, lamp_azimuth_deg=lamp_azimuth_deg, flow_spacing_mm=flow_spacing_mm,
+                  max_residual_px=max_residual_px)
     check_dpis(dpis, names)
     shape = np.asarray(scans[0]).shape[:2]
     check_memory(shape, float(dpis[0]), pitch_mm, names[0])

@@ -219,7 +219,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # Refusals before any work; warnings go into the record and the log.
     warnings, checked = checks.check_inputs(scans, dpis, pitch_mm, lamp_azimuth_deg=lamp_azimuth_deg,
                                             lamp_angle_deg=lamp_angle_deg, flow_spacing_mm=flow_spacing_mm,
-                                            names=names, sample_shape=None if sample is None else
+                                            max_residual_px=max_residual_px, names=names, sample_shape=None if sample is None else
                                             (sample.height, sample.width))
     # At least three nodes across the shorter side.
     spacing_px = min(flow_spacing_mm * dpis[0] / 25.4, (min(shapes[0][:2]) - 1) / 2.0)

@@ -541,11 +541,6 @@ def _local_contrast(grey: np.ndarray, sigma: float = 8.0) -> np.ndarray:
     return d / (s + eps)
 
 
-def _red_blue(a: np.ndarray) -> np.ndarray:
-    """(R - B) / (R + G + B): a chromaticity coordinate that shading (a factor) leaves unchanged."""
-    return ((a[..., 0] - a[..., 2]) / (a.sum(axis=-1) + 1e-6)).astype(np.float32)
-
-
 def _rotation_level(ref_grey, img_grey, side=_ROTATION_SIDE, ref_rgb=None, img_rgb=None):
     """Local-contrast images of both scans at one common level, the reference's interior mask
     there, the two level sizes, and (for colour scans) the local contrasts of their chromaticity."""
@@ -558,7 +553,9 @@ def _rotation_level(ref_grey, img_grey, side=_ROTATION_SIDE, ref_rgb=None, img_r
         interior = None
     chroma = None
     if ref_rgb is not None and img_rgb is not None and ref_rgb.ndim == 3 and img_rgb.ndim == 3:
-        chroma = (_local_contrast(_resize(_red_blue(ref_rgb), sr)), _local_contrast(_resize(_red_blue(img_rgb), si)))
+        # (r - b) / (r + g + b): one coordinate of the chromaticity, which shading (a factor) leaves alone
+        red_blue = lambda a: np.subtract(*np.moveaxis(_chromaticity(a), -1, 0))  # noqa: E731
+        chroma = (_local_contrast(_resize(red_blue(ref_rgb), sr)), _local_contrast(_resize(red_blue(img_rgb), si)))
     return _local_contrast(ref_l), _local_contrast(_resize(img_grey, si)), interior, sr, si, chroma
 
 

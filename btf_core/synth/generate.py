@@ -71,8 +71,9 @@ class SynthOptions:
             raise BTFValueError(f"pitch {self.pitch_mm} mm: expected > 0")
         if self.colorchecker_crop not in ("tight", "card", "chart"):
             raise BTFValueError(f"colorchecker_crop {self.colorchecker_crop!r}; expected tight, card or chart")
-        if not 0.0 <= self.relief_slope_deg <= 70.0:
-            raise BTFValueError(f"relief {self.relief_slope_deg} degrees; expected 0 (flat) to 70")
+        # Before any file is written, in the option's words; the material checks it too, by its name.
+        if not 0.0 <= self.relief_slope_deg <= mat.RELIEF_MAX_DEG:
+            raise BTFValueError(f"relief {self.relief_slope_deg:g} degrees; expected 0 (flat) to {mat.RELIEF_MAX_DEG:g}")
         if not -0.1 <= self.axis_scale <= 0.1:
             raise BTFValueError(f"axis scale {self.axis_scale}; expected a fraction in [-0.1, 0.1] (0.003: 0.3 %)")
         if self.fill and self.fiducial:

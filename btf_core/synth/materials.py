@@ -662,6 +662,9 @@ class _Fibre:
 
 _GENERATORS = {"leather": _Leather, "wallpaper": _Wallpaper, "wood": _Wood, "cloth": _Cloth, "fibre": _Fibre}
 
+#: Steepest relief (``relief_slope_deg``) a material accepts, degrees.
+RELIEF_MAX_DEG = 70.0
+
 
 class _Relief:
     """A family's generator with low-frequency wrinkles added to its heights.
@@ -992,9 +995,9 @@ class Material:
                                 f"{full['n_azimuths']!r} >= 4, parallax_steps {full['parallax_steps']!r} >= 1")
         if not full["shadow_soft_deg"] > 0:
             raise BTFValueError(f"{self.family} material: shadow_soft_deg {full['shadow_soft_deg']!r}; expected > 0")
-        if not (0.0 <= float(full["relief_slope_deg"]) <= 70.0 and float(full["relief_mm"]) > 0):
+        if not (0.0 <= float(full["relief_slope_deg"]) <= RELIEF_MAX_DEG and float(full["relief_mm"]) > 0):
             raise BTFValueError(f"{self.family} material: relief_slope_deg {full['relief_slope_deg']!r} must lie in "
-                                f"[0, 70] degrees and relief_mm {full['relief_mm']!r} be > 0")
+                                f"[0, {RELIEF_MAX_DEG:g}] degrees and relief_mm {full['relief_mm']!r} be > 0")
         object.__setattr__(self, "seed", int(self.seed))
         object.__setattr__(self, "size_mm", (w, h))
         object.__setattr__(self, "params", full)
