@@ -8,8 +8,11 @@ it: the residual that ``scanset.json`` reports, and whether prepare accepted the
 self-check is honest when the residual is at least half the true worst error, and a capture is
 never accepted with a true error above one output texel.
 
-    python bench/bench_registration.py [--families leather,wallpaper,wood,cloth,fibre] [--dpi 300]
+    python bench/bench_registration.py [--families leather,wallpaper,wood,cloth,fibre] [--dpis 300[,600,...]]
                                        [--size 256] [--relief 40] [--seed 0] [--work DIR] [--json FILE]
+
+More than one resolution (``--dpis 300,508,600,1200``: 508 is 2 pixels per texel, the others no
+whole multiple) repeats every case at each.
 
 Prints one row per case and scan, then a summary; exits 1 when a case breaks either rule.
 """
@@ -51,12 +54,14 @@ def true_error(truth: dict, rec: dict, k: int, n: int = 40) -> tuple[float, floa
     return float(np.sqrt(np.mean(d ** 2))), float(d.max())
 
 
-def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, a) -> dict:
+def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, dpi: float, a) -> dict:
     tag = f"{family}-{'relief' if relief else 'flat'}-{'fill' if fill else 'lid'}-{'carrier' if carrier else 'none'}"
+    if dpi != 300.0:
+        tag += f"-{dpi:g}dpi"
     d = work / tag
     if not (d / "truth.json").is_file():
         cmd = [PY, "-m", "btf_core", "synth", family, "-o", d, "--size", f"{a.size}x{a.size}", "--sample-size",
-               f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", "8", "--dpi", a.dpi,
+               f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", "8", "--dpi", dpi,
                "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", a.seed]
         cmd += ["--fill"] if fill else []
         cmd += ["--fiducial"] if carrier else []
@@ -65,12 +70,18 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
     p = subprocess.run([PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf"), "-o", str(d / "prep")],
                        capture_output=True, text=True)
     row = {"case": tag, "accepted": p.returncode == 0, "prepare_s": round(time.perf_counter() - t0, 1)}
+    truth = json.loads((d / "truth.json").read_text())
     if p.returncode:
         row["error"] = p.stderr.strip().splitlines()[-1][:300] if p.stderr.strip() else f"status {p.returncode}"
-        # The true error of what was refused is measured through the library with the checks off.
         row["scans"] = []
+        # Was the refusal right? The same registration accepted whatever its residual.
+        q = subprocess.run([PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf"), "-o",
+                            str(d / "prep_unchecked"), "--max-residual", "1e6"], capture_output=True, text=True)
+        if q.returncode == 0:
+            rec = json.loads((d / "prep_unchecked" / "scanset.json").read_text())
+            texel = rec["quality"]["source_px_per_texel"]
+            row["refused_true_max_texel"] = [true_error(truth, rec, k)[1] / texel for k in (1, 2, 3)]
         return row
-    truth = json.loads((d / "truth.json").read_text())
     rec = json.loads((d / "prep" / "scanset.json").read_text())
     texel = rec["quality"]["source_px_per_texel"]
     row["scans"] = []
@@ -86,7 +97,7 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--families", default=",".join(FAMILIES))
-    ap.add_argument("--dpi", type=float, default=300.0)
+    ap.add_argument("--dpis", default="300", help="scan resolutions, comma-separated")
     ap.add_argument("--size", type=int, default=256, help="side of the whole sample, texels of 0.1 mm")
     ap.add_argument("--relief", type=float, default=40.0, help="slope of the relief cases, degrees")
     ap.add_argument("--seed", type=int, default=0)
@@ -97,24 +108,24 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     rows, bad = [], []
     print(f"{'case':<32} {'scan':>4} {'method':<14} {'true max':>9} {'true rms':>9} {'residual':>9}  (output texels)")
-    for family in a.families.split(","):
-        for relief in (0.0, a.relief):
-            for fill in (False, True):
-                for carrier in (False, True):
-                    if fill and carrier:  # a scan inside the sample cannot show the carrier around it
-                        continue
-                    row = run_case(work, family, relief, fill, carrier, a)
-                    rows.append(row)
-                    if not row["accepted"]:
-                        print(f"{row['case']:<32} refused: {row['error']}", flush=True)
-                        continue
-                    for s in row["scans"]:
-                        honest = s["residual_texel"] >= 0.5 * s["true_max_texel"]
-                        if not honest or s["true_max_texel"] > 1.0:
-                            bad.append((row["case"], s["k"]))
-                        print(f"{row['case']:<32} {s['k']:>4} {s['method']:<14} {s['true_max_texel']:9.3f} "
-                              f"{s['true_rms_texel']:9.3f} {s['residual_texel']:9.3f}"
-                              f"{'' if honest else '  residual below half the true error'}", flush=True)
+    cases = [(f, r, fill, c, float(d)) for d in a.dpis.split(",") for f in a.families.split(",")
+             for r in (0.0, a.relief) for fill in (False, True) for c in (False, True)
+             if not (fill and c)]  # a scan inside the sample cannot show the carrier around it
+    for family, relief, fill, carrier, dpi in cases:
+        row = run_case(work, family, relief, fill, carrier, dpi, a)
+        rows.append(row)
+        if not row["accepted"]:
+            was = row.get("refused_true_max_texel")
+            print(f"{row['case']:<32} refused" + (f" (true max {', '.join(f'{v:.2f}' for v in was)} texel)" if was else "")
+                  + f": {row['error']}", flush=True)
+            continue
+        for s in row["scans"]:
+            honest = s["residual_texel"] >= 0.5 * s["true_max_texel"]
+            if not honest or s["true_max_texel"] > 1.0:
+                bad.append((row["case"], s["k"]))
+            print(f"{row['case']:<32} {s['k']:>4} {s['method']:<14} {s['true_max_texel']:9.3f} "
+                  f"{s['true_rms_texel']:9.3f} {s['residual_texel']:9.3f}"
+                  f"{'' if honest else '  residual below half the true error'}", flush=True)
     acc = [s for r in rows if r["accepted"] for s in r["scans"]]
     if acc:
         worst = max(s["true_max_texel"] for s in acc)

@@ -49,6 +49,8 @@ def test_roles_come_from_the_quarter_turns_found():
     assert lamp_matched.opposite_and_sides([None, R(2), R(3), R(1)]) == (1, (2, 3))  # another order
     assert lamp_matched.opposite_and_sides([None, R(3), None, R(1)]) == (2, (1, 3))  # opposite failed
     assert lamp_matched.opposite_and_sides([None, R(3), R(3), R(0)]) is None
+    # a scan of another sample found at a side's turn: the order of taking decides
+    assert lamp_matched.opposite_and_sides([None, R(3), R(1), R(1)]) == (2, (1, 3))
 
 
 @pytest.fixture(scope="module")
@@ -132,3 +134,21 @@ def test_synth_relief_is_checked_and_recorded(tmp_path):
     u, v = np.meshgrid(np.linspace(0.5, 9.5, 60), np.linspace(0.5, 9.5, 60))
     tilt = lambda m: np.degrees(np.arccos(m.normal(u.ravel(), v.ravel())[:, 2]))
     assert tilt(flat).max() < 10 and 20 < np.percentile(tilt(wrinkled), 99) < 50
+
+
+@pytest.mark.parametrize("carrier", [False, True])
+def test_a_scan_of_another_sample_is_refused_also_on_one_carrier(tmp_path, carrier):
+    from btf_core.errors import BTFError
+    from btf_core.prepare.pipeline import prepare_scans
+    from btf_core.prepare.scans import load_scan
+    from btf_core.synth.generate import SCAN_NAMES, SynthOptions, synthesize
+    opts = dict(size=(128, 128), sample_size=(32, 32), sampling="small2", k=(4,), dpi=300.0, supersample=1,
+                lamp_samples=4, fiducial=carrier)
+    for seed in (0, 7):  # two pieces of one leather; on the carrier, the same print around both
+        synthesize("leather", tmp_path / f"s{seed}", SynthOptions(**opts, seed=seed), log=lambda *a: None)
+    loaded = [load_scan(tmp_path / "s0" / n) for n in SCAN_NAMES]
+    scans, dpis = [s[0] for s in loaded], [s[1] for s in loaded]
+    prepare_scans(scans, dpis, 0.1)  # the right four
+    scans[2] = load_scan(tmp_path / "s7" / SCAN_NAMES[2])[0]
+    with pytest.raises(BTFError, match="do not match"):
+        prepare_scans(scans, dpis, 0.1)

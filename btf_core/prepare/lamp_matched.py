@@ -22,7 +22,17 @@ non-rigid flow (:func:`~btf_core.prepare.register.refine_flows` models the lamp 
   locked onto the wrong quarter turn or 30 texels off; onto its prediction it was 0.03 texel off;
 * every scan's correlation and residual are measured against its own prediction (lamp-matched)
   as well as against scan 0; the better correlation counts (a flat sample matches scan 0 best),
-  the residual reported is the lamp-matched one.
+  the residual reported is the lamp-matched one;
+* each side scan is registered a second time, onto its prediction, and the residual is at least the
+  distance between the two estimates. Where no outline anchors the fit (a material filling the
+  scans) the lamp displaces every scan's texture by the same amount the corner boxes would have to
+  measure it against: on a glossy leather the side scans were 0.9-2.2 texels off with corner boxes
+  of 0.5 texel, and the two estimates 0.6-0.9 texel apart, which refuses the capture. The
+  displacement itself cannot be told from a shift of the sample by the scans alone: only a lid, a
+  carrier or the BTF sample can anchor it.
+
+Used also (:func:`accept`) on a printed carrier and with a non-rigid flow, for the correlation only:
+a relief on a carrier scored 0.05 and 0.43 against scan 0 and 0.93-0.99 against its prediction.
 
 Conventions as in :mod:`btf_core.prepare.register`.
 """
@@ -35,6 +45,7 @@ import cv2
 import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFValueError
+from ..util import map_threads
 from . import register as reg_mod
 
 __all__ = ["prediction", "opposite_and_sides", "register_opposite", "lamp_matched_figures", "accept",
@@ -75,11 +86,16 @@ def opposite_and_sides(regs) -> tuple[int, tuple[int, int]] | None:
     a quarter turn either way (the opposite one may have failed or found a wrong turn: the shading
     of a relief reverses under its lamp)."""
     quarter = {i: r.rotation_k for i, r in enumerate(regs) if i > 0 and r is not None and not r.mirrored}
-    sides = sorted(i for i, k in quarter.items() if k in (1, 3))
-    if len(sides) != 2 or quarter[sides[0]] == quarter[sides[1]]:
-        return None
+    # One scan a quarter turn each way; where several are (a scan of another sample lands anywhere),
+    # the one the order of taking puts there (90 degrees clockwise: rotation_k 3).
+    sides = []
+    for k, expected in ((3, 1), (1, 3)):
+        found = [i for i, q in quarter.items() if q == k]
+        if not found:
+            return None
+        sides.append(expected if expected in found else found[0])
     opposite = ({1, 2, 3} - set(sides)).pop()
-    return opposite, (sides[0], sides[1])
+    return opposite, (min(sides), max(sides))
 
 
 def register_opposite(lin, warped, valid, opposite: int, *, mask=None, cancel=None, **kw):
@@ -103,8 +119,11 @@ def register_opposite(lin, warped, valid, opposite: int, *, mask=None, cancel=No
     return dataclasses.replace(r, method="lamp-matched", details={**r.details, "lamp_matched_onto": "prediction"})
 
 
-def lamp_matched_figures(warped, valid, k: int, *, mask=None, levels_factor: float = 1.0) -> dict:
+def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, levels_factor: float = 1.0) -> dict:
     """Correlation (with its null) and corner-box residual of scan ``k`` against its prediction.
+
+    ``carrier``: the printed carrier's pixels in the reference frame, left out of the correlation
+    (two samples on one carrier would otherwise match).
 
     Returns a dict: ``correlation``, ``correlation_null_median``, ``residual_px`` (RMS over the four
     corner boxes of the translation left between the scan and its prediction, reference pixels;
@@ -120,41 +139,56 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, levels_factor: flo
     if v.sum() < 256:
         return out
     Wk = np.asarray(warped[k], np.float32)
-    corr, _, null = reg_mod._match_correlation(reg_mod._grey(P), reg_mod._grey(Wk), v, with_null=True)
+    corr, _, null = reg_mod._match_correlation(reg_mod._grey(P), reg_mod._grey(Wk), v, carrier, with_null=True,
+                                               outline_grey=reg_mod._grey(np.asarray(warped[0], np.float32)))
     res, nq = reg_mod._split_residual(P, Wk, "gradient", None, v, levels_factor)
     out.update(correlation=float(corr), correlation_null_median=float(null), residual_px=float(res),
                residual_boxes=int(nq))
     return out
 
 
-def accept(regs, lin, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN_CORRELATION,
-           max_residual_px=None):
-    """Figures and checks of scans 1..3 after the lamp-matched registration: returns the
-    registrations with ``correlation`` and ``residual_px`` replaced by the figures that count, or
-    raises BTFValueError naming them."""
+def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN_CORRELATION,
+           max_residual_px=None, lamp_matched_residual: bool = True, carrier=None):
+    """Figures and checks of scans 1..3 once all four are in the reference frame: returns the
+    registrations with ``correlation`` (and, with ``lamp_matched_residual``, ``residual_px``)
+    replaced by the figures that count, or raises BTFValueError naming them.
+
+    "Same sample" is decided by the better of two correlations, against scan 0 (a flat sample) and
+    against the scan's lamp-matched prediction (a relief, whose shading moves with the lamp): on a
+    printed carrier a 40 degree relief scored 0.05 and 0.43 against scan 0. Without
+    ``lamp_matched_residual`` (a carrier, a non-rigid flow) the residual is the one the registration
+    checked already. ``carrier``: as for :func:`lamp_matched_figures`.
+    """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
     out = [None]
     for k in range(1, 4):
         r = regs[k]
-        f = lamp_matched_figures(warped, valid, k, mask=mask, levels_factor=r.details.get("ecc_levels", [1.0])[-1])
+        f = lamp_matched_figures(warped, valid, k, mask=mask, carrier=carrier,
+                                 levels_factor=r.details.get("ecc_levels", [1.0])[-1])
         pair_null = r.details.get("correlation_null_median", float("nan"))
         pair = (r.correlation, pair_null) if r.method != "lamp-matched" else (float("nan"), float("nan"))
-        # The better-matched comparison decides "same sample": scan 0 for a flat sample, the
-        # prediction for a relief (whose shading moves with the lamp).
         corr, null = max([pair, (f["correlation"], f["correlation_null_median"])],
                          key=lambda t: -np.inf if not np.isfinite(t[0]) else t[0])
-        residual = f["residual_px"]
+        # With a second estimate (register_series), its distance from this one where that is larger.
+        gap = r.details.get("estimates_disagreement_px")
+        residual = f["residual_px"] if lamp_matched_residual else r.residual_px
+        if lamp_matched_residual and gap is not None:
+            residual = max(residual, gap)
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
-                   f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), lamp-matched residual "
-                   f"{residual:.3f} px (max {limit:g}, {f['residual_boxes']} corner boxes), method {r.method}")
+                   f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), "
+                   + (f"lamp-matched residual {residual:.3f} px (max {limit:g}; corner boxes {f['residual_px']:.3f} px "
+                      f"of {f['residual_boxes']}" + (f", two estimates {gap:.3f} px apart" if gap is not None else "")
+                      + ")" if lamp_matched_residual else f"residual {residual:.3f} px")
+                   + f", method {r.method}")
         if not reg_mod.correlation_accepted(corr, null, min_correlation):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the scans do not match well "
                                 f"enough: {figures}; expected scans of one sample (check the files and their order)")
-        if not (np.isfinite(residual) and residual <= limit):
+        if lamp_matched_residual and not (np.isfinite(residual) and residual <= limit):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the alignment cannot be trusted: "
-                                f"{figures}. Register on the sample alone (--region X,Y,W,H), or accept a known "
-                                f"imperfect capture with --max-residual PX")
+                                f"{figures}. Scan with some lid or a printed carrier around the sample (a material "
+                                f"filling the scan leaves nothing the lamp does not move), register on the sample "
+                                f"alone (--region X,Y,W,H), or accept a known imperfect capture with --max-residual PX")
         details = {**r.details, "pairwise_residual_px": r.residual_px, "pairwise_correlation": r.correlation,
                    "lamp_matched": f, "figures": figures}
         out.append(dataclasses.replace(r, residual_px=float(residual), correlation=float(corr), details=details))
@@ -168,7 +202,6 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
     Returns ``(registrations, warped, valid)``: four entries each (None, scan 0, all-true first).
     Raises BTFValueError naming the scan and the figures when a registration cannot be trusted.
     """
-    from ..util import map_threads
     ref = lin[0]
     shape = ref.shape[:2]
     errors = {}
@@ -186,9 +219,12 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
     regs = [None] + map_threads(pairwise, range(1, 4), threads=threads)
     roles = opposite_and_sides(regs)
     if roles is None:
-        i = min(errors) if errors else 1
-        detail = errors[i] if i in errors else "no two scans were found a quarter turn either way from scan 0"
-        raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {detail}")
+        if errors:
+            i = min(errors)
+            raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {errors[i]}")
+        turns = ", ".join(f"{names[i]} {90 * ((-r.rotation_k) % 4)} degrees" for i, r in enumerate(regs) if r is not None)
+        raise BTFValueError(f"the scans were found turned {turns} clockwise from {names[0]}; expected one scan "
+                            f"each at 90 and 270 degrees (the sample turned a quarter turn between scans)")
     opposite, sides = roles
     warped = [ref, None, None, None]
     valid = [np.ones(shape, bool), None, None, None]
@@ -208,7 +244,41 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
         regs[opposite] = dataclasses.replace(regs[opposite], details={**regs[opposite].details,
                                                                       "lamp_matched_failed": str(e)})
     warped[opposite], valid[opposite] = reg_mod.warp(lin[opposite], regs[opposite], shape)
-    regs = accept(regs, lin, warped, valid, names, mask=mask, min_correlation=min_correlation,
+    # A second estimate of each side scan, onto its prediction: where no outline anchors the fit (a
+    # material filling the scans), the lamp displaces the texture of every scan, which the corner
+    # boxes cannot tell from a shift of the sample. The two estimates are biased differently: a
+    # glossy leather's side scans, 0.9-2.2 texels off, put the points of the cover 0.6-0.9 texel
+    # apart (corner boxes 0.5); elsewhere 0.07-0.17 texel. The opposite scan's target is made of the
+    # side scans, so their spread is its too.
+    cover = np.logical_and.reduce(valid)
+
+    def second(i):
+        try:
+            return register_opposite(lin, warped, valid, i, mask=mask, cancel=cancel, allow_mirror=allow_mirror, **kw)
+        except BTFCancelled:
+            raise
+        except BTFError:
+            return None
+
+    gaps = dict(zip(sides, (disagreement_px(regs[i], o, cover) for i, o in zip(sides, map_threads(second, sides)))))
+    gaps[opposite] = max(gaps.values())
+    for i, g in gaps.items():
+        regs[i] = dataclasses.replace(regs[i], details={**regs[i].details, "estimates_disagreement_px": g})
+    regs = accept(regs, warped, valid, names, mask=mask, min_correlation=min_correlation,
                   max_residual_px=max_residual_px)
     return regs, warped, valid
+
+
+def disagreement_px(a, b, cover, n: int = 24) -> float:
+    """Largest distance (scan pixels) between where registrations ``a`` and ``b`` put the points of
+    an n x n grid over the bounding box of ``cover`` (reference pixels); inf when ``b`` is missing
+    or found another turn (nothing then confirms ``a``)."""
+    if b is None or b.rotation_k != a.rotation_k or b.mirrored != a.mirrored:
+        return float("inf")
+    ys, xs = np.nonzero(cover)
+    if xs.size == 0:
+        return float("inf")
+    gx, gy = np.meshgrid(np.linspace(xs.min(), xs.max(), n), np.linspace(ys.min(), ys.max(), n))
+    d = (np.asarray(a.matrix) - np.asarray(b.matrix)) @ np.vstack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
+    return float(np.sqrt((d ** 2).sum(axis=0)).max())
 

@@ -273,9 +273,10 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         try:
             # With a non-rigid warp the affine alone leaves pixels of local misfit: the residual is
             # checked once the flows are final (below), not on the affine.
+            # "Same sample" is decided once all four are registered (lamp_matched.accept).
             return register.register(ref, lin[i], nonrigid=nonrigid, allow_mirror=allow_mirror, mask=reg_mask,
                                      max_residual_px=float("inf") if nonrigid else max_residual_px,
-                                     flow_spacing_px=spacing_px, cancel=cancel)
+                                     min_correlation=-np.inf, flow_spacing_px=spacing_px, cancel=cancel)
         except BTFCancelled:
             raise
         except BTFError as e:
@@ -333,6 +334,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         for w, v in map_threads(lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4)):
             warped.append(w)
             valid.append(v)
+        regs = lamp_matched_mod.accept(regs, warped, valid, names, mask=reg_mask, lamp_matched_residual=False,
+                                       carrier=fid)
 
     # 3. crop
     step(4, total, "cropping")

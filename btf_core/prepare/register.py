@@ -847,20 +847,23 @@ def _shifted_pearson(a, b, m, dx, dy):
 def correlation_accepted(correlation: float, null_median: float, min_correlation: float = MIN_CORRELATION) -> bool:
     """Whether :func:`register`'s match figures say "the same sample, in place".
 
-    ``correlation`` at or above ``min_correlation`` passes as before; below it, it must lie
-    ``_NULL_MARGIN`` above ``null_median`` (the median correlation of the same two images with one
-    shifted by several blur widths: what this material and lamp give by chance, which a small piece
-    with few independent texture cells puts high) and be at least ``_NULL_FLOOR`` of the minimum.
+    It must lie ``_NULL_MARGIN`` above ``null_median`` (the median correlation of the same two
+    images with one shifted by several blur widths: what this material and lamp give by chance,
+    which a small piece with few independent texture cells puts high), where that is known, and
+    reach ``min_correlation``, or ``_NULL_FLOOR`` of it. A high correlation that its null matches
+    says nothing: another leather on the same printed carrier scored 0.994 against a lamp-matched
+    prediction, 0.988 at wrong positions.
     """
     if not np.isfinite(correlation):
         return False
+    stands_out = not np.isfinite(null_median) or correlation - null_median >= _NULL_MARGIN
     if correlation >= min_correlation:
-        return True
-    return bool(np.isfinite(null_median) and correlation >= _NULL_FLOOR * min_correlation
-                and correlation - null_median >= _NULL_MARGIN)
+        return bool(stands_out)
+    return bool(np.isfinite(null_median) and correlation >= _NULL_FLOOR * min_correlation and stands_out)
 
 
-def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELATION_SIDE, with_null=False):
+def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELATION_SIDE, with_null=False,
+                       outline_grey=None):
     """Pearson correlation of the aligned scans' grey values, smoothed over 2 px of a level whose
     longer side is at most ``side``, over the textured interior of the sample (outline, lid and
     carrier left out). Returns (correlation, number of pixels).
@@ -876,7 +879,8 @@ def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELA
 
     With ``with_null`` also returns the median correlation at 24 wrong positions (the warped image
     shifted by ``_NULL_RADII`` level pixels in 8 directions): what :func:`correlation_accepted`
-    compares with.
+    compares with. ``outline_grey``: the image whose outline bounds the interior, when that is not
+    ``ref_grey`` (a prediction is zero where it is unknown, and that edge is no outline).
     """
     factor = max(1.0, max(ref_grey.shape) / side)
     size = _level_size(ref_grey.shape, factor)
@@ -887,7 +891,7 @@ def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELA
     if carrier is not None:
         exclude = cv2.dilate((_resize(carrier.astype(np.float32), size) > 0.01).astype(np.uint8),
                              np.ones((5, 5), np.uint8)).astype(bool)
-    m = _sample_interior(a, exclude) & v
+    m = _sample_interior(a if outline_grey is None else _resize(outline_grey, size), exclude) & v
     if m.sum() < 256:
         m = v
         if exclude is not None:
@@ -1710,7 +1714,8 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     cancel : callable ``cancel() -> bool``, optional
         Polled between steps; True raises :class:`~btf_core.errors.BTFCancelled`.
     min_correlation : float
-        Lowest acceptable :attr:`Registration.correlation`.
+        Lowest acceptable :attr:`Registration.correlation`; ``-inf``: not checked here (the caller
+        judges the match, as :func:`btf_core.prepare.lamp_matched.accept` does).
     max_residual_px : float, optional
         Largest acceptable :attr:`Registration.residual_px`, pixels; default
         :data:`MAX_RESIDUAL_PX` for the carrier and :data:`MAX_RESIDUAL_GRADIENT_PX` without
@@ -1940,7 +1945,7 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
                f"{' mirrored' if mirrored else ''} score {best['score']:.3f}, overlap {overlap:.2f}, "
                f"scale {sv[0]:.4f}/{sv[1]:.4f}, method {method}")
     details["figures"] = figures
-    if not correlation_accepted(correlation, null_median, min_correlation):
+    if min_correlation > -np.inf and not correlation_accepted(correlation, null_median, min_correlation):
         raise BTFValueError(f"register: the scans do not match well enough: {figures}; expected scans of one "
                             f"sample (check the files and their order)")
     if not np.isfinite(residual) or residual > max_res:
