@@ -152,3 +152,35 @@ def test_a_scan_of_another_sample_is_refused_also_on_one_carrier(tmp_path, carri
     scans[2] = load_scan(tmp_path / "s7" / SCAN_NAMES[2])[0]
     with pytest.raises(BTFError, match="do not match"):
         prepare_scans(scans, dpis, 0.1)
+
+
+def test_a_glossy_leather_filling_the_scan_is_refused_rightly(tmp_path):
+    """No outline anchors it: the lamp displaces the texture of every scan alike, which the corner
+    boxes cannot see; the side scans' two estimates disagree, and that refuses it."""
+    d = tmp_path / "fill"
+    synth = [PY, "-m", "btf_core", "synth", "leather", "-o", str(d), "--size", "160x160", "--sample-size", "48x48",
+             "--sampling", "small2", "--k", "8", "--dpi", "300", "--supersample", "1", "--lamp-samples", "4", "--fill"]
+    assert subprocess.run(synth, capture_output=True).returncode == 0
+    base = [PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf")]
+    r = subprocess.run(base + ["-o", str(d / "p")], capture_output=True, text=True)
+    assert r.returncode == 2 and "cannot be trusted" in r.stderr and "carrier" in r.stderr, r.stderr
+    assert not (d / "p").exists()
+    # the refusal was right: accepted as it is, some scan is more than a texel off
+    r = subprocess.run(base + ["-o", str(d / "q"), "--max-residual", "1e6"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    truth = json.loads((d / "truth.json").read_text())
+    rec = json.loads((d / "q" / "scanset.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    assert max(true_error(truth, rec, k)[1] for k in (1, 2, 3)) / texel > 1.0
+    assert rec["crop_px"]["coverage"]["lid_visible"] is False
+
+
+def test_a_relief_on_a_printed_carrier_registers_on_the_carrier(tmp_path):
+    cap = make_capture(tmp_path / "leather", relief_slope_deg=40.0, fiducial=True)
+    truth = json.loads((cap / "truth.json").read_text())
+    rec = json.loads((cap / "prepared" / "scanset.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    assert [r["method"] for r in rec["registration"][1:]] == ["fiducial"] * 3
+    for k in (1, 2, 3):
+        assert true_error(truth, rec, k)[1] / texel <= 0.25
+        assert rec["registration"][k]["correlation"] >= 0.6  # against its prediction (0.05-0.43 against scan 0)

@@ -188,3 +188,25 @@ def test_warnings_go_into_scanset_json_and_are_printed(capture, captures, tmp_pa
     assert rec["checks"]["sample"]["verdict"] == "colour unlike the sample's"
     # The fixture's own scan set was prepared without a word.
     assert json.loads((capture / "prepared" / "scanset.json").read_text())["warnings"] == []
+
+
+def test_a_sample_decoding_below_zero_is_not_a_colour_to_refuse_on():
+    from btf_core.prepare import checks
+
+    class Sample:  # what check_against_sample reads of a BTF, decoding to a negative blue
+        class lights:
+            vectors = np.array([[0.0, 0.5, 0.866], [0.0, 0.0, 1.0]])
+
+        class views:
+            vectors = np.array([[0.0, 0.0, 1.0]])
+
+        def decode_image(self, light, view):
+            rng = np.random.default_rng(light)
+            img = rng.uniform(0.1, 0.3, (16, 16, 3)).astype(np.float32)
+            img[..., 2] -= 0.4
+            return img
+
+    scan = np.random.default_rng(0).uniform(0.2, 0.4, (120, 120, 3)).astype(np.float32)
+    warnings, rec = checks.check_against_sample(Sample(), scan, 300.0, 0.1, 90.0, 30.0, "scan_0.tif")
+    assert rec["verdict"].startswith("colour not compared") and len(warnings) == 1
+    assert "scan_0.tif" in warnings[0] and "too few components" in warnings[0]

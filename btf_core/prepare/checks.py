@@ -493,6 +493,15 @@ def check_against_sample(sample, scan, dpi: float, pitch_mm: float, lamp_azimuth
     elif _found(at_dpi):
         rec["verdict"] = "sample found in the scan"
         return [], rec
+    mean = img.reshape(-1, 3).mean(axis=0)
+    if not np.all(mean > 0):
+        # A compressed sample can decode to negative values under one light (a glossy, tilted patch
+        # with few components: a synthetic wood with 40 degree wrinkles and 8 gave a blue of -0.10);
+        # its chromaticity is then no figure to refuse a scan on.
+        rec["verdict"] = "colour not compared: the sample's image under the lamp has a mean at or below 0"
+        return warnings + [f"{name}: colour not compared with {sample_name}'s sample: its image under the scan's "
+                           f"lamp has mean RGB {', '.join(f'{v:.3f}' for v in mean)} (light {light}); is the "
+                           f"BTF compressed with too few components?"], rec
     sp = resample_to_pitch(scan, dpi, pitch_mm)
     colour = colour_distance(img, sp, material_mask(sp))
     rec["colour"] = colour

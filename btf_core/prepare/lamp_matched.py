@@ -172,7 +172,7 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
         # With a second estimate (register_series), its distance from this one where that is larger.
         gap = r.details.get("estimates_disagreement_px")
         residual = f["residual_px"] if lamp_matched_residual else r.residual_px
-        if lamp_matched_residual and gap is not None:
+        if lamp_matched_residual and gap is not None and np.isfinite(gap):
             residual = max(residual, gap)
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
@@ -261,7 +261,7 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
             return None
 
     gaps = dict(zip(sides, (disagreement_px(regs[i], o, cover) for i, o in zip(sides, map_threads(second, sides)))))
-    gaps[opposite] = max(gaps.values())
+    gaps[opposite] = float(np.nanmax(list(gaps.values()))) if any(np.isfinite(list(gaps.values()))) else float("nan")
     for i, g in gaps.items():
         regs[i] = dataclasses.replace(regs[i], details={**regs[i].details, "estimates_disagreement_px": g})
     regs = accept(regs, warped, valid, names, mask=mask, min_correlation=min_correlation,
@@ -271,13 +271,13 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
 
 def disagreement_px(a, b, cover, n: int = 24) -> float:
     """Largest distance (scan pixels) between where registrations ``a`` and ``b`` put the points of
-    an n x n grid over the bounding box of ``cover`` (reference pixels); inf when ``b`` is missing
-    or found another turn (nothing then confirms ``a``)."""
+    an n x n grid over the bounding box of ``cover`` (reference pixels); nan (not measured) when
+    ``b`` is missing or found another turn."""
     if b is None or b.rotation_k != a.rotation_k or b.mirrored != a.mirrored:
-        return float("inf")
+        return float("nan")
     ys, xs = np.nonzero(cover)
     if xs.size == 0:
-        return float("inf")
+        return float("nan")
     gx, gy = np.meshgrid(np.linspace(xs.min(), xs.max(), n), np.linspace(ys.min(), ys.max(), n))
     d = (np.asarray(a.matrix) - np.asarray(b.matrix)) @ np.vstack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
     return float(np.sqrt((d ** 2).sum(axis=0)).max())

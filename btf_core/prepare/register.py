@@ -847,19 +847,18 @@ def _shifted_pearson(a, b, m, dx, dy):
 def correlation_accepted(correlation: float, null_median: float, min_correlation: float = MIN_CORRELATION) -> bool:
     """Whether :func:`register`'s match figures say "the same sample, in place".
 
-    It must lie ``_NULL_MARGIN`` above ``null_median`` (the median correlation of the same two
-    images with one shifted by several blur widths: what this material and lamp give by chance,
-    which a small piece with few independent texture cells puts high), where that is known, and
-    reach ``min_correlation``, or ``_NULL_FLOOR`` of it. A high correlation that its null matches
-    says nothing: another leather on the same printed carrier scored 0.994 against a lamp-matched
-    prediction, 0.988 at wrong positions.
+    ``correlation`` at or above ``min_correlation`` passes as before (a slowly varying wood grain
+    correlates at 0.95 also at wrong positions, and 0.994 in place); below it, it must lie
+    ``_NULL_MARGIN`` above ``null_median`` (the median correlation of the same two images with one
+    shifted by several blur widths: what this material and lamp give by chance, which a small piece
+    with few independent texture cells puts high) and be at least ``_NULL_FLOOR`` of the minimum.
     """
     if not np.isfinite(correlation):
         return False
-    stands_out = not np.isfinite(null_median) or correlation - null_median >= _NULL_MARGIN
     if correlation >= min_correlation:
-        return bool(stands_out)
-    return bool(np.isfinite(null_median) and correlation >= _NULL_FLOOR * min_correlation and stands_out)
+        return True
+    return bool(np.isfinite(null_median) and correlation >= _NULL_FLOOR * min_correlation
+                and correlation - null_median >= _NULL_MARGIN)
 
 
 def _match_correlation(ref_grey, warped_grey, valid, carrier=None, side=_CORRELATION_SIDE, with_null=False,
