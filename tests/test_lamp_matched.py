@@ -184,3 +184,23 @@ def test_a_relief_on_a_printed_carrier_registers_on_the_carrier(tmp_path):
     for k in (1, 2, 3):
         assert true_error(truth, rec, k)[1] / texel <= 0.25
         assert rec["registration"][k]["correlation"] >= 0.6  # against its prediction (0.05-0.43 against scan 0)
+
+
+def test_the_lamp_displacement_is_fitted_from_the_two_estimates():
+    # texture estimates displaced by (R(phi_k) - R(phi_0)) d, outline estimates exact
+    d = np.array([0.3, -0.1])
+    az = {0: 90.0, 1: 0.0, 3: 180.0}
+    y_down = np.diag([1.0, -1.0])
+    true = {1: np.array([[0.0, 1.0, 2.0], [-1.0, 0.0, 150.0]]), 3: np.array([[0.0, -1.0, 148.0], [1.0, 0.0, 1.0]])}
+    tex = {}
+    for k, M in true.items():
+        shift = y_down @ (lamp_matched._rot(az[k]) - lamp_matched._rot(az[0])) @ d
+        tex[k] = M.copy()
+        tex[k][:, 2] -= M[:, :2] @ shift  # x -> M (x - shift)
+    fit = lamp_matched.lamp_displacement(tex, true, az, (75.0, 75.0))
+    np.testing.assert_allclose(fit["d_px"], d, atol=1e-9)
+    assert fit["scatter_px"] < 1e-9
+    for k in true:  # the correction brings the texture estimate onto the truth
+        M = tex[k].copy()
+        M[:, 2] += M[:, :2] @ np.asarray(fit["shift_px"][k])
+        np.testing.assert_allclose(M, true[k], atol=1e-9)

@@ -195,9 +195,60 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     return out
 
 
-def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, min_correlation=reg_mod.MIN_CORRELATION,
-                    max_residual_px=None, threads=None, **kw):
+def _rot(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+
+def lamp_displacement(matrices, outline_matrices, azimuths_deg, centre) -> dict:
+    """Fit the lamp's displacement of the texture from the side scans' two estimates.
+
+    The lamp moves a texture's shading features (a strand's lit side, a groove's shadow) by a fixed
+    length in the lamp's own frame, ``d`` (along, across), in every scan alike: a scan lit from
+    azimuth ``phi_k`` shows its texture displaced by ``R(phi_k) d``, and matching it onto scan 0
+    errs by ``(R(phi_k) - R(phi_0)) d``. The sample's outline against the lid does not move with the
+    lamp, so an estimate on the outline alone errs by noise only. The offset between the two
+    estimates at the image centre, over both side scans (four equations, two unknowns), fits ``d``.
+
+    Parameters
+    ----------
+    matrices, outline_matrices : dict scan index -> (2, 3) affine (reference pixel -> scan pixel),
+        on the whole image and on the outline's band.
+    azimuths_deg : dict scan index -> lamp azimuth in the reference frame (x right, y up), degrees;
+        index 0 for scan 0.
+    centre : (x, y) reference pixel at which the offsets are taken.
+
+    Returns
+    -------
+    dict: ``d_px`` (the displacement in the lamp's frame, reference pixels), ``shift_px`` (scan
+    index -> the correction, reference pixels, to compose with that scan's matrix: ``x -> x + shift``),
+    ``offsets_px`` (the measured ones) and ``scatter_px`` (RMS misfit of the model per scan).
+    """
+    c = np.array([centre[0], centre[1], 1.0])
+    y_down = np.diag([1.0, -1.0])  # the azimuths' frame has y up, the pixels' y down
+    rows, rhs, offsets = [], [], {}
+    for k, M in matrices.items():
+        M = np.asarray(M, np.float64)
+        off = np.linalg.solve(M[:, :2], np.asarray(outline_matrices[k], np.float64) @ c - M @ c)
+        offsets[k] = off
+        rows.append(y_down @ (_rot(azimuths_deg[k]) - _rot(azimuths_deg[0])))
+        rhs.append(off)
+    A, y = np.vstack(rows), np.concatenate(rhs)
+    d, *_ = np.linalg.lstsq(A, y, rcond=None)
+    fit = A @ d
+    return {"d_px": d.tolist(), "shift_px": {k: (r @ d).tolist() for k, r in zip(matrices, rows)},
+            "offsets_px": {k: v.tolist() for k, v in offsets.items()},
+            "scatter_px": float(np.sqrt(np.sum((fit - y) ** 2) / len(matrices)))}
+
+
+def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: float = 90.0, allow_mirror=False,
+                    cancel=None, min_correlation=reg_mod.MIN_CORRELATION, max_residual_px=None, threads=None, **kw):
     """Register scans 1..3 onto scan 0 (the lamp-matched series; module notes).
+
+    ``outline``: (H, W) bool band around the sample's outline against the lid in scan 0, or None
+    (no lid visible): the side scans are then also registered on it alone, and the lamp's
+    displacement of the texture is fitted and removed (:func:`lamp_displacement`).
+    ``lamp_azimuth_deg``: scan 0's lamp azimuth (x right, y up).
 
     Returns ``(registrations, warped, valid)``: four entries each (None, scan 0, all-true first).
     Raises BTFValueError naming the scan and the figures when a registration cannot be trusted.
@@ -226,6 +277,9 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
         raise BTFValueError(f"the scans were found turned {turns} clockwise from {names[0]}; expected one scan "
                             f"each at 90 and 270 degrees (the sample turned a quarter turn between scans)")
     opposite, sides = roles
+    if outline is not None:
+        regs = _remove_lamp_displacement(lin, regs, sides, outline if mask is None else outline & mask,
+                                         lamp_azimuth_deg, allow_mirror, cancel, threads, kw)
     warped = [ref, None, None, None]
     valid = [np.ones(shape, bool), None, None, None]
     for i in sides:
@@ -267,6 +321,44 @@ def register_series(lin, names, *, mask=None, allow_mirror=False, cancel=None, m
     regs = accept(regs, warped, valid, names, mask=mask, min_correlation=min_correlation,
                   max_residual_px=max_residual_px)
     return regs, warped, valid
+
+
+def _remove_lamp_displacement(lin, regs, sides, band, lamp_azimuth_deg, allow_mirror, cancel, threads, kw):
+    """The side scans registered on the outline's band too, and their matrices corrected by the
+    fitted lamp displacement where it is significant (measured at 300 dpi: a fibre's scans from
+    0.28, 0.44 and 0.34 texel off to 0.07, 0.16 and 0.18)."""
+    from .pipeline import lamp_azimuth_in_reference
+    ref = lin[0]
+
+    def on_outline(i):
+        try:
+            return reg_mod.register(ref, lin[i], mask=band, allow_mirror=allow_mirror, cancel=cancel,
+                                    min_correlation=-np.inf, max_residual_px=np.inf, **kw)
+        except BTFCancelled:
+            raise
+        except BTFError:
+            return None
+
+    outl = dict(zip(sides, map_threads(on_outline, sides, threads=threads)))
+    if any(o is None or o.rotation_k != regs[i].rotation_k for i, o in outl.items()):
+        return regs
+    h, w = ref.shape[:2]
+    az = {0: lamp_azimuth_deg, **{i: lamp_azimuth_in_reference(lamp_azimuth_deg, regs[i].matrix) for i in sides}}
+    fit = lamp_displacement({i: regs[i].matrix for i in sides}, {i: o.matrix for i, o in outl.items()}, az,
+                            ((w - 1) / 2.0, (h - 1) / 2.0))
+    # Applied where the model explains the offsets: a displacement of at least twice the model's
+    # misfit (fibre 0.18 px against 0.03). Below that the outline's own noise would be added to a
+    # texture fit that is better than it (cloth 0.09 against 0.07, wallpaper 0.02 against 0.07).
+    applied = float(np.hypot(*fit["d_px"])) >= 2.0 * fit["scatter_px"]
+    out = list(regs)
+    for i in sides:
+        M = np.asarray(regs[i].matrix, np.float64).copy()
+        if applied:
+            M[:, 2] += M[:, :2] @ np.asarray(fit["shift_px"][i])
+        rec = {"d_px": fit["d_px"], "shift_px": fit["shift_px"][i], "offset_px": fit["offsets_px"][i],
+               "scatter_px": fit["scatter_px"], "applied": applied}
+        out[i] = dataclasses.replace(regs[i], matrix=M, details={**regs[i].details, "lamp_displacement": rec})
+    return out
 
 
 def disagreement_px(a, b, cover, n: int = 24) -> float:

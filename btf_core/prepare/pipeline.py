@@ -16,6 +16,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
@@ -143,6 +144,18 @@ def material_mask(image: np.ndarray, fiducial: np.ndarray | None = None, *, tol:
         return mat
     sizes = ndimage.sum(mat, lab, index=np.arange(1, n + 1))
     return ndimage.binary_fill_holes(lab == 1 + int(np.argmax(sizes)))
+
+
+def outline_band(image: np.ndarray, dpi: float, half_width_mm: float = 0.5) -> np.ndarray | None:
+    """(H, W) bool: the pixels within ``half_width_mm`` of the sample's outline against the lid, or
+    None where no lid is visible (:func:`lid_border_fraction`)."""
+    if lid_border_fraction(image) < LID_BORDER_FRACTION:
+        return None
+    r = max(3, int(round(half_width_mm * dpi / 25.4)))
+    m = material_mask(image).astype(np.uint8)
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    band = cv2.dilate(m, k).astype(bool) & ~cv2.erode(m, k).astype(bool)
+    return band if band.sum() >= 256 else None
 
 
 def photometric_consistency(images, mask=None) -> dict:
@@ -292,7 +305,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # (11.4 s against 13 s on two); fewer where free memory is short.
     if lamp_matched:
         regs, warped, valid = lamp_matched_mod.register_series(
-            lin, names, mask=reg_mask, allow_mirror=allow_mirror, cancel=cancel, max_residual_px=max_residual_px,
+            lin, names, mask=reg_mask, outline=outline_band(ref, dpis[0]), lamp_azimuth_deg=lamp_azimuth_deg,
+            allow_mirror=allow_mirror, cancel=cancel, max_residual_px=max_residual_px,
             threads=register.scan_threads(3, ref.shape))
         step(3, total, None)
     else:
