@@ -204,3 +204,18 @@ def test_the_lamp_displacement_is_fitted_from_the_two_estimates():
         M = tex[k].copy()
         M[:, 2] += M[:, :2] @ np.asarray(fit["shift_px"][k])
         np.testing.assert_allclose(M, true[k], atol=1e-9)
+
+
+@pytest.mark.parametrize("dpi,axis_scale", [(508.0, 0.006), (450.0, 0.0), (300.0, -0.004)])
+def test_resolutions_and_axis_scales_of_the_scanner_register(tmp_path, dpi, axis_scale):
+    """508 dpi is 2 pixels per 0.1 mm texel, 450 none; the scanner's axes differ by 0.6 % or -0.4 %."""
+    cap = make_capture(tmp_path / "wallpaper", "wallpaper", size=(128, 128), sample_size=(32, 32), dpi=dpi,
+                       axis_scale=axis_scale)
+    truth = json.loads((cap / "truth.json").read_text())
+    assert truth["scanner"]["misregistration"]["axis_scale"] == axis_scale
+    rec = json.loads((cap / "prepared" / "scanset.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    assert texel == pytest.approx(dpi / 254.0)
+    for k in (1, 2, 3):
+        worst = true_error(truth, rec, k)[1]
+        assert worst / texel <= 0.5 and rec["registration"][k]["residual_px"] >= 0.5 * worst, (k, worst / texel)

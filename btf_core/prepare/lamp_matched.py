@@ -16,7 +16,9 @@ non-rigid flow (:func:`~btf_core.prepare.register.refine_flows` models the lamp 
 
 * the two side scans (turned 90 and 270 degrees) are registered onto scan 0 as before; their lamps
   are 90 degrees apart, and the shading's displacement of gradient features stays small
-  (0.02-0.08 texel measured on a leather with 40 degree wrinkles);
+  (0.02-0.08 texel measured on a leather with 40 degree wrinkles). With a lid visible they are also
+  registered on the band around the sample's outline, which the lamp does not move, and the lamp's
+  displacement of the texture (:func:`lamp_displacement`) is fitted from the two and removed;
 * the opposite scan (180 degrees), whose shading reverses, is registered onto its prediction from
   scan 0 and the two side scans. Registered onto scan 0 directly, that leather's opposite scan
   locked onto the wrong quarter turn or 30 texels off; onto its prediction it was 0.03 texel off;
@@ -48,8 +50,8 @@ from ..errors import BTFCancelled, BTFError, BTFValueError
 from ..util import map_threads
 from . import register as reg_mod
 
-__all__ = ["prediction", "opposite_and_sides", "register_opposite", "lamp_matched_figures", "accept",
-           "register_series"]
+__all__ = ["prediction", "opposite_and_sides", "register_onto_prediction", "lamp_matched_figures", "accept",
+           "lamp_displacement", "register_series"]
 
 
 def prediction(warped, valid, k: int):
@@ -98,23 +100,23 @@ def opposite_and_sides(regs) -> tuple[int, tuple[int, int]] | None:
     return opposite, (min(sides), max(sides))
 
 
-def register_opposite(lin, warped, valid, opposite: int, *, mask=None, cancel=None, **kw):
-    """Register scan ``opposite`` onto its prediction from the other three (see the module notes).
+def register_onto_prediction(lin, warped, valid, k: int, *, mask=None, cancel=None, **kw):
+    """Register scan ``k`` onto its prediction from the other three (see the module notes).
 
-    ``warped`` / ``valid`` must hold scan 0 and the two side scans in the reference frame. Returns
+    ``warped`` / ``valid`` must hold the other three scans in the reference frame. Returns
     the :class:`~btf_core.prepare.register.Registration`, its method ``"lamp-matched"``; its
     correlation and residual are left to :func:`lamp_matched_figures`. ``kw`` goes to
     :func:`~btf_core.prepare.register.register` (the checks are made by the caller).
     """
-    P, m = prediction(warped, valid, opposite)
-    # Outside the side scans' cover the prediction is unknown: scan 0 stands in there, so that no
+    P, m = prediction(warped, valid, k)
+    # Outside the other scans' cover the prediction is unknown: scan 0 stands in there, so that no
     # artificial edge (a material filling the scans leaves one all round) draws the turn and the
     # coarse levels; the mask keeps the fine fit on the prediction.
     P[~m] = np.asarray(warped[0], np.float32)[~m]
     if mask is not None:
         m = m & mask
     m = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    r = reg_mod.register(P, lin[opposite], mask=m, min_correlation=-np.inf, max_residual_px=np.inf,
+    r = reg_mod.register(P, lin[k], mask=m, min_correlation=-np.inf, max_residual_px=np.inf,
                          cancel=cancel, **kw)
     return dataclasses.replace(r, method="lamp-matched", details={**r.details, "lamp_matched_onto": "prediction"})
 
@@ -245,9 +247,9 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
                     cancel=None, min_correlation=reg_mod.MIN_CORRELATION, max_residual_px=None, threads=None, **kw):
     """Register scans 1..3 onto scan 0 (the lamp-matched series; module notes).
 
-    ``outline``: (H, W) bool band around the sample's outline against the lid in scan 0, or None
-    (no lid visible): the side scans are then also registered on it alone, and the lamp's
-    displacement of the texture is fitted and removed (:func:`lamp_displacement`).
+    ``outline``: (H, W) bool band around the sample's outline against the lid in scan 0: the side
+    scans are also registered on it alone, and the lamp's displacement of the texture is fitted and
+    removed (:func:`lamp_displacement`); None where no lid is visible.
     ``lamp_azimuth_deg``: scan 0's lamp azimuth (x right, y up).
 
     Returns ``(registrations, warped, valid)``: four entries each (None, scan 0, all-true first).
@@ -285,7 +287,7 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     for i in sides:
         warped[i], valid[i] = reg_mod.warp(lin[i], regs[i], shape)
     try:
-        regs[opposite] = register_opposite(lin, warped, valid, opposite, mask=mask, cancel=cancel,
+        regs[opposite] = register_onto_prediction(lin, warped, valid, opposite, mask=mask, cancel=cancel,
                                            allow_mirror=allow_mirror, **kw)
     except BTFCancelled:
         raise
@@ -308,7 +310,7 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
 
     def second(i):
         try:
-            return register_opposite(lin, warped, valid, i, mask=mask, cancel=cancel, allow_mirror=allow_mirror, **kw)
+            return register_onto_prediction(lin, warped, valid, i, mask=mask, cancel=cancel, allow_mirror=allow_mirror, **kw)
         except BTFCancelled:
             raise
         except BTFError:
@@ -348,7 +350,7 @@ def _remove_lamp_displacement(lin, regs, sides, band, lamp_azimuth_deg, allow_mi
                             ((w - 1) / 2.0, (h - 1) / 2.0))
     # Applied where the model explains the offsets: a displacement of at least twice the model's
     # misfit (fibre 0.18 px against 0.03). Below that the outline's own noise would be added to a
-    # texture fit that is better than it (cloth 0.09 against 0.07, wallpaper 0.02 against 0.07).
+    # texture fit that is better than it (wallpaper 0.02 px against 0.07, wood 0.004 against 0.008).
     applied = float(np.hypot(*fit["d_px"])) >= 2.0 * fit["scatter_px"]
     out = list(regs)
     for i in sides:
