@@ -116,7 +116,8 @@ def main(argv=None) -> int:
         rows.append(row)
         if not row["accepted"]:
             was = row.get("refused_true_max_texel")
-            print(f"{row['case']:<32} refused" + (f" (true max {', '.join(f'{v:.2f}' for v in was)} texel)" if was else "")
+            true = f" (true max {', '.join(f'{v:.2f}' for v in was)} texel)" if was else ""
+            print(f"{row['case']:<32} refused{true}"
                   + f": {row['error']}", flush=True)
             continue
         for s in row["scans"]:

@@ -275,7 +275,8 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
         if errors:
             i = min(errors)
             raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {errors[i]}")
-        turns = ", ".join(f"{names[i]} {90 * ((-r.rotation_k) % 4)} degrees" for i, r in enumerate(regs) if r is not None)
+        turns = ", ".join(f"{names[i]} {90 * ((-r.rotation_k) % 4)} degrees"
+                          for i, r in enumerate(regs) if r is not None)
         raise BTFValueError(f"the scans were found turned {turns} clockwise from {names[0]}; expected one scan "
                             f"each at 90 and 270 degrees (the sample turned a quarter turn between scans)")
     opposite, sides = roles
@@ -310,7 +311,8 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
 
     def second(i):
         try:
-            return register_onto_prediction(lin, warped, valid, i, mask=mask, cancel=cancel, allow_mirror=allow_mirror, **kw)
+            return register_onto_prediction(lin, warped, valid, i, mask=mask, cancel=cancel,
+                                            allow_mirror=allow_mirror, **kw)
         except BTFCancelled:
             raise
         except BTFError:

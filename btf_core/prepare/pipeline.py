@@ -147,10 +147,8 @@ def material_mask(image: np.ndarray, fiducial: np.ndarray | None = None, *, tol:
 
 
 def outline_band(image: np.ndarray, dpi: float, half_width_mm: float = 0.5) -> np.ndarray | None:
-    """(H, W) bool: the pixels within ``half_width_mm`` of the sample's outline against the lid, or
-    None where no lid is visible (:func:`lid_border_fraction`)."""
-    if lid_border_fraction(image) < LID_BORDER_FRACTION:
-        return None
+    """(H, W) bool: the pixels within ``half_width_mm`` of the sample's outline against the lid (a
+    scan with a lid visible, :func:`lid_border_fraction`), or None when that is under 256 pixels."""
     r = max(3, int(round(half_width_mm * dpi / 25.4)))
     m = material_mask(image).astype(np.uint8)
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
@@ -232,8 +230,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # Refusals before any work; warnings go into the record and the log.
     warnings, checked = checks.check_inputs(scans, dpis, pitch_mm, lamp_azimuth_deg=lamp_azimuth_deg,
                                             lamp_angle_deg=lamp_angle_deg, flow_spacing_mm=flow_spacing_mm,
-                                            max_residual_px=max_residual_px, names=names, sample_shape=None if sample is None else
-                                            (sample.height, sample.width))
+                                            max_residual_px=max_residual_px, names=names,
+                                            sample_shape=None if sample is None else (sample.height, sample.width))
     # At least three nodes across the shorter side.
     spacing_px = min(flow_spacing_mm * dpis[0] / 25.4, (min(shapes[0][:2]) - 1) / 2.0)
     total = 8
@@ -276,6 +274,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     registration_region = region  # ("region" below is the crop's)
     reg_mask = None if region is None else checks.region_mask(region, ref.shape[:2], dpis[0], names[0])
     fid = register.detect_fiducial(ref)
+    lid_frac = lid_border_fraction(ref)
+    lid_seen = lid_frac >= LID_BORDER_FRACTION
     # Without a carrier and a flow, the opposite scan is registered onto its prediction from the
     # other three under its own lamp, and every scan is judged against its prediction (lamp_matched).
     lamp_matched = fid is None and not nonrigid
@@ -305,7 +305,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # (11.4 s against 13 s on two); fewer where free memory is short.
     if lamp_matched:
         regs, warped, valid = lamp_matched_mod.register_series(
-            lin, names, mask=reg_mask, outline=outline_band(ref, dpis[0]), lamp_azimuth_deg=lamp_azimuth_deg,
+            lin, names, mask=reg_mask, outline=outline_band(ref, dpis[0]) if lid_seen else None,
+            lamp_azimuth_deg=lamp_azimuth_deg,
             allow_mirror=allow_mirror, cancel=cancel, max_residual_px=max_residual_px,
             threads=register.scan_threads(3, ref.shape))
         step(3, total, None)
@@ -371,8 +372,6 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     cov = all_valid[: all_valid.shape[0] // f * f, : all_valid.shape[1] // f * f]
     cov = cov.reshape(cov.shape[0] // f, f, cov.shape[1] // f, f).all(axis=(1, 3))
     vx, vy, vw, vh = (v * f for v in largest_rectangle(cov))
-    lid_frac = lid_border_fraction(ref)
-    lid_seen = lid_frac >= LID_BORDER_FRACTION
     kept = wpx * hpx / max(vw * vh, 1)
     if crop == "overlap":
         why = "crop 'overlap': the largest rectangle all four scans cover"
