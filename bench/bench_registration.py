@@ -9,10 +9,11 @@ self-check is honest when the residual is at least half the true worst error, an
 never accepted with a true error above one output texel.
 
     python bench/bench_registration.py [--families leather,wallpaper,wood,cloth,fibre] [--dpis 300[,600,...]]
-                                       [--size 256] [--relief 40] [--seed 0] [--work DIR] [--json FILE]
+                                       [--size 256] [--relief 40] [--seeds 0[,1,...]] [--work DIR] [--json FILE]
 
 More than one resolution (``--dpis 300,508,600,1200``: 508 is 2 pixels per texel, the others no
-whole multiple) repeats every case at each.
+whole multiple) repeats every case at each, and more than one seed (another piece of each material,
+other misregistrations and noise) at each seed.
 
 Prints one row per case and scan, then a summary; exits 1 when a case breaks either rule.
 """
@@ -54,15 +55,18 @@ def true_error(truth: dict, rec: dict, k: int, n: int = 40) -> tuple[float, floa
     return float(np.sqrt(np.mean(d ** 2))), float(d.max())
 
 
-def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, dpi: float, a) -> dict:
+def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, dpi: float, seed: int,
+             a) -> dict:
     tag = f"{family}-{'relief' if relief else 'flat'}-{'fill' if fill else 'lid'}-{'carrier' if carrier else 'none'}"
     if dpi != 300.0:
         tag += f"-{dpi:g}dpi"
+    if seed:
+        tag += f"-seed{seed}"
     d = work / tag
     if not (d / "truth.json").is_file():
         cmd = [PY, "-m", "btf_core", "synth", family, "-o", d, "--size", f"{a.size}x{a.size}", "--sample-size",
                f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", "8", "--dpi", dpi,
-               "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", a.seed]
+               "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", seed]
         cmd += ["--fill"] if fill else []
         cmd += ["--fiducial"] if carrier else []
         subprocess.run(list(map(str, cmd)), check=True, capture_output=True)
@@ -100,7 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dpis", default="300", help="scan resolutions, comma-separated")
     ap.add_argument("--size", type=int, default=256, help="side of the whole sample, texels of 0.1 mm")
     ap.add_argument("--relief", type=float, default=40.0, help="slope of the relief cases, degrees")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0", help="synthesis seeds, comma-separated")
     ap.add_argument("--work", default="build/bench_registration")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
@@ -108,11 +112,12 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     rows, bad = [], []
     print(f"{'case':<32} {'scan':>4} {'method':<14} {'true max':>9} {'true rms':>9} {'residual':>9}  (output texels)")
-    cases = [(f, r, fill, c, float(d)) for d in a.dpis.split(",") for f in a.families.split(",")
+    cases = [(f, r, fill, c, float(d), int(sd)) for sd in a.seeds.split(",") for d in a.dpis.split(",")
+             for f in a.families.split(",")
              for r in (0.0, a.relief) for fill in (False, True) for c in (False, True)
              if not (fill and c)]  # a scan inside the sample cannot show the carrier around it
-    for family, relief, fill, carrier, dpi in cases:
-        row = run_case(work, family, relief, fill, carrier, dpi, a)
+    for family, relief, fill, carrier, dpi, seed in cases:
+        row = run_case(work, family, relief, fill, carrier, dpi, seed, a)
         rows.append(row)
         if not row["accepted"]:
             was = row.get("refused_true_max_texel")
