@@ -11,7 +11,8 @@ next command finishes; after the next run no temporary of ours may survive.
 Prints one row per command: kills, how many left the previous set, a new set, a committed publish
 finished by the next run, a mixed set (a failure), and temporaries that survived the next run (a failure).
 With ``--signal int`` also how the run ended: exit 130 with one line, exit 0 (it had finished), or
-anything else (a failure: a traceback, death by the signal, a second line).
+anything else (a failure of the btf command: a traceback, death by the signal, a second line; for
+the library's core part, a library call, Python's own KeyboardInterrupt, counted but no failure).
 """
 
 from __future__ import annotations
@@ -68,8 +69,10 @@ class Case:
     """One command to kill: ``argv(variant)`` writes set ``name`` into ``folder``; variants 0 and 1
     give different outputs (so an old set can be told from a new one)."""
 
-    def __init__(self, title, folder, name, argv):
-        self.title, self.folder, self.name, self.argv = title, Path(folder), name, argv
+    def __init__(self, title, folder, name, argv, cli=True):
+        # cli=False: a library call (python -c), whose Ctrl-C ends in Python's own KeyboardInterrupt;
+        # its exit status is counted but is no failure
+        self.title, self.folder, self.name, self.argv, self.cli = title, Path(folder), name, argv, cli
 
 
 def make_cases(work: Path) -> list:
@@ -101,7 +104,7 @@ def make_cases(work: Path) -> list:
         Case("library", work / "lib" / "leather", "material",
              lambda v: [PY, "-c", "import sys; from btf_core import library; "
                         f"r = library.build({str(work / f'catalog{v}.toml')!r}, {str(work / 'lib')!r}); "
-                        "sys.exit(1 if r.failed else 0)"]),
+                        "sys.exit(1 if r.failed else 0)"], cli=False),
     ]
     return cases
 
@@ -153,7 +156,9 @@ def bench_case(case: Case, kills: int, rng, sig=signal.SIGKILL) -> dict:
                 counts["exit_0"] += 1
             else:
                 counts["exit_bad"] += 1
-                print(f"{case.title}: Ctrl-C ended it with status {p.returncode}: {err.strip()!r}", file=sys.stderr)
+                if case.cli:
+                    print(f"{case.title}: Ctrl-C ended it with status {p.returncode}: {err.strip()!r}",
+                          file=sys.stderr)
         state = set_state(case.folder, case.name, old)
         counts[state] += 1
         # the next run finishes a committed publish, removes the dead run's temporaries and writes a set
@@ -188,7 +193,8 @@ def main(argv=None) -> int:
     rows = {}
     print(f"{'command':<12} {'run s':>6} {'kills':>6} {'old':>5} {'new':>5} {'pending':>8} {'mixed':>6} "
           f"{'temps left':>10}" + (f" {'exit 130':>8} {'exit 0':>6} {'other':>5}" if a.signal == "int" else ""))
-    for case in make_cases(work):
+    cases = make_cases(work)
+    for case in cases:
         if case.title not in wanted:
             continue
         c = bench_case(case, a.kills, rng, sig)
@@ -198,7 +204,8 @@ def main(argv=None) -> int:
               + (f" {c['exit_130']:8d} {c['exit_0']:6d} {c['exit_bad']:5d}" if a.signal == "int" else ""), flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
-    return 1 if any(c["mixed"] or c["temps_left"] or c["exit_bad"] for c in rows.values()) else 0
+    cli = {case.title: case.cli for case in cases}
+    return 1 if any(c["mixed"] or c["temps_left"] or (c["exit_bad"] and cli[t]) for t, c in rows.items()) else 0
 
 
 if __name__ == "__main__":

@@ -69,7 +69,10 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
                "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", seed]
         cmd += ["--fill"] if fill else []
         cmd += ["--fiducial"] if carrier else []
-        subprocess.run(list(map(str, cmd)), check=True, capture_output=True)
+        r = subprocess.run(list(map(str, cmd)), capture_output=True, text=True)
+        if r.returncode:
+            return {"case": tag, "accepted": False, "scans": [],
+                    "error": f"btf synth failed ({r.returncode}): " + (r.stderr.strip().splitlines() or ["?"])[-1]}
     t0 = time.perf_counter()
     p = subprocess.run([PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf"), "-o", str(d / "prep")],
                        capture_output=True, text=True)

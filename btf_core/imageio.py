@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import BTFFormatError, BTFValueError
-from .publish import image_write_error
+from .publish import deferred_interrupts, image_write_error
 from .util import atomic_output
 
 _FLOAT_EXT = {".exr", ".hdr", ".tif", ".tiff", ".pfm"}
@@ -51,7 +51,11 @@ def write_image(path, image, *, dtype: str | None = None, attributes: dict | Non
             spec.channelnames = ("R", "G", "B")
         for k, v in (attributes or {}).items():
             spec.attribute(k, v)
-        if not out.open(str(tmp), spec) or not out.write_image(data) or not out.close():
+        # A Ctrl-C between open and write left libpng to print "No IDATs written into file" under
+        # btf's one line (1 of 20 interrupted fits): the image is written whole, then the interrupt.
+        with deferred_interrupts():
+            ok = out.open(str(tmp), spec) and out.write_image(data) and out.close()
+        if not ok:
             raise image_write_error(path, out.geterror())
     return Path(path)
 
