@@ -1802,8 +1802,26 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     ref_grey, img_grey = _grey(ref), _grey(img)
     details: dict = {"timings_s": timings}
 
-    # 1. quarter turn and coarse translation on downsampled local-contrast images
+    # 1. the printed carrier: detected even when not registered on, since the correlation figure must
+    # leave a carrier out (two different samples on one carrier would match)
+    use_fid = False
+    fid_img = None
+    fid_ref = _detect_fiducial(ref)
+    if fiducial is not False:
+        fid_img = _detect_fiducial(img) if fid_ref is not None else None
+        use_fid = fid_ref is not None and fid_img is not None
+        if fiducial is True and not use_fid:
+            which = "reference" if fid_ref is None else "image"
+            raise BTFValueError(f"register: fiducial=True but no printed carrier was found in the {which}")
+    step("fiducial")
+
+    # 2. quarter turn and coarse translation on downsampled local-contrast images
     f_ref, f_img, interior, sr, si, chroma = _rotation_level(ref_grey, img_grey, ref_rgb=ref, img_rgb=img)
+    if use_fid:
+        # The carrier's random print is the same under every lamp and tells every turn from the
+        # others; a wood's grain under a relief looked alike turned by half a turn (chromaticity
+        # 0.61 for the wrong turn, 0.60 for the right one).
+        interior, chroma = _resize(fid_ref.astype(np.float32), sr) > 0.99, None
     cands = _rotation_candidates(f_ref, f_img, allow_mirror, interior, chroma)
     best = cands[0]
     k, mirrored = best["k"], best["mirrored"]
@@ -1819,20 +1837,6 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     t_l = _h(best["matrix"])
     m0 = np.linalg.inv(lc) @ t_l @ lr
     step("rotation")
-
-    # 2. the printed carrier
-    use_fid = False
-    fid_img = None
-    # Detected even when not registered on: the correlation figure must leave a carrier out,
-    # or two different samples on one carrier would match.
-    fid_ref = _detect_fiducial(ref)
-    if fiducial is not False:
-        fid_img = _detect_fiducial(img) if fid_ref is not None else None
-        use_fid = fid_ref is not None and fid_img is not None
-        if fiducial is True and not use_fid:
-            which = "reference" if fid_ref is None else "image"
-            raise BTFValueError(f"register: fiducial=True but no printed carrier was found in the {which}")
-    step("fiducial")
 
     # 3. affine ECC, coarse to fine
     if use_fid:
