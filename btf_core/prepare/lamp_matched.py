@@ -243,6 +243,18 @@ def lamp_displacement(matrices, outline_matrices, azimuths_deg, centre) -> dict:
             "scatter_px": float(np.sqrt(np.sum((fit - y) ** 2) / len(matrices)))}
 
 
+def _unchecked(reference, image, errors: dict, key, **kw):
+    """:func:`~btf_core.prepare.register.register` with the checks left to the caller: None where it
+    fails, and the error in ``errors[key]``."""
+    try:
+        return reg_mod.register(reference, image, min_correlation=-np.inf, max_residual_px=np.inf, **kw)
+    except BTFCancelled:
+        raise
+    except BTFError as e:
+        errors[key] = e
+        return None
+
+
 def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: float = 90.0, allow_mirror=False,
                     cancel=None, min_correlation=reg_mod.MIN_CORRELATION, max_residual_px=None, threads=None, **kw):
     """Register scans 1..3 onto scan 0 (the lamp-matched series; module notes).
@@ -258,18 +270,8 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     ref = lin[0]
     shape = ref.shape[:2]
     errors = {}
-
-    def pairwise(i):
-        try:
-            return reg_mod.register(ref, lin[i], mask=mask, allow_mirror=allow_mirror, cancel=cancel,
-                                    min_correlation=-np.inf, max_residual_px=np.inf, **kw)
-        except BTFCancelled:
-            raise
-        except BTFError as e:
-            errors[i] = e
-            return None
-
-    regs = [None] + map_threads(pairwise, range(1, 4), threads=threads)
+    regs = [None] + map_threads(lambda i: _unchecked(ref, lin[i], errors, i, mask=mask, allow_mirror=allow_mirror,
+                                                     cancel=cancel, **kw), range(1, 4), threads=threads)
     roles = opposite_and_sides(regs)
     if roles is None:
         if errors:
@@ -333,17 +335,8 @@ def _remove_lamp_displacement(lin, regs, sides, band, lamp_azimuth_deg, allow_mi
     0.28, 0.44 and 0.34 texel off to 0.07, 0.16 and 0.18)."""
     from .pipeline import lamp_azimuth_in_reference
     ref = lin[0]
-
-    def on_outline(i):
-        try:
-            return reg_mod.register(ref, lin[i], mask=band, allow_mirror=allow_mirror, cancel=cancel,
-                                    min_correlation=-np.inf, max_residual_px=np.inf, **kw)
-        except BTFCancelled:
-            raise
-        except BTFError:
-            return None
-
-    outl = dict(zip(sides, map_threads(on_outline, sides, threads=threads)))
+    outl = dict(zip(sides, map_threads(lambda i: _unchecked(ref, lin[i], {}, i, mask=band, allow_mirror=allow_mirror,
+                                                            cancel=cancel, **kw), sides, threads=threads)))
     if any(o is None or o.rotation_k != regs[i].rotation_k for i, o in outl.items()):
         return regs
     h, w = ref.shape[:2]
