@@ -102,8 +102,8 @@ def make_cases(work: Path) -> list:
         # the library's core part (prepare, extrapolate, fit into LIBRARY_DIR/<slug>/); its Blender part
         # writes one .blend by rename and is not part of this bench
         Case("library", work / "lib" / "leather", "material",
-             lambda v: [PY, "-c", "import sys; from btf_core import library; "
-                        f"r = library.build({str(work / f'catalog{v}.toml')!r}, {str(work / 'lib')!r}); "
+             lambda v: [PY, "-c", "import sys; from btf_core import workflow; "
+                        f"r = workflow.library_build({str(work / f'catalog{v}.toml')!r}, {str(work / 'lib')!r}); "
                         "sys.exit(1 if r.failed else 0)"], cli=False),
     ]
     return cases

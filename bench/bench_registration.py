@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0", help="synthesis seeds, comma-separated")
     ap.add_argument("--work", default="build/bench_registration")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="also write the table of docs/registration.md here")
     a = ap.parse_args(argv)
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -145,7 +146,23 @@ def main(argv=None) -> int:
               f"{len(bad)} scans break a rule")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
+    if a.markdown:
+        Path(a.markdown).write_text(markdown_table(rows))
     return 1 if bad else 0
+
+
+def markdown_table(rows) -> str:
+    """The docs' table: per scan, true worst error / reported residual (texels); a refused case with
+    the true error of the same registration accepted anyway."""
+    out = ["| case | 90° scan | 180° scan | 270° scan |", "|---|---|---|---|"]
+    for row in rows:
+        if row["accepted"]:
+            cells = [f"{s['true_max_texel']:.2f} / {s['residual_texel']:.2f}" for s in row["scans"]]
+        else:
+            was = row.get("refused_true_max_texel") or []
+            cells = [f"refused ({v:.2f})" for v in was] or ["refused", "", ""]
+        out.append(f"| {row['case']} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
 
 
 if __name__ == "__main__":

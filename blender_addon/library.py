@@ -210,8 +210,9 @@ def build_library(catalog, out_dir, *, pack: bool = False, register: bool = Fals
     lib = _lib()
     t0 = time.perf_counter()
 
-    report = lib.build(catalog, out_dir, pack=pack, cancel=cancel, log=log,
-                       progress=None if progress is None else (lambda d, t, n: progress(d, 2 * max(t, 1), n)))
+    report = core("workflow").library_build(
+        catalog, out_dir, pack=pack, cancel=cancel, log=log,
+        progress=None if progress is None else (lambda d, t, n: progress(d, 2 * max(t, 1), n)))
     results = build_assets(report.library_dir, report.pending, pack=pack, cancel=cancel, log=log,
                            progress=None if progress is None else
                            (lambda d, t, n: progress(t + d, 2 * max(t, 1), n)))

@@ -122,7 +122,9 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         row = col.row()
         row.active = s.nonrigid
         row.prop(s, "flow_spacing")
-        layout.prop(s, "fit_quality")
+        col = layout.column(align=True)
+        col.prop(s, "fit_quality")
+        col.prop(s, "sheen")
         layout.operator("btf.use_default_parameters", icon="LOOP_BACK")
 
 

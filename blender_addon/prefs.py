@@ -4,9 +4,9 @@ import tempfile
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import StringProperty
 
-from .props import DESCRIPTORS, PARAMETERS
+from .props import EXTRAPOLATE, PARAMETERS, declared
 
 # the add-on's package: bl_ext.<repo>.btf_extrapolation when installed, blender_addon in development
 PACKAGE = __package__
@@ -33,12 +33,12 @@ class BTFPreferences(bpy.types.AddonPreferences):
     cache_dir: StringProperty(name="Cache folder", subtype="DIR_PATH", default="",
                               description="Where steps write their outputs when a scene names no output folder "
                                           "(empty: the extension's user folder)")
-    ws: FloatProperty(name="w_s", default=1.0, min=0.0, description="Default weight of the surface descriptors")
-    wc: FloatProperty(name="w_c", default=10.0, min=0.0, description="Default weight of the colours")
-    R: IntProperty(name="R", default=1, min=0, max=4, description="Default neighbourhood radius")
-    theta: FloatProperty(name="θ", default=22.0, min=0.0, max=80.0, description="Default zenith angle of the BTF lights")
-    descriptor: EnumProperty(name="Descriptor", items=DESCRIPTORS, default="difference",
-                             description="Default surface descriptor")
+    # the scene's defaults for new scenes: the same declared parameters as the panel's
+    ws: declared(EXTRAPOLATE["ws"])
+    wc: declared(EXTRAPOLATE["wc"])
+    R: declared(EXTRAPOLATE["R"])
+    theta: declared(EXTRAPOLATE["theta"])
+    descriptor: declared(EXTRAPOLATE["descriptor"])
 
     def draw(self, context):
         layout = self.layout

@@ -8,11 +8,49 @@ Defaults are the paper's parameters; the add-on preferences can override them fo
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-DESCRIPTORS = [
-    ("difference", "L* differences", "The paper's surface descriptors: differences of CIELAB L* between "
-                                     "opposite scans (eq. 6-10)"),
-    ("normals", "Photometric normals", "Least-squares photometric stereo with the four lamp directions"),
-]
+from ._core import core
+
+params = core("params")
+#: the panel's parameters, each declared once in btf_core.params (key -> Param)
+EXTRAPOLATE = params.by_key(params.ExtrapolationParams)
+PREPARE = params.by_key(params.PrepareOptions)
+FIT = params.by_key(params.FitOptions)
+DESCRIPTORS = list(params.DESCRIPTORS)
+
+
+def declared(p, **overrides):
+    """The bpy property of a declared parameter: its label, help, default (``ui_default`` for a None
+    default), bounds and choices."""
+    default = p.ui_default if p.default is None else p.default
+    kw = {"name": p.label, "description": p.help[:1].upper() + p.help[1:], "default": default}
+    if p.choices:
+        return EnumProperty(items=[tuple(c) for c in p.choices], **{**kw, **overrides})
+    if p.kind is bool:
+        return BoolProperty(**{**kw, **overrides})
+    if p.minimum is not None:
+        kw["min"] = min(p.minimum, default) if default is not None else p.minimum
+    if p.maximum is not None:
+        kw["max"] = p.maximum
+    if p.soft_maximum is not None:
+        kw["soft_max"] = p.soft_maximum
+    kind = IntProperty if p.kind is int else FloatProperty
+    return kind(**{**kw, **overrides})
+
+
+def values(settings, table, keys) -> dict:
+    """``{field: value}`` of the declared parameters ``keys`` of ``table`` (``EXTRAPOLATE``, ...) as the
+    core takes them: a property holding its None stand-in below the declared minimum (a blend of 0)
+    gives None."""
+    out = {}
+    for key in keys:
+        p = table[key]
+        v = getattr(settings, key)
+        if p.default is None and p.minimum is not None and p.ui_default is not None and v < p.minimum:
+            v = None
+        out[p.field] = v
+    return out
+
+
 SCAN_SOURCES = [
     ("FOLDER", "Folder", "One folder with the four scans (and the ColorChecker): a btf capture folder, "
                          "btf synth names, or names ending in 0, 90, 180, 270"),
@@ -52,31 +90,17 @@ class BTFSettings(bpy.types.PropertyGroup):
                        description="Find the sample in the scans, calibrate the scanner to the BTF on that overlap "
                                    "and choose w_s, w_c, R and the descriptor by held-out retrieval (btf "
                                    "extrapolate --auto). The values below are used where the sample is not found")
-    blend: IntProperty(name="Blend", default=0, min=0, max=16,
-                       description="Combine the coefficients of the K nearest sample texels instead of copying one "
-                                   "(0: copy, as the paper; 4 is a good start). The output then stores "
-                                   "eigentextures for every texel")
-    ws: FloatProperty(name="w_s", default=1.0, min=0.0, soft_max=20.0,
-                      description="Weight of the surface descriptors in the constraint vectors (paper: 1)")
-    wc: FloatProperty(name="w_c", default=10.0, min=0.0, soft_max=50.0,
-                      description="Weight of the colours under the four lights in the constraint vectors (paper: 10)")
-    R: IntProperty(name="R", default=1, min=0, max=4,
-                   description="Neighbourhood radius: constraint vectors over (2R+1)² texels; 0 is fastest, "
-                               "1 removes most noise")
-    theta: FloatProperty(name="θ", default=22.0, min=0.0, max=80.0, subtype="NONE",
-                         description="Zenith angle (degrees) of the BTF lights that stand in for the scanner lamp")
-    descriptor: EnumProperty(name="Descriptor", items=DESCRIPTORS, default="difference",
-                             description="Surface descriptor used in the matching")
-    lamp_azimuth: FloatProperty(name="Lamp azimuth", default=90.0, min=-360.0, max=360.0,
-                                description="Azimuth of the scanner lamp in the first scan (degrees; x right, "
-                                            "y up; 90 = the lamp is at the top of the image)")
-    lamp_angle: FloatProperty(name="Lamp angle", default=30.0, min=0.0, max=80.0,
-                              description="Angle of the scanner lamp from the glass normal (degrees)")
-    nonrigid: BoolProperty(name="Non-rigid", default=False,
-                           description="Also fit a smooth non-rigid residual in the registration (cloth, leather)")
-    flow_spacing: FloatProperty(name="Flow spacing", default=4.5, min=0.5, soft_max=20.0,
-                                description="Node spacing of the non-rigid flow on the sample (mm): smaller follows "
-                                            "tighter deformation, larger is steadier (btf prepare --flow-spacing)")
+    blend: declared(EXTRAPOLATE["blend"])
+    ws: declared(EXTRAPOLATE["ws"])
+    wc: declared(EXTRAPOLATE["wc"])
+    R: declared(EXTRAPOLATE["R"])
+    theta: declared(EXTRAPOLATE["theta"])
+    descriptor: declared(EXTRAPOLATE["descriptor"])
+    lamp_azimuth: declared(PREPARE["lamp_azimuth"])
+    lamp_angle: declared(PREPARE["lamp_angle"])
+    nonrigid: declared(PREPARE["nonrigid"])
+    flow_spacing: declared(PREPARE["flow_spacing"])
+    sheen: declared(FIT["sheen"])
     fit_quality: EnumProperty(name="Fit", default="FULL", items=[
         ("PREVIEW", "Preview", "A quick fit of the texture set: fewer light and view pairs and iterations"),
         ("FULL", "Full", "The full fit of the texture set (btf fit's defaults)"),

@@ -22,8 +22,11 @@ from pathlib import Path
 
 import bpy
 
-from . import prefs
+from . import prefs, props
 from ._core import core
+
+#: the declared parameters (btf_core.params) that the panel sets, by step
+PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS = (props.params.PANEL_KEYS[k] for k in ("prepare", "extrapolate", "fit"))
 
 
 def abspath(path: str) -> str:
@@ -128,8 +131,7 @@ def _prepare_inputs(context):
     s = context.scene.btf
     scans, cc = scan_inputs(s)
     return {"scans": scans, "btf": _file(s.btf_path, "sample BTF"), "output": str(output_dir(context) / "prepared"),
-            "colorchecker": cc, "lamp_azimuth_deg": s.lamp_azimuth, "lamp_angle_deg": s.lamp_angle,
-            "nonrigid": s.nonrigid, "flow_spacing_mm": s.flow_spacing}
+            "colorchecker": cc, **props.values(s, props.PREPARE, PREPARE_KEYS)}
 
 
 def _prepare_run(**kw):
@@ -158,8 +160,7 @@ def _extrapolate_inputs(context):
         raise _error(f"prepared scans {prepared or '(none)'}: no scanset.json; run Prepare scans first")
     return {"btf": _file(s.btf_path, "sample BTF"), "scans": prepared,
             "output": str(output_dir(context) / "full.btf"), "auto": s.auto,
-            "params": {"ws": s.ws, "wc": s.wc, "R": s.R, "theta_deg": s.theta, "descriptor": s.descriptor,
-                       "blend": s.blend or None}}
+            "params": props.values(s, props.EXTRAPOLATE, EXTRAPOLATE_KEYS)}
 
 
 def _extrapolate_run(**kw):
@@ -189,8 +190,10 @@ def _material_inputs(context):
     name = Path(src).stem if Path(src).stem not in ("full", "sample") else \
         f"{Path(abspath(s.btf_path)).parent.name or 'btf'}_{Path(src).stem}"
     kwargs = {"btf": src, "output": str(output_dir(context) / "textures"), "name": bpy.path.clean_name(name)}
+    fit = props.values(s, props.FIT, FIT_KEYS)
     if s.fit_quality == "PREVIEW":
-        kwargs["options"] = core("fit.fit").FitOptions(pairs=128, holdout=64, iterations=6)
+        fit.update(pairs=128, holdout=64, iterations=6)
+    kwargs["options"] = core("params").FitOptions(**fit)
     return kwargs
 
 
@@ -307,7 +310,7 @@ def _capture_inputs(context):
     area = tuple(float(v) for v in s.capture_area)
     return {"device": s.capture_device, "output": capture_folder(context), "dpi": float(s.capture_dpi),
             "area_mm": area if area[2] > 0 and area[3] > 0 else None,
-            "lamp_azimuth_deg": s.lamp_azimuth, "lamp_angle_deg": s.lamp_angle}
+            **props.values(s, props.PREPARE, ("lamp_azimuth", "lamp_angle"))}
 
 
 def _capture_run(**kw):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, colour
+from . import __version__, colour, params
 from .errors import BTFError, BTFValueError
 from .util import Progress
 
@@ -237,8 +238,9 @@ def cmd_prepare(args) -> int:
     from .prepare.checks import CLI_NAMES, check_options
     # Before any file is read: a NaN dpi otherwise ends in a traceback, a tiny one in a huge allocation.
     # The flow spacing is checked where it is used (prepare_scans), in the library's words.
-    check_options(dpi=args.dpi, lamp_angle_deg=args.lamp_angle, lamp_azimuth_deg=args.lamp_azimuth,
-                  max_residual_px=args.max_residual, names=CLI_NAMES)
+    opts = params.from_namespace(params.PrepareOptions, args)
+    check_options(dpi=opts.dpi, lamp_angle_deg=opts.lamp_angle_deg, lamp_azimuth_deg=opts.lamp_azimuth_deg,
+                  max_residual_px=opts.max_residual_px, names=CLI_NAMES)
     scans = args.scans[0] if len(args.scans) == 1 and Path(args.scans[0]).is_dir() else list(args.scans)
     if isinstance(scans, list) and len(scans) != 4:
         raise BTFValueError(f"{len(scans)} scans given ({', '.join(scans) or 'none'}); expected four, "
@@ -248,11 +250,8 @@ def cmd_prepare(args) -> int:
         print(f"folder {scans}: {', '.join(q.name for q in used)}" + (f", {cc.name}" if cc else ""))
     with Progress("preparing") as bar:
         res = workflow.prepare(scans, args.btf, args.output, colorchecker=args.colorchecker,
-                               correction=args.correction, reference=args.reference,
-                               lamp_azimuth_deg=args.lamp_azimuth, lamp_angle_deg=args.lamp_angle, dpi=args.dpi,
-                               nonrigid=args.nonrigid, mirror=args.mirror, crop=args.crop,
-                               flow_spacing_mm=args.flow_spacing, debug_dir=args.debug_dir,
-                               max_residual_px=args.max_residual, region=args.region, progress=bar)
+                               correction=args.correction, debug_dir=args.debug_dir, progress=bar,
+                               **dataclasses.asdict(opts))
     r, used = res.data["record"], res.data["scans"]
     print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "
           f"({res.seconds:.1f} s)")
@@ -277,43 +276,25 @@ def cmd_prepare(args) -> int:
 # ---- extrapolate -----------------------------------------------------------------------------
 
 def cmd_extrapolate(args) -> int:
-    from .extrapolate.engine import ExtrapolationParams, extrapolate, write_extrapolation
-    from .files import read
-    from .prepare.pipeline import open_scanset
-    from .workflow import scanset_files, settle_inputs
-    params = ExtrapolationParams(ws=args.ws, wc=args.wc, R=args.R, theta_deg=args.theta, descriptor=args.descriptor,
-                                 search=args.search, nprobe=args.nprobe, seed=args.seed, blend=args.blend,
-                                 blend_bandwidth=args.blend_bandwidth)
-    params.validate()
-    t0 = time.perf_counter()
-    settle_inputs(args.btf, args.scans)
-    btf = read(args.btf)
-    with open_scanset(args.scans) as scans:
-        with Progress("extrapolating (auto)" if args.auto else "extrapolating") as bar:
-            if args.auto:
-                from .extrapolate.autoparams import auto_extrapolate
-                result = auto_extrapolate(btf, scans, params, blend=args.blend, progress=bar)
-                params = ExtrapolationParams(**result.record["auto"]["params"])
-            else:
-                result = extrapolate(btf, scans, params, progress=bar)
-    t1 = time.perf_counter()
-    with Progress("writing") as bar:
-        paths = write_extrapolation(result, args.output, format=args.format, progress=bar,
-                                    inputs=[args.btf, *scanset_files(args.scans)])
-    t2 = time.perf_counter()
-    r = result.record
+    from . import workflow
+    with Progress("extrapolating (auto)" if args.auto else "extrapolating") as bar:
+        res = workflow.extrapolate(args.btf, args.scans, args.output,
+                                   params.from_namespace(params.ExtrapolationParams, args),
+                                   auto=args.auto, format=args.format, progress=bar)
+    r, p, paths = res.data["record"], res.data["params"], res.outputs
+    sw, sh = res.data["sample_size"]
     (w, h), s = r["target"]["size_texels"], r["search"]
-    print(f"wrote {paths['btf']}: {w} x {h} texels from a {btf.width} x {btf.height} sample "
-          f"(R = {params.R}, ws = {params.ws:g}, wc = {params.wc:g}, {params.descriptor}; "
-          f"{t1 - t0:.1f} s + {t2 - t1:.1f} s writing)")
+    print(f"wrote {paths['btf']}: {w} x {h} texels from a {sw} x {sh} sample "
+          f"(R = {p.R}, ws = {p.ws:g}, wc = {p.wc:g}, {p.descriptor}; "
+          f"{res.figures['search_s']:.1f} s + {res.figures['write_s']:.1f} s writing)")
     m = r["matching_lights"]
     print(f"  BTF lights {m['lights']} at theta {m['light_theta_deg']}, phi {m['light_phi_deg']} deg; "
           f"colour factors {', '.join(f'{v:.3f}' for v in r['colour_factors'])}")
     print(f"  search: {s['method']} ({', '.join(f'{k} {v}' for k, v in s.items() if k != 'method')}); "
           f"{r['distinct_sample_texels_used']} distinct sample texels used; distance median "
           f"{r['distance']['median']:.3f}, p95 {r['distance']['p95']:.3f}")
-    if params.blend is not None:
-        print(f"  blend: the {params.blend} nearest combined (bandwidth {params.blend_bandwidth:g}); the output holds "
+    if p.blend is not None:
+        print(f"  blend: the {p.blend} nearest combined (bandwidth {p.blend_bandwidth:g}); the output holds "
               "materialised eigentextures, the index map the nearest of each")
     if args.auto:
         a = r["auto"]
@@ -583,28 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--colorchecker", help="scan of the six grey ColorChecker patches in a row")
     s.add_argument("--correction", metavar="O,M,G", help="given response instead: o,m,g for all channels or "
                    "o_r,o_g,o_b:m_r,m_g,m_b:g_r,g_g,g_b")
-    s.add_argument("--reference", default="paper", help="grey reflectances: paper (default) or colour-science-2014")
-    s.add_argument("--lamp-azimuth", type=float, default=None,
-                   help="azimuth of the lamp in the first scan's image (degrees, x right, y up; default: the capture "
-                        "folder's, else 90 = top)")
-    s.add_argument("--lamp-angle", type=float, default=None,
-                   help="lamp angle from the normal, 0 to below 90 degrees (default: the capture folder's, else 30)")
-    s.add_argument("--dpi", type=float, default=None,
-                   help="scan resolution, 50 to 25600 dpi, overriding the files' metadata")
-    s.add_argument("--nonrigid", action="store_true", help="also fit a smooth non-rigid residual (cloth, leather)")
-    s.add_argument("--flow-spacing", type=float, default=None, metavar="MM",
-                   help="node spacing of the non-rigid flow, mm of the sample (default 4.5)")
-    s.add_argument("--mirror", action="store_true", help="also consider mirrored scans")
-    s.add_argument("--max-residual", type=float, default=None, metavar="PX",
-                   help="accept registration residuals up to PX scan pixels (a known-imperfect capture; recorded "
-                        "in scanset.json); default: 1 px, 0.3 px on a printed carrier")
-    s.add_argument("--region", default=None, metavar="X,Y,W,H",
-                   help="register on this rectangle of scan 0 only (the sample, when it lies on a printed board "
-                        "or a lid reflects): pixels, or millimetres when it ends in mm (e.g. 5,5,40,40mm)")
+    params.add_arguments(s, params.PrepareOptions)
     s.add_argument("--debug-dir", default=None, metavar="DIR",
                    help="write diagnostic images here (the ColorChecker's candidate patches)")
-    s.add_argument("--crop", choices=("material", "overlap"), default="material",
-                   help="crop to the material all scans cover (default) or to their whole overlap")
     s.add_argument("-o", "--output", required=True, help="output folder")
     s.set_defaults(func=cmd_prepare)
 
@@ -616,30 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "distance (<stem>_distance.exr) and a record (<stem>.json).")
     s.add_argument("--btf", required=True, help="the sample BTF")
     s.add_argument("--scans", required=True, help="a scan set folder written by btf prepare")
-    s.add_argument("--ws", type=float, default=1.0, help="weight of the surface descriptors (default 1)")
-    s.add_argument("--wc", type=float, default=10.0, help="weight of the colours (default 10)")
-    s.add_argument("-R", type=int, default=1, help="neighbourhood radius: windows of (2R+1)^2 texels (default 1)")
-    s.add_argument("--theta", type=float, default=22.0,
-                   help="zenith angle of the BTF lights matched to the scans, degrees (default 22)")
-    s.add_argument("--descriptor", choices=("difference", "normals"), default="difference",
-                   help="surface descriptor: the paper's L* differences (default) or photometric normals")
-    s.add_argument("--search", choices=("auto", "kdtree", "ivf", "exact"), default="auto",
-                   help="nearest-neighbour search: auto (kd-tree up to 32 dimensions, else ivf), kdtree (exact), "
-                        "ivf (approximate, recall >= 0.99 measured), exact (brute force)")
-    s.add_argument("--nprobe", type=int, default=None, help="ivf: lists scanned per query (more: slower, better)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the ivf index's k-means")
+    params.add_arguments(s, params.ExtrapolationParams)
     s.add_argument("--auto", action="store_true",
                    help="beyond the paper: find the sample in the scans, calibrate colours, resolution and "
                         "descriptors on the overlap, and choose ws, wc, R and the descriptor by held-out retrieval "
                         "there (overrides --ws, --wc, -R, --descriptor); falls back to the paper's method, with the "
                         "values given, when the sample is not in the scans")
-    s.add_argument("--blend", type=int, default=None, metavar="K",
-                   help="combine the coefficients of the K nearest sample texels, weighted by constraint distance, "
-                        "instead of copying the nearest (the output stores materialised eigentextures); "
-                        "--blend 1 equals plain copying")
-    s.add_argument("--blend-bandwidth", type=float, default=1.0, metavar="BETA",
-                   help="relative kernel width of --blend (weights exp(-(d_j^2/d_1^2 - 1)/BETA); default 1; "
-                        "--auto chooses it)")
     s.add_argument("--format", choices=("dfmf", "fmf", "native"), default=None,
                    help="output container (default: native for .btfn, else the sample's layout)")
     s.add_argument("-o", "--output", required=True, help="output BTF file")

@@ -25,8 +25,8 @@ import numpy as np
 
 from . import colour
 from .errors import BTFValueError
+from .metrics import LOG_EPS, log_error
 
-LOG_EPS = 0.01
 SPECULAR_DEG = 15.0
 AFFINE_MODELS = (colour.RGB, colour.YUV, colour.PCA, colour.YCOCG)
 
@@ -120,7 +120,7 @@ class _Acc:
 
     def add(self, dec, truth):
         e = (dec - truth) ** 2
-        g = (np.log(np.maximum(dec, 0) + LOG_EPS) - np.log(np.maximum(truth, 0) + LOG_EPS)) ** 2
+        g = log_error(dec, truth) ** 2
         self.sums["lin"] += float(e.sum())
         self.sums["log"] += float(g.sum())
         self.sums["lin_s"] += float(e[:, self.spec].sum())

@@ -1,6 +1,6 @@
 """Read and write the Bonn BTF database's ``.btf`` files (DFMF and FMF).
 
-Layout and sources: research/btf-formats.md. Little-endian throughout, arrays contiguous.
+Layout and sources: docs/sources.md, BTF formats 1. Little-endian throughout, arrays contiguous.
 Reading memory-maps the file: U and SxV stay on disk in their stored dtype until decoded, and
 every size in the header is checked against the file length before anything is mapped, so a
 corrupt header cannot make us allocate more than the file holds.
@@ -211,7 +211,7 @@ def _read_factor(r: _Reader, dtype, k, rows, cols, n_rows, n_texels, field, chec
     if {rows, cols} != {n_rows, n_texels} or (rows != n_rows and cols != n_rows):
         raise BTFFormatError(f"matrix is {rows} x {cols}; expected {n_rows} (views x lights) x {n_texels} "
                              "(texels)", r.path, field)
-    transposed = rows != n_rows  # btflib accepts either order; see research notes 1.3
+    transposed = rows != n_rows  # btflib accepts either order; see docs/sources.md, BTF formats 1.3
     r.need((k + rows * k + cols * k) * dtype.itemsize, field)
     S = r.array(dtype, (k,), f"{field}.S")
     A = r.array(dtype, (rows, k), f"{field}.U")

@@ -48,15 +48,14 @@ import hashlib
 import json
 import os
 import re
-import time
 import tomllib
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import __version__
-from .errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
-from .publish import adopt, atomic_file, foreign_files, output_set
+from . import __version__, params
+from .errors import BTFError, BTFFormatError, BTFValueError
+from .publish import adopt, atomic_file, foreign_files
 
 MANIFEST = "library.json"
 CATS_FILE = "blender_assets.cats.txt"
@@ -69,19 +68,12 @@ MAX_CATALOG_BYTES = 16 << 20  # thousands of materials; bounds what parsing it t
 ENTRY_KEYS = {"name", "category", "tags", "author", "licence", "license", "copyright", "description",
               "btf", "scans", "colorchecker", "scanset", "extrapolated", "prepare", "extrapolate", "fit"}
 META_KEYS = ("author", "licence", "copyright", "description")
-#: catalog key -> (keyword of workflow.prepare, kind)
-PREPARE_KEYS = {"reference": ("reference", str), "lamp_azimuth": ("lamp_azimuth_deg", float),
-                "lamp_angle": ("lamp_angle_deg", float), "dpi": ("dpi", float), "nonrigid": ("nonrigid", bool),
-                "mirror": ("mirror", bool), "crop": ("crop", str), "flow_spacing": ("flow_spacing_mm", float)}
-#: catalog key -> (field of ExtrapolationParams, kind)
-EXTRAPOLATE_KEYS = {"ws": ("ws", float), "wc": ("wc", float), "R": ("R", int), "theta": ("theta_deg", float),
-                    "descriptor": ("descriptor", str), "search": ("search", str), "nprobe": ("nprobe", int),
-                    "seed": ("seed", int), "blend": ("blend", int), "blend_bandwidth": ("blend_bandwidth", float)}
-#: catalog key -> (field of FitOptions, kind); "format" is the texture set's image format
-FIT_KEYS = {"pairs": ("pairs", int), "holdout": ("holdout", int), "iterations": ("iterations", int),
-            "eps": ("eps", float), "sheen": ("sheen", str), "sheen_roughness": ("sheen_roughness", float),
-            "block": ("block", int), "ao_radius_mm": ("ao_radius_mm", float), "seed": ("seed", int),
-            "format": ("format", str)}
+#: catalog key -> (keyword of workflow.prepare / field of ExtrapolationParams / of FitOptions, kind):
+#: the keys are the parameters' declared ones (btf_core.params), the same as the CLI's options
+PREPARE_KEYS = params.catalog_keys(params.PrepareOptions)
+EXTRAPOLATE_KEYS = params.catalog_keys(params.ExtrapolationParams)
+#: "format" is the texture set's image format
+FIT_KEYS = {**params.catalog_keys(params.FitOptions), "format": ("format", str)}
 FIT_FORMATS = ("png", "exr")
 
 
@@ -234,7 +226,7 @@ def parse_entry(raw: dict, catalog, defaults: dict | None = None) -> Entry:
             inputs["scans"] = [str(_path(catalog, name, base, f"scans[{i}]", s)) for i, s in enumerate(scans)]
         else:
             folder = _path(catalog, name, base, "scans", scans)
-            from .workflow import find_scans
+            from .prepare.scans import find_scans
             try:
                 found, cc = find_scans(folder)
             except BTFError as e:
@@ -546,45 +538,6 @@ def check_material_folder(entry: Entry, folder) -> None:
                             "library's material folder, nothing was changed")
 
 
-def build_core(entry: Entry, library_dir, *, progress=None, cancel=None, log=None) -> dict:
-    """Prepare, extrapolate and fit one entry into ``LIBRARY_DIR/<slug>/`` (replaced atomically).
-
-    Returns the manifest record of the material (paths relative to ``library_dir``) without its keys.
-    """
-    from . import workflow
-    from .fit.fit import FitOptions
-    lib = Path(library_dir)
-    t0 = time.perf_counter()
-    fit_kw = dict(entry.fit)
-    fmt = fit_kw.pop("format", "png")
-    steps = {}
-    folder = lib / entry.slug
-    check_material_folder(entry, folder)
-    with output_set(folder, "material") as tmp:
-        if entry.kind == "extrapolated":
-            btf = entry.inputs["extrapolated"]
-        else:
-            scans = entry.inputs.get("scanset")
-            if entry.kind == "scans":
-                r = workflow.prepare(entry.inputs["scans"], entry.inputs["btf"], tmp / "scans",
-                                     colorchecker=entry.inputs.get("colorchecker"), progress=progress,
-                                     cancel=cancel, log=log, **entry.prepare)
-                steps["prepare"] = r.figures
-                scans = r.outputs["scans"]
-            r = workflow.extrapolate(entry.inputs["btf"], scans, tmp / f"{entry.slug}.btf", dict(entry.extrapolate),
-                                     progress=progress, cancel=cancel, log=log)
-            steps["extrapolate"] = r.figures
-            btf = r.outputs["btf"]
-        r = workflow.fit(btf, tmp / "textures", entry.slug, format=fmt, options=FitOptions(**fit_kw),
-                         progress=progress, cancel=cancel, log=log)
-        steps["fit"] = r.figures
-        ts_name = Path(r.outputs["textureset"]).name
-    return {"name": entry.name, "slug": entry.slug, "kind": entry.kind,
-            "textureset": f"{entry.slug}/textures/{ts_name}", "blend": f"{entry.slug}/{entry.slug}.blend",
-            "asset": entry.metadata(), "figures": steps, "core_seconds": round(time.perf_counter() - t0, 2),
-            "built": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-
-
 @dataclass
 class Row:
     """One line of the summary: status is built, assets, skipped, failed or invalid."""
@@ -621,68 +574,6 @@ class BuildReport:
     def to_json(self) -> dict:
         return {"library": str(self.library_dir), "seconds": round(self.seconds, 2),
                 "rows": [dataclasses.asdict(r) for r in self.rows]}
-
-
-def build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None) -> BuildReport:
-    """The core part of ``btf library build``: plan, then prepare/extrapolate/fit what changed.
-
-    One material's failure (any :class:`~btf_core.errors.BTFError` or a Python error in a step) is
-    recorded in its row and the next one goes on; a cancel stops the whole build. Writes the
-    manifest (after every material, so an interrupted build keeps what it finished) and the
-    catalogs file. The Blender part is due for ``report.pending``.
-
-    progress : ``progress(done, total, name)`` per material (materials done out of all to build).
-    """
-    t0 = time.perf_counter()
-    log = log or (lambda line: None)
-    cat = load_catalog(catalog_path)
-    lib = Path(library_dir).resolve()
-    lib.mkdir(parents=True, exist_ok=True)
-    manifest = read_manifest(lib)
-    items = plan(cat, manifest, library_dir=lib, pack=pack)
-    rows = [Row(name, "invalid", note=msg) for name, msg in cat.problems]
-    for name, msg in cat.problems:
-        log(f"skipped: {msg}")
-    pending = []
-    todo = [it for it in items if it.action == "build"]
-    for it in items:
-        e = it.entry
-        if it.action == "skip":
-            rows.append(Row(e.name, "skipped", note=it.reason))
-            continue
-        if it.action == "assets":
-            rec = dict(manifest["materials"][e.slug], asset=e.metadata(), name=e.name)
-            rec.update(pending_asset_key=it.asset_key, pack=bool(pack))
-            manifest["materials"][e.slug] = rec
-            rows.append(Row(e.name, "assets", note=it.reason))
-            pending.append(e.slug)
-            continue
-        i = todo.index(it)
-        if progress is not None:
-            progress(i, len(todo), e.name)
-        log(f"building {e.name} ({it.reason})")
-        t1 = time.perf_counter()
-        try:
-            rec = build_core(e, lib, cancel=cancel, log=log)
-        except BTFCancelled:
-            raise
-        except Exception as err:  # reported with the entry's name; the others go on
-            msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
-            rows.append(Row(e.name, "failed", time.perf_counter() - t1, msg))
-            log(f"failed: {e.name}: {msg}")
-            # an earlier build's record (and folder, untouched by the failed one) stays: the old
-            # asset is still valid, and its hash no longer matches, so the next build tries again
-            continue
-        rec.update(hash=it.hash, pending_asset_key=it.asset_key, pack=bool(pack))
-        manifest["materials"][e.slug] = rec
-        write_manifest(lib, manifest)
-        rows.append(Row(e.name, "built", time.perf_counter() - t1, it.reason))
-        pending.append(e.slug)
-    if progress is not None:
-        progress(len(todo), len(todo), "")
-    write_manifest(lib, manifest)
-    write_catalogs(lib, [m["asset"]["category"] for m in manifest["materials"].values() if m["asset"]["category"]])
-    return BuildReport(lib, rows, pending, time.perf_counter() - t0)
 
 
 def record_asset(library_dir, slug: str, *, seconds: float) -> None:

@@ -45,14 +45,14 @@ def blender_command(blender: str | None, args: list, *, factory: bool = True) ->
 
 
 def cmd_build(args) -> int:
-    from . import library
+    from . import library, workflow
     t0 = time.perf_counter()
     if args.register or library.has_work(args.catalog, args.output, pack=args.pack):
         blender_command(args.blender, [])  # no Blender: say so before the core part runs for minutes
-    report = library.build(args.catalog, args.output, pack=args.pack,
-                           progress=lambda done, total, name: name and print(f"[{done + 1}/{total}] {name}",
-                                                                            flush=True),
-                           log=lambda line: line.startswith(("failed", "skipped")) and print(line, file=sys.stderr))
+    report = workflow.library_build(
+        args.catalog, args.output, pack=args.pack,
+        progress=lambda done, total, name: name and print(f"[{done + 1}/{total}] {name}", flush=True),
+        log=lambda line: line.startswith(("failed", "skipped")) and print(line, file=sys.stderr))
     slugs = list(report.pending)
     if slugs or args.register:
         with tempfile.TemporaryDirectory() as d:

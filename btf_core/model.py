@@ -1,6 +1,6 @@
 """The compressed BTF model: eigen-ABRDFs U and eigentextures SxV, per colour channel.
 
-Layouts (see research/btf-formats.md):
+Layouts (see docs/sources.md, BTF formats 1 and 1.5):
 
 * ``"dfmf"`` (Bonn DFMF): one factor pair per decorrelated channel c, ``U_c`` (rows x k_c) and
   ``SxV_c`` (texels x k_c); each channel has its own k_c.

@@ -19,19 +19,15 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import BTFCancelled, BTFFormatError, BTFValueError
+from .errors import BTFCancelled, BTFError, BTFValueError
+# find_scans is a workflow step's helper that front ends call (the panel's scan folder)
+from .prepare.scans import CAPTURE_MANIFEST, find_scans  # noqa: F401
 from .util import map_threads
 
-#: the scan file names that ``btf synth`` writes, in the order taken
-SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
-SCAN_SUFFIXES = (".tif", ".tiff", ".png", ".exr")
-#: the capture manifest that ``btf capture`` writes (btf_core.capture); optional here
-CAPTURE_MANIFEST = "capture.json"
 
 
 @dataclass
@@ -71,44 +67,6 @@ def human_size(n: int) -> str:
 
 
 # ---- finding inputs ------------------------------------------------------------------------------
-
-def _angle_of(name: str):
-    """The turn angle a scan's file name states (``scan_90.tif``, ``leather-270.png``), or None."""
-    hits = [int(m) for m in re.findall(r"(?<!\d)(0|90|180|270)(?!\d)", Path(name).stem)]
-    return hits[-1] if hits else None
-
-
-def find_scans(folder) -> tuple[list[Path], Path | None]:
-    """The four scans (in the order 0, 90, 180, 270 degrees) and the ColorChecker scan in ``folder``.
-
-    Looks, in this order, for a capture manifest (``capture.json`` of ``btf capture``, read by
-    :func:`btf_core.capture.session.read_capture`), the names ``btf synth`` writes, and files whose names end in the
-    turn angle (``..._0``, ``..._90``, ``..._180``, ``..._270``). The ColorChecker is a file whose name
-    contains ``colorchecker`` or ``greys`` (None when there is none).
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise BTFFormatError("not a folder of scans", folder)
-    if (folder / CAPTURE_MANIFEST).is_file():  # checked and explained by the capture module
-        from .capture.session import read_capture
-        cap = read_capture(folder)
-        return list(cap.scans), cap.colorchecker
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES)
-    cc = next((p for p in files if re.search(r"colou?r.?checker|greys?", p.name, re.I)), None)
-    if all((folder / n).is_file() for n in SYNTH_SCANS):
-        return [folder / n for n in SYNTH_SCANS], cc
-    by_angle = {}
-    for p in files:
-        a = _angle_of(p.name)
-        if p != cc and a is not None:
-            by_angle.setdefault(a, []).append(p)
-    if sorted(by_angle) == [0, 90, 180, 270] and all(len(v) == 1 for v in by_angle.values()):
-        return [by_angle[a][0] for a in (0, 90, 180, 270)], cc
-    found = ", ".join(p.name for p in files) or "no image files"
-    raise BTFFormatError(f"cannot tell which scans were taken at 0, 90, 180 and 270 degrees (found: {found}); "
-                         "expected a capture.json, the names scan_0.tif ... scan_270.tif, or names ending in "
-                         "the angle", folder)
-
 
 def settle_inputs(*paths) -> None:
     """Finish any publish that a killed run committed where the inputs lie (see btf_core.publish), so
@@ -312,6 +270,7 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
     figures = {"size_texels": f"{w} x {h}", "distance_median": r["distance"]["median"],
                "distance_p95": r["distance"]["p95"], "distinct_sample_texels": r["distinct_sample_texels_used"],
                "search": r["search"]["method"], "search_s": round(t1 - t0, 2),
+               "write_s": round(time.perf_counter() - t1, 2),
                "output_bytes": sum(_size_bytes(p) for p in paths.values())}
     lines = [f"{w} x {h} texels from a {sample.width} x {sample.height} sample (R = {params.R}, ws = {params.ws:g}, "
              f"wc = {params.wc:g}, {params.descriptor})",
@@ -330,25 +289,26 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
             lines.append(f"auto: held-out log RMSE {a['held_out_log_rmse']:.4f} (paper's defaults "
                          f"{a['paper_defaults_held_out_log_rmse']:.4f})")
     return StepResult(outputs={k: str(v) for k, v in paths.items()}, figures=figures, lines=lines,
-                      seconds=time.perf_counter() - t0)
+                      seconds=time.perf_counter() - t0,
+                      data={"record": r, "params": params, "sample_size": (sample.width, sample.height)})
 
 
-def fit(btf, output, name: str | None = None, *, sheen: str = "off", format: str = "png", options=None,
+def fit(btf, output, name: str | None = None, *, sheen: str | None = None, format: str = "png", options=None,
         progress=None, cancel=None, log=None) -> StepResult:
     """``btf fit`` on files: a Principled-BSDF texture set fitted to a BTF, written into ``output``.
 
     btf : the BTF file (an extrapolation is fitted on its sample's texels and gathered through its
         index map, so the cost does not grow with the target size).
     name : the texture set's name (file prefix; default: the BTF's file name).
-    sheen : "off", "on" or "auto" (cloth).
-    options : a :class:`~btf_core.fit.fit.FitOptions` (overrides ``sheen``).
+    sheen : "off", "on" or "auto" (cloth); None: the declared default (:class:`~btf_core.params.FitOptions`).
+    options : a :class:`~btf_core.params.FitOptions` (overrides ``sheen``).
     """
     from .files import read
     from .fit.fit import FitOptions, fit_btf
     from .fit.textureset import write_texture_set
     t0 = time.perf_counter()
     path = Path(btf)
-    opts = options or FitOptions(sheen=sheen)
+    opts = options or (FitOptions() if sheen is None else FitOptions(sheen=sheen))
     settle_inputs(path)
     result = fit_btf(read(path), opts, path=path, progress=progress, cancel=cancel, log=log)
     if cancel is not None and cancel():
@@ -359,7 +319,8 @@ def fit(btf, output, name: str | None = None, *, sheen: str = "off", format: str
     files = [Path(output) / f for f in rec["maps"].values()] + [Path(rec["json"])]
     figures = {"size_texels": f"{result.width} x {result.height}", "texels_fitted": st["texels_fitted"],
                "holdout_rmse": float(hold["rmse"]), "holdout_log_rmse": float(hold["log_rmse"]),
-               "sheen": result.sheen is not None, "output_bytes": sum(_size_bytes(f) for f in files)}
+               "sheen": result.sheen is not None, "per_texel_ms": float(st["timing_s"]["per_texel_ms"]),
+               "output_bytes": sum(_size_bytes(f) for f in files)}
     lines = [f"texture set {rec['name']}: {result.width} x {result.height} texels ({st['texels_fitted']} fitted)",
              f"held-out ABRDF RMSE {hold['rmse']:.4g}, log RMSE {hold['log_rmse']:.3f}"]
     return StepResult(outputs={"textureset": rec["json"], "folder": str(output)}, figures=figures, lines=lines,
@@ -417,13 +378,116 @@ def capture_scan(device: str, output, step: str, *, dpi: float = 1200.0, area_mm
 
 # ---- asset libraries (btf library build) ----------------------------------------------------------
 
+def library_material(entry, library_dir, *, progress=None, cancel=None, log=None) -> dict:
+    """Prepare, extrapolate and fit one entry into ``LIBRARY_DIR/<slug>/`` (replaced atomically).
+
+    One material of :func:`library_build`. Returns the manifest record of the material (paths relative to ``library_dir``) without its keys.
+    """
+    from .library import check_material_folder
+    from .params import FitOptions
+    from .publish import output_set
+    lib = Path(library_dir)
+    t0 = time.perf_counter()
+    fit_kw = dict(entry.fit)
+    fmt = fit_kw.pop("format", "png")
+    steps = {}
+    folder = lib / entry.slug
+    check_material_folder(entry, folder)
+    with output_set(folder, "material") as tmp:
+        if entry.kind == "extrapolated":
+            btf = entry.inputs["extrapolated"]
+        else:
+            scans = entry.inputs.get("scanset")
+            if entry.kind == "scans":
+                r = prepare(entry.inputs["scans"], entry.inputs["btf"], tmp / "scans",
+                                     colorchecker=entry.inputs.get("colorchecker"), progress=progress,
+                                     cancel=cancel, log=log, **entry.prepare)
+                steps["prepare"] = r.figures
+                scans = r.outputs["scans"]
+            r = extrapolate(entry.inputs["btf"], scans, tmp / f"{entry.slug}.btf", dict(entry.extrapolate),
+                                     progress=progress, cancel=cancel, log=log)
+            steps["extrapolate"] = r.figures
+            btf = r.outputs["btf"]
+        r = fit(btf, tmp / "textures", entry.slug, format=fmt, options=FitOptions(**fit_kw),
+                         progress=progress, cancel=cancel, log=log)
+        steps["fit"] = r.figures
+        ts_name = Path(r.outputs["textureset"]).name
+    return {"name": entry.name, "slug": entry.slug, "kind": entry.kind,
+            "textureset": f"{entry.slug}/textures/{ts_name}", "blend": f"{entry.slug}/{entry.slug}.blend",
+            "asset": entry.metadata(), "figures": steps, "core_seconds": round(time.perf_counter() - t0, 2),
+            "built": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def library_build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None) :
+    """The core part of ``btf library build``: plan, then prepare/extrapolate/fit what changed.
+
+    One material's failure (any :class:`~btf_core.errors.BTFError` or a Python error in a step) is
+    recorded in its row and the next one goes on; a cancel stops the whole build. Writes the
+    manifest (after every material, so an interrupted build keeps what it finished) and the
+    catalogs file. The Blender part is due for ``report.pending``.
+
+    progress : ``progress(done, total, name)`` per material (materials done out of all to build).
+    """
+    from .library import (BuildReport, Row, load_catalog, plan, read_manifest, write_catalogs,
+                          write_manifest)
+    t0 = time.perf_counter()
+    log = log or (lambda line: None)
+    cat = load_catalog(catalog_path)
+    lib = Path(library_dir).resolve()
+    lib.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(lib)
+    items = plan(cat, manifest, library_dir=lib, pack=pack)
+    rows = [Row(name, "invalid", note=msg) for name, msg in cat.problems]
+    for name, msg in cat.problems:
+        log(f"skipped: {msg}")
+    pending = []
+    todo = [it for it in items if it.action == "build"]
+    for it in items:
+        e = it.entry
+        if it.action == "skip":
+            rows.append(Row(e.name, "skipped", note=it.reason))
+            continue
+        if it.action == "assets":
+            rec = dict(manifest["materials"][e.slug], asset=e.metadata(), name=e.name)
+            rec.update(pending_asset_key=it.asset_key, pack=bool(pack))
+            manifest["materials"][e.slug] = rec
+            rows.append(Row(e.name, "assets", note=it.reason))
+            pending.append(e.slug)
+            continue
+        i = todo.index(it)
+        if progress is not None:
+            progress(i, len(todo), e.name)
+        log(f"building {e.name} ({it.reason})")
+        t1 = time.perf_counter()
+        try:
+            rec = library_material(e, lib, cancel=cancel, log=log)
+        except BTFCancelled:
+            raise
+        except Exception as err:  # reported with the entry's name; the others go on
+            msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
+            rows.append(Row(e.name, "failed", time.perf_counter() - t1, msg))
+            log(f"failed: {e.name}: {msg}")
+            # an earlier build's record (and folder, untouched by the failed one) stays: the old
+            # asset is still valid, and its hash no longer matches, so the next build tries again
+            continue
+        rec.update(hash=it.hash, pending_asset_key=it.asset_key, pack=bool(pack))
+        manifest["materials"][e.slug] = rec
+        write_manifest(lib, manifest)
+        rows.append(Row(e.name, "built", time.perf_counter() - t1, it.reason))
+        pending.append(e.slug)
+    if progress is not None:
+        progress(len(todo), len(todo), "")
+    write_manifest(lib, manifest)
+    write_catalogs(lib, [m["asset"]["category"] for m in manifest["materials"].values() if m["asset"]["category"]])
+    return BuildReport(lib, rows, pending, time.perf_counter() - t0)
+
+
 def library_core(catalog, output, *, pack: bool = False, progress=None, cancel=None, log=None) -> StepResult:
     """The core part of ``btf library build``: prepare, extrapolate and fit every material that is new
     or changed. The Blender part (materials, previews, .blend files) is due for ``data["report"].pending``.
     """
-    from . import library
     t0 = time.perf_counter()
-    report = library.build(catalog, output, pack=pack, cancel=cancel, log=log,
+    report = library_build(catalog, output, pack=pack, cancel=cancel, log=log,
                            progress=None if progress is None else (lambda d, t, name: progress(d, max(t, 1))))
     counts = {}
     for row in report.rows:

@@ -31,15 +31,11 @@ def parse(argv):
     ap.add_argument("--scans", nargs="+", help="a folder with the four scans, or the four files (0, 90, 180, 270)")
     ap.add_argument("--colorchecker", help="scan of the grey ColorChecker row")
     ap.add_argument("--material", default="leather", help="synthetic family when no inputs are given")
-    ap.add_argument("--ws", type=float, default=1.0)
-    ap.add_argument("--wc", type=float, default=10.0)
-    ap.add_argument("-R", type=int, default=1)
-    ap.add_argument("--theta", type=float, default=22.0)
-    ap.add_argument("--descriptor", choices=("difference", "normals"), default="difference")
+    # the same declared options as btf extrapolate and btf prepare, for the ones the panel has
+    params.add_arguments(ap, params.ExtrapolationParams, keys=EXTRAPOLATE_KEYS)
     ap.add_argument("--auto", action="store_true", help="choose w_s, w_c, R and the descriptor automatically")
-    ap.add_argument("--blend", type=int, default=0, help="combine the K nearest sample texels (0: copy)")
-    ap.add_argument("--lamp-azimuth", type=float, default=90.0)
-    ap.add_argument("--lamp-angle", type=float, default=30.0)
+    params.add_arguments(ap, params.PrepareOptions, keys=PREPARE_KEYS)
+    params.add_arguments(ap, params.FitOptions, keys=FIT_KEYS)
     ap.add_argument("--fit", choices=("full", "preview"), default="full",
                     help="texture-set fit: full (btf fit's defaults) or a quick preview fit")
     ap.add_argument("--no-render", action="store_true", help="stop after saving the .blend")
@@ -49,6 +45,9 @@ def parse(argv):
 
 
 EXTENSION = "bl_ext.user_default.btf_extrapolation"
+sys.path.insert(0, str(ROOT))  # the checkout's btf_core.params: the options, declared once
+from btf_core import params  # noqa: E402
+PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS = (params.PANEL_KEYS[k] for k in ("prepare", "extrapolate", "fit"))
 
 
 def load_addon(installed: bool):
@@ -80,9 +79,13 @@ def run(a) -> int:
     out.mkdir(parents=True, exist_ok=True)
     s = bpy.context.scene.btf
     s.output_dir = str(out)
-    for name in ("ws", "wc", "R", "theta", "descriptor", "auto", "blend"):
-        setattr(s, name, getattr(a, name))
-    s.lamp_azimuth, s.lamp_angle = a.lamp_azimuth, a.lamp_angle
+    s.auto = a.auto
+    for cls, keys in ((params.ExtrapolationParams, EXTRAPOLATE_KEYS), (params.PrepareOptions, PREPARE_KEYS),
+                      (params.FitOptions, FIT_KEYS)):
+        table = params.by_key(cls)
+        for key in keys:
+            v = getattr(a, table[key].field)
+            setattr(s, key, table[key].ui_default if v is None else v)
     s.fit_quality = a.fit.upper()
     ops = []
     if a.btf is None:

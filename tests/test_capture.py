@@ -158,8 +158,9 @@ def test_usb_classification_known_unsupported_and_hwdb(tmp_path):
 
 
 def test_known_unsupported_models_are_not_in_sanes_hwdb():
-    # The research note's finding, checked on this machine's SANE: the V550 (04b8:013b) and its
-    # relatives have no free backend, which is why btf scanners explains what to install.
+    # The finding of docs/sources.md, scanner photometry 3, checked on this machine's SANE: the V550
+    # (04b8:013b) and its relatives have no free backend, which is why btf scanners explains what to
+    # install.
     table = devices.sane_hwdb()
     assert len(table) > 500, "SANE's hwdb (libsane1) is missing: run tools/install-system-packages.sh"
     assert not set(devices.KNOWN_UNSUPPORTED) & set(table)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from btf_core import library as L
+from btf_core import workflow
 from btf_core.errors import BTFFormatError
 
 QUICK_FIT = "[material.fit]\npairs = 96\nholdout = 48\niterations = 4\n"
@@ -252,7 +253,7 @@ extrapolated = "gone.btf"
 """
     p = catalog(tmp_path, text)
     lib = tmp_path / "lib"
-    r = L.build(p, lib)
+    r = workflow.library_build(p, lib)
     status = {row.name: (row.status, row.note) for row in r.rows}
     assert status["Leather A"][0] == "built"
     assert status["Broken"][0] == "failed" and "broken.btf" in status["Broken"][1]
@@ -266,11 +267,11 @@ extrapolated = "gone.btf"
     table = L.summary_table(r)
     assert "Broken" in table and "built 1, assets only 0, skipped 0, failed 1, invalid 1" in table
     # the Blender part has not run: the next build only redoes that; once recorded, nothing at all
-    again = L.build(p, lib)
+    again = workflow.library_build(p, lib)
     assert again.row("Leather A").status == "assets" and again.pending == ["leather-a"]
     (lib / "leather-a" / "leather-a.blend").write_bytes(b"")  # what the Blender part writes
     L.record_asset(lib, "leather-a", seconds=1.0)
-    third = L.build(p, lib)
+    third = workflow.library_build(p, lib)
     assert third.row("Leather A").status == "skipped" and third.pending == []
 
 

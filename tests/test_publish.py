@@ -334,7 +334,7 @@ def test_a_kill_bench_round(tmp_path):
 
 
 def test_library_refuses_inputs_inside_its_material_folder_and_foreign_files(capture, tmp_path):
-    from btf_core import library
+    from btf_core import workflow
     lib = tmp_path / "lib"
     mine = lib / "leather"
     mine.mkdir(parents=True)
@@ -343,19 +343,19 @@ def test_library_refuses_inputs_inside_its_material_folder_and_foreign_files(cap
     cat = tmp_path / "catalog.toml"
     cat.write_text(f'[[material]]\nname = "Leather"\nbtf = "{mine / "sample.btf"}"\n'
                    f'scanset = "{capture / "prepared"}"\n[material.fit]\niterations = 2\n')
-    rep = library.build(cat, lib)
+    rep = workflow.library_build(cat, lib)
     assert rep.row("Leather").status == "failed" and "lies inside its library folder" in rep.row("Leather").note
     assert sorted(p.name for p in mine.iterdir()) == ["NOTES.txt", "sample.btf"]
     # inputs outside, but a foreign file in the material folder
     cat.write_text(f'[[material]]\nname = "Leather"\nbtf = "{capture / "sample.btf"}"\n'
                    f'scanset = "{capture / "prepared"}"\n[material.fit]\niterations = 2\n')
-    rep = library.build(cat, lib)
+    rep = workflow.library_build(cat, lib)
     assert rep.row("Leather").status == "failed" and "holds files this tool did not write" in rep.row("Leather").note
     assert (mine / "NOTES.txt").read_bytes() == b"my notes"
     for p in list(mine.iterdir()):
         p.unlink()
-    rep = library.build(cat, lib)
+    rep = workflow.library_build(cat, lib)
     assert rep.row("Leather").status == "built", rep.row("Leather").note
     assert foreign_files(mine) == [] and verify(mine, "material").state == "complete"
-    rep = library.build(cat, lib)  # unchanged: nothing refused, only the Blender part (not run here) is due
+    rep = workflow.library_build(cat, lib)  # unchanged: nothing refused, only the Blender part (not run here) is due
     assert rep.row("Leather").status == "assets"

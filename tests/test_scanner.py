@@ -366,7 +366,8 @@ def test_noise_is_shot_plus_read():
 
 
 def fit_grey_row(means, refl):
-    """Fit I_cc = ((I - o) m) ** gamma to patch means, residuals in log space (research note 4)."""
+    """Fit I_cc = ((I - o) m) ** gamma to patch means, residuals in log space
+    (docs/sources.md, scanner photometry 4)."""
     means = np.asarray(means, dtype=np.float64)  # float32 would defeat finite differences
 
     def res(p):

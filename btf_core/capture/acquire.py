@@ -1,6 +1,6 @@
 """One SANE scanner: option discovery, the method's settings, 16-bit frames, 16-bit TIFFs with their dpi.
 
-The method (METHOD.md 3) scans at 1200 dpi, 16-bit RGB, with every automatic colour correction of the
+The method (docs/method.md 3) scans at 1200 dpi, 16-bit RGB, with every automatic colour correction of the
 scanner switched off. SANE option names differ between backends, so settings are found by discovery:
 ``mode`` is set to the backend's colour mode, ``depth`` to 16, ``resolution`` (or ``x-resolution`` and
 ``y-resolution``) to the dpi, the geometry ``tl-x``/``tl-y``/``br-x``/``br-y`` to the scan area, and
@@ -327,7 +327,7 @@ class Scanner:
             ok = (settings.depth in c) if isinstance(c, list) else (not isinstance(c, tuple) or c[0] <= settings.depth <= c[1])
             if not ok:
                 raise ScannerError(f"offers bit depths {c}, not {settings.depth}; the method needs 16-bit samples "
-                                   "(METHOD.md 3); pass --depth 8 to accept 8-bit scans", self.device)
+                                   "(docs/method.md 3); pass --depth 8 to accept 8-bit scans", self.device)
             put("depth", settings.depth)
             opts = self.options()
         res_names = [n for n in ("resolution",) if usable(n)] or [n for n in ("x_resolution", "y_resolution") if usable(n)]

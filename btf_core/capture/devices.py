@@ -54,8 +54,8 @@ class KnownScanner:
 
 
 #: USB (vendor, product) -> scanner without a free SANE backend. Sources: nixpkgs' epkowa plugins
-#: (``registry --add interpreter usb 0x04b8 0x013b``) and the epsonscan2 packaging (research note
-#: scanner-photometric.md 3); none has an entry in SANE's 20-sane.hwdb.
+#: (``registry --add interpreter usb 0x04b8 0x013b``) and the epsonscan2 packaging (docs/sources.md,
+#: scanner photometry 3); none has an entry in SANE's 20-sane.hwdb.
 KNOWN_UNSUPPORTED: dict[tuple[int, int], KnownScanner] = {
     (0x04B8, 0x013B): KnownScanner("Epson Perfection V550 Photo",
                                    "the iscan-perfection-v550-bundle (libiscan-plugin-perfection-v550 and the "

@@ -1,2 +1,2 @@
-"""The extrapolation engine (METHOD.md sections 4-7): matching images, surface descriptors,
+"""The extrapolation engine (docs/method.md sections 4-7): matching images, surface descriptors,
 constraint vectors, nearest-neighbour search and the extrapolated BTF."""

@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from ..errors import BTFCancelled, BTFValueError
-from ..evaluate import LOG_EPS
+from ..metrics import log_error
 from . import blend as bl
 from . import constraints as con
 from . import descriptors as desc
@@ -297,7 +297,7 @@ class _Decoder:
     def scores(self, coef, true_vals) -> tuple[float, float]:
         """(log RMSE, RMSE) of the decoded ``coef`` against ``true_vals`` (the evaluation's errors)."""
         v = self.values(coef)
-        lg = np.log(np.maximum(v, 0) + LOG_EPS) - np.log(np.maximum(true_vals, 0) + LOG_EPS)
+        lg = log_error(v, true_vals)
         return float(np.sqrt(np.mean(lg ** 2))), float(np.sqrt(np.mean((v - true_vals) ** 2)))
 
 

@@ -1,4 +1,4 @@
-"""Constraint vectors (METHOD.md section 6, eq. 11-13).
+"""Constraint vectors (docs/method.md section 6, eq. 11-13).
 
 Per texel, ``C_0 = [w_s d1, w_s d2, w_c I_0(rgb), w_c I_90(rgb), w_c I_180(rgb), w_c I_270(rgb)]``
 (14 values); with neighbourhood radius R, ``C_R`` concatenates ``C_0`` over the (2R+1)^2 window,

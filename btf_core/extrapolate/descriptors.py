@@ -1,10 +1,10 @@
-"""Per-texel surface descriptors from four images lit from four azimuths (METHOD.md section 5).
+"""Per-texel surface descriptors from four images lit from four azimuths (docs/method.md section 5).
 
 Two kinds, computed the same way for the BTF's four decoded images and for the four scans:
 
 * ``"difference"`` (the paper, eq. 6-10): CIELAB L* of each *linear* RGB image (no second sRGB
   decode), ``d1 = L_0 - L_180`` and ``d2 = L_270 - L_90``;
-* ``"normals"`` (Pan and Skala; research/scanner-photometric.md section 1.1): a linear least-squares
+* ``"normals"`` (Pan and Skala; docs/sources.md, scanner photometry 1.1): a linear least-squares
   photometric-stereo solve on linear luminance with the four actual light directions, ``g = rho n``,
   and the unit normal's x and y components in the common frame (x right, y up).
 
@@ -19,9 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import BTFValueError
+from ..params import DESCRIPTORS
 from ..prepare.colour_fit import LUMA_709, lab_lightness
 
-KINDS = ("difference", "normals")
+KINDS = tuple(v for v, _, _ in DESCRIPTORS)
 
 
 def light_vectors(azimuths_deg, zenith_deg) -> np.ndarray:

@@ -1,5 +1,5 @@
 """``btf extrapolate``: the BTF of the whole sample from a sample BTF and a prepared scan set
-(METHOD.md sections 4-7).
+(docs/method.md sections 4-7).
 
 The result keeps the sample's eigen-ABRDFs ``U`` and copies, for every target texel, the
 eigentexture row of the sample texel whose constraint vector is nearest (eq. 16). It is held as the
@@ -28,65 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFValueError
+from ..params import ExtrapolationParams  # noqa: F401 (the engine's parameters; declared with the others)
 from . import constraints as con
 from . import descriptors as desc
 from .matching import btf_images, colour_factors, matching_lights
-from .search import METHODS, NearestSearch
+from .search import NearestSearch
 
 BAND_TEXELS = 1 << 16
 PITCH_TOLERANCE = 0.005  # relative; scan sets store the pitch they were resampled to
-
-
-@dataclass
-class ExtrapolationParams:
-    """Parameters of the extrapolation (the paper's names; angles in degrees).
-
-    ws, wc : weights of the surface descriptors and of the colour values (eq. 11).
-    R : neighbourhood radius; constraint vectors have 14 (2R + 1)^2 values.
-    theta_deg : zenith angle of the BTF lights matched to the scans (the paper: 22).
-    descriptor : "difference" (the paper's L* differences) or "normals" (photometric normals).
-    search : "auto", "kdtree", "ivf" or "exact" (see :mod:`.search`).
-    nprobe : lists scanned per query by the "ivf" search (default: its own).
-    seed : seeds the search's k-means (results are reproducible).
-    blend : None (the paper: copy the nearest sample texel; the output is the sample plus an index
-        map) or K >= 1: combine the eigentexture rows of the K nearest, weighted by constraint
-        distance (:mod:`.blend`); the output then holds materialised eigentextures. K = 1 equals
-        plain copying bit for bit.
-    blend_bandwidth : the relative kernel width beta of :func:`.blend.blend_weights`.
-    """
-
-    ws: float = 1.0
-    wc: float = 10.0
-    R: int = 1
-    theta_deg: float = 22.0
-    descriptor: str = "difference"
-    search: str = "auto"
-    nprobe: int | None = None
-    seed: int = 0
-    blend: int | None = None
-    blend_bandwidth: float = 1.0
-
-    def validate(self) -> None:
-        for name in ("ws", "wc"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise BTFValueError(f"weight {name} = {v}; expected a finite value >= 0")
-        if self.ws == 0 and self.wc == 0:
-            raise BTFValueError("weights ws = 0 and wc = 0: every sample texel would match; expected at least one > 0")
-        if int(self.R) != self.R or self.R < 0:
-            raise BTFValueError(f"R = {self.R}; expected an integer >= 0")
-        if not (0.0 <= self.theta_deg < 90.0):
-            raise BTFValueError(f"theta = {self.theta_deg} degrees; expected 0 <= theta < 90")
-        if self.descriptor not in desc.KINDS:
-            raise BTFValueError(f"descriptor {self.descriptor!r}; expected one of {', '.join(desc.KINDS)}")
-        if self.search not in METHODS:
-            raise BTFValueError(f"search {self.search!r}; expected one of {', '.join(METHODS)}")
-        if self.nprobe is not None and self.nprobe < 1:
-            raise BTFValueError(f"nprobe = {self.nprobe}; expected >= 1")
-        if self.blend is not None and (int(self.blend) != self.blend or self.blend < 1):
-            raise BTFValueError(f"blend K = {self.blend}; expected an integer >= 1 (or None: copy one texel)")
-        if not (np.isfinite(self.blend_bandwidth) and self.blend_bandwidth > 0):
-            raise BTFValueError(f"blend bandwidth {self.blend_bandwidth}; expected a finite value > 0")
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The BTF side of the match (METHOD.md section 4): the four images for the top view and the lights
+"""The BTF side of the match (docs/method.md section 4): the four images for the top view and the lights
 nearest to zenith angle theta at the scans' lamp azimuths, and the colour alignment of eq. 3-5."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Nearest-neighbour search of target constraint vectors among the sample's (eq. 16).
 
-The structure follows the dimension (research/synthesis-anchors.md section 2, and measured on
+The structure follows the dimension (docs/sources.md, synthesis anchors 2, and measured on
 ``btf synth`` data in ``bench/bench_search.py``):
 
 * ``"kdtree"``: scipy's cKDTree, exact. The default up to 32 dimensions (R = 0 has 14).
@@ -28,8 +28,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from ..errors import BTFValueError
+from ..params import SEARCHES
 
-METHODS = ("auto", "kdtree", "exact", "ivf")
+METHODS = tuple(v for v, _, _ in SEARCHES)
 KDTREE_MAX_DIM = 32
 IVF_LIST_SIZE = 512
 IVF_MIN_PROBE = 10

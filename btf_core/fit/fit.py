@@ -39,68 +39,24 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from .. import metrics, params
 from ..errors import BTFCancelled, BTFFormatError, BTFValueError
+from ..params import FitOptions
 from . import principled as pm
 
 __all__ = ["FitOptions", "FitResult", "fit_btf", "texel_plan", "decode_block", "integrate_normals",
            "ambient_occlusion", "SHEEN_MODES"]
 
-SHEEN_MODES = ("auto", "on", "off")
+SHEEN_MODES = tuple(v for v, _, _ in params.SHEEN_MODES)
 
 # bounds of the fitted parameters: slopes of the normal (|tan| <= 2, 63 deg), roughness,
 # Specular IOR Level (what a 16-bit map in [0, 1] holds), sheen weight
 _SLOPE = 2.0
 _R_MIN, _R_MAX = 0.05, 1.0
 _SHEEN_ROUGHNESS_GRID = (0.3, 0.5, 0.8)
-
-
-@dataclass
-class FitOptions:
-    """Parameters of the fit.
-
-    pairs : training (light, view) pairs per texel (a seeded subset of all sampled pairs).
-    holdout : further pairs, disjoint from the training ones, for the residual statistics.
-    iterations : Levenberg-Marquardt iterations.
-    eps : offset of the log residuals, ``log(value + eps)`` (the ABRDF's units, 1/sr).
-    sheen : "off", "on" (fit a sheen weight per texel) or "auto" (on when it lowers the held-out
-        log RMSE of a subset of texels by at least 3 %).
-    sheen_roughness : the material's constant Sheen Roughness; None: chosen from a grid.
-    block : texels per block (memory is about 200 bytes x pairs x block).
-    ao_radius_mm : reach of the horizon search of the AO map; None: 16 texels.
-    seed : seeds the choice of pairs and texels.
-    """
-
-    pairs: int = 768
-    holdout: int = 512
-    iterations: int = 12
-    eps: float = 0.01
-    sheen: str = "off"
-    sheen_roughness: float | None = None
-    block: int = 512
-    ao_radius_mm: float | None = None
-    seed: int = 0
-
-    def validate(self) -> None:
-        if int(self.pairs) < 16:
-            raise BTFValueError(f"pairs = {self.pairs}; expected at least 16 training pairs per texel")
-        if int(self.holdout) < 0:
-            raise BTFValueError(f"holdout = {self.holdout}; expected >= 0")
-        if int(self.iterations) < 0:
-            raise BTFValueError(f"iterations = {self.iterations}; expected >= 0")
-        if not (np.isfinite(self.eps) and self.eps > 0):
-            raise BTFValueError(f"eps = {self.eps}; expected a positive log offset")
-        if self.sheen not in SHEEN_MODES:
-            raise BTFValueError(f"sheen {self.sheen!r}; expected one of {', '.join(SHEEN_MODES)}")
-        if self.sheen_roughness is not None and not (0.0 < self.sheen_roughness <= 1.0):
-            raise BTFValueError(f"sheen roughness {self.sheen_roughness}; expected 0 < r <= 1")
-        if int(self.block) < 1:
-            raise BTFValueError(f"block = {self.block}; expected >= 1")
-        if self.ao_radius_mm is not None and not (self.ao_radius_mm > 0):
-            raise BTFValueError(f"AO radius {self.ao_radius_mm} mm; expected > 0")
 
 
 @dataclass
@@ -378,8 +334,7 @@ class _Residuals:
 
     def add(self, obs, model_values):
         self.lin += float(np.sum((model_values - obs) ** 2))
-        self.log += float(np.sum((np.log(np.maximum(model_values, 0) + self.eps)
-                                  - np.log(np.maximum(obs, 0) + self.eps)) ** 2))
+        self.log += float(np.sum(metrics.log_error(model_values, obs, self.eps) ** 2))
         self.count += obs.size
 
     def to_json(self):

@@ -1,4 +1,4 @@
-"""Colour correction of flatbed scans from the six grey patches of a ColorChecker (METHOD.md 3, eq. 2).
+"""Colour correction of flatbed scans from the six grey patches of a ColorChecker (docs/method.md 3, eq. 2).
 
 The scanner's raw values ``I`` in [0, 1] are made linear per channel ``c`` by
 
@@ -12,7 +12,7 @@ known reflectances. Two references are shipped; record which was used (:attr:`Re
   ``CCS_COLOURCHECKERS["ColorChecker24 - After November 2014"]`` (xyY, D50; colour-science 0.4.6).
 
 After correction RGB is *linear* reflectance; :func:`lab_lightness` turns it into CIE L* without a
-second sRGB decode (research note scanner-photometric.md 4).
+second sRGB decode (docs/sources.md, scanner photometry 4).
 
 Examples
 --------
@@ -36,7 +36,7 @@ from scipy.optimize import least_squares
 
 from ..errors import BTFValueError
 
-#: Grey-row reflectances (fractions) Black, N3.5, N5, N6.5, N8, White used by the paper (METHOD.md 3).
+#: Grey-row reflectances (fractions) Black, N3.5, N5, N6.5, N8, White used by the paper (docs/method.md 3).
 PAPER_GREYS = (0.0310, 0.0911, 0.1954, 0.3720, 0.6090, 0.9476)
 
 #: The same patches: Y (fractions, D50) of patches 24 ... 19 of colour-science 0.4.6
@@ -53,7 +53,7 @@ GREY_PATCH_NAMES = ("Black", "N3.5", "N5", "N6.5", "N8", "White")
 #: Rec. 709 / sRGB luminance weights of linear R, G, B (D65).
 LUMA_709 = (0.2126, 0.7152, 0.0722)
 
-#: Search box and start of the eq. 2 fit (research note 4).
+#: Search box and start of the eq. 2 fit (docs/sources.md, scanner photometry 4).
 FIT_BOUNDS = ((-0.2, 0.1, 0.2), (0.5, 5.0, 5.0))
 FIT_X0 = (0.0, 1.0, 2.2)
 

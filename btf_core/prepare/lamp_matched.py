@@ -1,4 +1,4 @@
-"""Registration and quality figures that the lamp cannot bias (METHOD.md 3; issue 20).
+"""Registration and quality figures that the lamp cannot bias (docs/method.md 3; issue 20).
 
 Scan k is lit from azimuth ``phi - 90 k`` in the material's frame. Where the material reflects
 diffusely (linear values, shadows and highlights aside) a pixel's value is ``b . l_k``, with ``b``
@@ -48,6 +48,7 @@ import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFValueError
 from ..util import map_threads
+from . import precision
 from . import register as reg_mod
 
 __all__ = ["prediction", "opposite_and_sides", "register_onto_prediction", "lamp_matched_figures", "accept",
@@ -129,7 +130,8 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
 
     Returns a dict: ``correlation``, ``correlation_null_median``, ``residual_px`` (RMS over the four
     corner boxes of the translation left between the scan and its prediction, reference pixels;
-    never below half the largest of them) and ``residual_boxes``.
+    never below half the largest of them), ``residual_boxes`` and ``precision_px``
+    (:func:`precision.affine_precision_px` of the scan against its prediction).
     """
     P, m = prediction(warped, valid, k)
     v = m & np.asarray(valid[k], bool)
@@ -137,7 +139,7 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
         v &= mask
     v = cv2.erode(v.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     out = {"correlation": float("nan"), "correlation_null_median": float("nan"), "residual_px": float("nan"),
-           "residual_boxes": 0}
+           "residual_boxes": 0, "precision_px": float("nan")}
     if v.sum() < 256:
         return out
     Wk = np.asarray(warped[k], np.float32)
@@ -145,12 +147,12 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
                                                outline_grey=reg_mod._grey(np.asarray(warped[0], np.float32)))
     res, nq = reg_mod._split_residual(P, Wk, "gradient", None, v, levels_factor)
     out.update(correlation=float(corr), correlation_null_median=float(null), residual_px=float(res),
-               residual_boxes=int(nq))
+               residual_boxes=int(nq), precision_px=precision.affine_precision_px(P, Wk, v))
     return out
 
 
 def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN_CORRELATION,
-           max_residual_px=None, lamp_matched_residual: bool = True, carrier=None):
+           max_residual_px=None, lamp_matched_residual: bool = True, carrier=None, precision_floor: bool = True):
     """Figures and checks of scans 1..3 once all four are in the reference frame: returns the
     registrations with ``correlation`` (and, with ``lamp_matched_residual``, ``residual_px``)
     replaced by the figures that count, or raises BTFValueError naming them.
@@ -160,6 +162,10 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     printed carrier a 40 degree relief scored 0.05 and 0.43 against scan 0. Without
     ``lamp_matched_residual`` (a carrier, a non-rigid flow) the residual is the one the registration
     checked already. ``carrier``: as for :func:`lamp_matched_figures`.
+
+    With ``precision_floor`` (an affine, not a non-rigid flow) the residual is never below the
+    precision the data allow the affine (:mod:`precision`): against the prediction, or on a carrier
+    against scan 0 on its print, the part of the scan the lamp does not change.
     """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
     out = [None]
@@ -176,23 +182,41 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
         residual = f["residual_px"] if lamp_matched_residual else r.residual_px
         if lamp_matched_residual and gap is not None and np.isfinite(gap):
             residual = max(residual, gap)
+        prec = float("nan")
+        if precision_floor:
+            if carrier is not None and not lamp_matched_residual:
+                on_print = np.asarray(carrier, bool) & np.asarray(valid[0], bool) & np.asarray(valid[k], bool)
+                prec = precision.affine_precision_px(warped[0], warped[k], on_print, kind="intensity")
+            else:
+                prec = f["precision_px"]
+            if np.isfinite(prec) and np.isfinite(residual):
+                residual = max(residual, prec)
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
                    f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), "
                    + (f"lamp-matched residual {residual:.3f} px (max {limit:g}; corner boxes {f['residual_px']:.3f} px "
                       f"of {f['residual_boxes']}" + (f", two estimates {gap:.3f} px apart" if gap is not None else "")
-                      + ")" if lamp_matched_residual else f"residual {residual:.3f} px")
+                      + (f", precision {prec:.3f} px" if np.isfinite(prec) else "") + ")"
+                      if lamp_matched_residual else f"residual {residual:.3f} px"
+                      + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else ""))
                    + f", method {r.method}")
         if not reg_mod.correlation_accepted(corr, null, min_correlation):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the scans do not match well "
                                 f"enough: {figures}; expected scans of one sample (check the files and their order)")
+        if not lamp_matched_residual and np.isfinite(prec):
+            # The carrier registration checked its own residual; the floor can only raise it.
+            carrier_limit = reg_mod.MAX_RESIDUAL_PX if max_residual_px is None else float(max_residual_px)
+            if prec > carrier_limit:
+                raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the carrier's print fixes "
+                                    f"the alignment only to {prec:.3f} px (max {carrier_limit:g}): {figures}. "
+                                    f"Rescan with less noise or a sharper print, or accept it with --max-residual PX")
         if lamp_matched_residual and not (np.isfinite(residual) and residual <= limit):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the alignment cannot be trusted: "
                                 f"{figures}. Scan with some lid or a printed carrier around the sample (a material "
                                 f"filling the scan leaves nothing the lamp does not move), register on the sample "
                                 f"alone (--region X,Y,W,H), or accept a known imperfect capture with --max-residual PX")
         details = {**r.details, "pairwise_residual_px": r.residual_px, "pairwise_correlation": r.correlation,
-                   "lamp_matched": f, "figures": figures}
+                   "lamp_matched": f, "precision_px": prec, "figures": figures}
         out.append(dataclasses.replace(r, residual_px=float(residual), correlation=float(corr), details=details))
     return out
 

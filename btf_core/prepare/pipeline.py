@@ -1,6 +1,6 @@
 """``btf prepare``: four raw scans -> an aligned, colour-corrected scan set at the BTF's pitch.
 
-Steps (METHOD.md sections 3-4): colour-correct each scan to linear reflectance (eq. 2, fitted on the
+Steps (docs/method.md sections 3-4): colour-correct each scan to linear reflectance (eq. 2, fitted on the
 ColorChecker grey row or given); register scans 1-3 onto scan 0 (rotation by a multiple of 90
 degrees, then an affine sub-pixel fit, on a printed fiducial when there is one; optionally a smooth
 non-rigid residual on chromaticity); crop to the material that all four scans cover; resample to
@@ -350,7 +350,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
             warped.append(w)
             valid.append(v)
         regs = lamp_matched_mod.accept(regs, warped, valid, names, mask=reg_mask, lamp_matched_residual=False,
-                                       carrier=fid)
+                                       carrier=fid, precision_floor=not nonrigid, max_residual_px=max_residual_px)
 
     # 3. crop
     step(4, total, "cropping")

@@ -1,8 +1,8 @@
-"""Automatic, sub-pixel, affine registration of the four flatbed scans (METHOD.md 3).
+"""Automatic, sub-pixel, affine registration of the four flatbed scans (docs/method.md 3).
 
 Scan k shows the sample turned k x 90 degrees, lit by a lamp that is fixed in the scanner, so the
 shading of every bump differs between scans. Intensity-based matching is biased by that change
-(research note scanner-photometric.md 2.3: raw-grey ECC converges about 6 px off). This module
+(docs/sources.md, scanner photometry 2.3: raw-grey ECC converges about 6 px off). This module
 therefore matches
 
 * the **printed carrier** (fiducial) when there is one: flat and matte, it looks the same under
@@ -14,9 +14,10 @@ therefore matches
 Steps: (1) the quarter turn (and optionally a mirror): every ``np.rot90`` candidate is scored by
 Hann-windowed phase correlation plus NCC of downsampled, locally normalised grey images; (2) the
 coarse translation from the same correlation; (3) coarse-to-fine ``cv2.findTransformECC`` with an
-affine model (a flatbed's axes are not equally scaled, research note 1.3, so a rigid model leaves
-pixels of error after a 90-degree turn); for colour scans without a carrier, ECC is tried on the
-gradient magnitude of the chromaticity as well and the feature that matches better is kept;
+affine model (a flatbed's axes are not equally scaled, docs/sources.md, scanner photometry 1.3, so a
+rigid model leaves pixels of error after a 90-degree turn); for colour scans without a carrier, ECC
+is tried on the gradient magnitude of the chromaticity as well and the feature that matches better
+is kept;
 (4) optionally a smooth non-rigid residual, fitted on **chromaticity** (never luminance: shading
 would be read as motion), cross-checked on gradient magnitude and dropped where the texture varies
 in one direction only over most of the sample (a grain: along it neither the flow nor the
@@ -434,7 +435,7 @@ def _phase_shift(a: np.ndarray, b: np.ndarray):
 
     Both images are mean-removed and Hann-windowed over their own extent, then zero-padded to a
     common size: without the window the image borders dominate the spectrum and the peak locks to
-    zero shift on one axis (research note 2.3).
+    zero shift on one axis (docs/sources.md, scanner photometry 2.3).
     """
     hh = max(a.shape[0], b.shape[0])
     ww = max(a.shape[1], b.shape[1])
@@ -1205,13 +1206,13 @@ def _aperture_rejection(info, limit, spacing_px) -> str:
 def _flow_field(ref, warped, region, spacing_px, max_flow_px, lam=None, max_side=None, carrier=None):
     """Smooth non-rigid residual ``f`` with ``ref(p) ~ warped(p + f(p))``, reference pixels.
 
-    Fitted on chromaticity (research note 2.3: flow on luminance reads the lamp's shading as
-    motion). Where the chromaticity itself changes with the light (materials of one colour with
-    highlights and coloured shadows, such as the synthetic leather: its interior chromaticity
-    appears 2 px displaced between opposite lamps) the flow would be wrong, so a second flow is
-    fitted on grey gradient magnitude as a cross-check: the two have independent shading biases,
-    and their disagreement is returned for the caller to reject the flow. Both run coarse to
-    fine (:func:`_flow_factors`).
+    Fitted on chromaticity (docs/sources.md, scanner photometry 2.3: flow on luminance reads the
+    lamp's shading as motion). Where the chromaticity itself changes with the light (materials of
+    one colour with highlights and coloured shadows, such as the synthetic leather: its interior
+    chromaticity appears 2 px displaced between opposite lamps) the flow would be wrong, so a
+    second flow is fitted on grey gradient magnitude as a cross-check: the two have independent
+    shading biases, and their disagreement is returned for the caller to reject the flow. Both
+    run coarse to fine (:func:`_flow_factors`).
 
     Returns
     -------
@@ -1754,8 +1755,9 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     resolution on the gradient magnitude of the chromaticity; the one whose ECC correlation is
     higher is kept (the more lighting-invariant signal: chromaticity on strongly coloured
     patterns, grey gradients on materials of one colour). Gradient magnitude is robust but not
-    immune to the lamp's change and can lock half a period off on periodic weaves (research note
-    2.3); a printed carrier fixed to the sample is the precise choice.
+    immune to the lamp's change and can lock half a period off on periodic weaves
+    (docs/sources.md, scanner photometry 2.3); a printed carrier fixed to the sample is the
+    precise choice.
 
     Examples
     --------

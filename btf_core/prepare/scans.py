@@ -1,7 +1,9 @@
-"""Loading scanner files: pixels as float in [0, 1] and the dpi from the file's metadata."""
+"""Scanner files: finding the four scans in a folder, and loading them as float in [0, 1] with the dpi
+from the file's metadata."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,50 @@ from ..imageio import dpi_from_attributes
 ACCEPTED_FORMATS = {"uint8", "uint16", "half", "float"}
 #: A scan whose brightest pixel is darker than this (of full scale) shows nothing: all black.
 BLANK_MAX = 1.0 / 1024
+
+#: the scan file names that ``btf synth`` writes, in the order taken
+SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
+SCAN_SUFFIXES = (".tif", ".tiff", ".png", ".exr")
+#: the capture manifest that ``btf capture`` writes (btf_core.capture); optional here
+CAPTURE_MANIFEST = "capture.json"
+
+
+def _angle_of(name: str):
+    """The turn angle a scan's file name states (``scan_90.tif``, ``leather-270.png``), or None."""
+    hits = [int(m) for m in re.findall(r"(?<!\d)(0|90|180|270)(?!\d)", Path(name).stem)]
+    return hits[-1] if hits else None
+
+
+def find_scans(folder) -> tuple[list[Path], Path | None]:
+    """The four scans (in the order 0, 90, 180, 270 degrees) and the ColorChecker scan in ``folder``.
+
+    Looks, in this order, for a capture manifest (``capture.json`` of ``btf capture``, read by
+    :func:`btf_core.capture.session.read_capture`), the names ``btf synth`` writes, and files whose names end in the
+    turn angle (``..._0``, ``..._90``, ``..._180``, ``..._270``). The ColorChecker is a file whose name
+    contains ``colorchecker`` or ``greys`` (None when there is none).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise BTFFormatError("not a folder of scans", folder)
+    if (folder / CAPTURE_MANIFEST).is_file():  # checked and explained by the capture module
+        from ..capture.session import read_capture
+        cap = read_capture(folder)
+        return list(cap.scans), cap.colorchecker
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES)
+    cc = next((p for p in files if re.search(r"colou?r.?checker|greys?", p.name, re.I)), None)
+    if all((folder / n).is_file() for n in SYNTH_SCANS):
+        return [folder / n for n in SYNTH_SCANS], cc
+    by_angle = {}
+    for p in files:
+        a = _angle_of(p.name)
+        if p != cc and a is not None:
+            by_angle.setdefault(a, []).append(p)
+    if sorted(by_angle) == [0, 90, 180, 270] and all(len(v) == 1 for v in by_angle.values()):
+        return [by_angle[a][0] for a in (0, 90, 180, 270)], cc
+    found = ", ".join(p.name for p in files) or "no image files"
+    raise BTFFormatError(f"cannot tell which scans were taken at 0, 90, 180 and 270 degrees (found: {found}); "
+                         "expected a capture.json, the names scan_0.tif ... scan_270.tif, or names ending in "
+                         "the angle", folder)
 
 
 def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:

@@ -1,6 +1,6 @@
 """Procedural material families whose true ABRDF can be evaluated anywhere.
 
-Five families stand in for the paper's Bonn materials (METHOD.md 8): ``leather``, ``wallpaper``,
+Five families stand in for the paper's Bonn materials (docs/method.md 8): ``leather``, ``wallpaper``,
 ``wood``, ``cloth`` and ``fibre``. Each is a deterministic function of its seed: a mesoscale height
 field (mm) and per-texel reflectance parameters (albedo, GGX roughness, specular weight, sheen,
 fibre tangent), built from hashed gradient noise, Worley cells, weave patterns and random strands,

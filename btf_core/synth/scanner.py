@@ -1,6 +1,6 @@
 """A simulated flatbed scanner and a ColorChecker grey row.
 
-The scanner renders the whole material sample the way a CCD flatbed does (METHOD.md 3): a line lamp
+The scanner renders the whole material sample the way a CCD flatbed does (docs/method.md 3): a line lamp
 parallel to the CCD axis at a fixed angle from the platen normal, a top-down view, the sample turned
 by 90 degrees between scans, a little misregistration each time, the scanner's response curve,
 noise and 16-bit quantisation. Everything that went into a scan is kept in its :class:`ScanResult`,
@@ -21,7 +21,7 @@ Frames and conventions
   scan image frame, degrees counter-clockwise from +x (right). Default 90: the lamp is towards the
   top of the image. In the *material* frame, scan k is lit from azimuth
   ``phi0 - 90 k - delta_k`` (delta_k: that scan's misregistration rotation, CCW positive).
-  With the default, scans 0, 1, 2, 3 are lit from material +y, +x, -y, -x, which are METHOD.md 4's
+  With the default, scans 0, 1, 2, 3 are lit from material +y, +x, -y, -x, which are docs/method.md 4's
   lights I^B_270, I^B_180, I^B_90 and I^B_0.
 * ``ScanResult.transform`` is a 3 x 3 homogeneous matrix mapping material mm ``(u, v, 1)`` to scan
   pixel ``(x, y, 1)``; when a warp is present the material point ``(u, v)`` first moves to
@@ -130,7 +130,7 @@ class Misregistration:
         The scanner's carriage (image y) axis samples ``1 + axis_scale`` times as many pixels per mm
         as its CCD (x) axis. A fixed property of the scanner, the same in every scan, which is why a
         90-degree-turned pair cannot be aligned by a rigid or similarity transform
-        (research note 1.3: 0.6 % measured on an Epson V200).
+        (docs/sources.md, scanner photometry 1.3: 0.6 % measured on an Epson V200).
 
     Examples
     --------

@@ -354,3 +354,40 @@ def test_build_library_button(addon, example, tmp_path):
     assert steps.results(s)["library"]["lines"] == ["Leather: built (new)"]
     assert bpy.ops.btf.build_library() == {"FINISHED"}  # nothing changed: nothing rebuilt
     assert steps.results(s)["library"]["lines"][0].startswith("Leather: skipped")
+
+
+def test_panel_and_preferences_take_the_declared_parameters(addon):
+    from btf_core import params
+    from blender_addon import prefs, props
+    tables = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions}
+
+    def check(rna, p):
+        prop = rna[p.key]
+        default = p.ui_default if p.default is None else p.default
+        if p.choices:
+            assert [i.identifier for i in prop.enum_items] == list(p.values) and prop.default == default, p.key
+            return
+        assert prop.default == pytest.approx(default), p.key
+        if p.maximum is not None:
+            assert prop.hard_max == pytest.approx(p.maximum), p.key
+        if p.minimum is not None:
+            assert prop.hard_min <= p.minimum, p.key
+
+    rna = props.BTFSettings.bl_rna.properties
+    for step, keys in params.PANEL_KEYS.items():
+        table = params.by_key(tables[step])
+        for key in keys:
+            check(rna, table[key])
+    pref_rna = prefs.BTFPreferences.bl_rna.properties
+    for key in props.PARAMETERS:
+        check(pref_rna, params.by_key(params.ExtrapolationParams)[key])
+    # the panel's values come back as the core's fields: theta as theta_deg, a blend of 0 as None
+    s = bpy.context.scene.btf
+    s.theta, s.blend = 30.0, 0
+    values = props.values(s, props.EXTRAPOLATE, params.PANEL_KEYS["extrapolate"])
+    p = params.ExtrapolationParams(**values)
+    assert p.theta_deg == 30.0 and p.blend is None
+    s.blend = 4
+    assert props.values(s, props.EXTRAPOLATE, ("blend",)) == {"blend": 4}
+    # the fit's sheen default is the CLI's
+    assert s.sheen == params.FitOptions().sheen == "auto"

@@ -1,0 +1,386 @@
+"""Every user-facing parameter, declared once: name, default, unit, bounds and help text.
+
+The parameter dataclasses below are what the library takes (``ExtrapolationParams`` for the engine,
+``FitOptions`` for the fit, ``PrepareOptions`` for ``workflow.prepare``). Each field that a user sets
+carries a :class:`Param` in its metadata, and every front end is generated from it: the ``btf``
+command's options (:func:`add_arguments`, :func:`from_namespace`), the Blender panel's and
+preferences' properties (``blender_addon/props.py``), the library catalog's keys
+(:func:`catalog_keys`) and the README's tables (:func:`markdown_table`). ``tests/test_params.py`` and
+the Blender tests fail when a front end drifts from this file.
+
+This module imports nothing heavy: the Blender add-on reads it when it registers.
+
+Example
+-------
+>>> import argparse
+>>> ap = argparse.ArgumentParser()
+>>> add_arguments(ap, ExtrapolationParams, keys=("wc", "theta"))
+>>> from_namespace(ExtrapolationParams, ap.parse_args(["--theta", "30"]))
+ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from .errors import BTFValueError
+
+DESCRIPTORS = (("difference", "L* differences", "The paper's surface descriptors: differences of CIELAB L* "
+                                                "between opposite scans (eq. 6-10)"),
+               ("normals", "Photometric normals", "Least-squares photometric stereo with the four lamp directions"))
+SEARCHES = (("auto", "Automatic", "kd-tree up to 32 dimensions, else ivf"),
+            ("kdtree", "kd-tree", "exact; fast up to about 32 dimensions"),
+            ("exact", "Exact", "brute force"),
+            ("ivf", "IVF", "approximate, recall >= 0.99 measured"))
+SHEEN_MODES = (("auto", "Auto", "when it lowers the held-out error by 3 %"),
+               ("on", "On", "fit a sheen weight per texel"),
+               ("off", "Off", "no sheen layer"))
+REFERENCES = (("paper", "Paper", "the paper's grey reflectances"),
+              ("colour-science-2014", "colour-science 2014", "ColorChecker 2014 reflectances of colour-science"))
+CROPS = (("material", "Material", "the material all scans cover"),
+         ("overlap", "Overlap", "the scans' whole overlap"))
+
+
+@dataclass(frozen=True)
+class Param:
+    """One user-facing parameter. ``field``, ``default``, ``kind`` and ``optional`` come from the
+    dataclass field that declares it; the rest is given there.
+
+    key : what users type and see: the CLI option's stem (``--key``, ``_`` as ``-``), the Blender
+        property's name and the catalog key.
+    label : a short name for user interfaces (``w_s``, ``θ``).
+    help : one sentence, without the default (front ends add it).
+    unit : ``deg``, ``mm``, ``px`` or ``""``.
+    minimum, maximum : bounds, inclusive; ``soft_maximum`` only limits a slider.
+    choices : ``(value, label, description)`` of an enumerated parameter.
+    flag : the CLI option when it is not ``--key`` (``-R``).
+    ui_default : what a user interface that cannot hold None shows for a None default (the lamp's
+        90 degrees; a blend of 0, meaning "copy").
+    cli : False where the ``btf`` command spells the option by hand (a store-true flag).
+    """
+
+    key: str
+    label: str
+    help: str
+    unit: str = ""
+    minimum: float | None = None
+    maximum: float | None = None
+    soft_maximum: float | None = None
+    choices: tuple = ()
+    flag: str | None = None
+    metavar: str | None = None
+    ui_default: object = None
+    cli: bool = True
+    field: str = ""
+    default: object = None
+    kind: type = float
+    optional: bool = False
+
+    @property
+    def option(self) -> str:
+        return self.flag or "--" + self.key.replace("_", "-")
+
+    @property
+    def values(self) -> tuple:
+        return tuple(c[0] for c in self.choices)
+
+    def describe(self) -> str:
+        """The help text with its default and unit, as the CLI and the README show it."""
+        if self.default is None:
+            return self.help
+        unit = {"deg": " degrees", "mm": " mm", "px": " px"}.get(self.unit, "")
+        return f"{self.help} (default {self.default:g}{unit})" if isinstance(self.default, float) \
+            else f"{self.help} (default {self.default})"
+
+
+def param(default, **kw) -> dataclasses.Field:
+    """A dataclass field whose metadata declares a user-facing :class:`Param`."""
+    return dataclasses.field(default=default, metadata={"param": Param(**kw)})
+
+
+_KINDS = {"float": float, "int": int, "str": str, "bool": bool}
+
+
+def declared(cls) -> list[Param]:
+    """The :class:`Param` of every declared field of a parameter dataclass, in field order."""
+    out = []
+    for f in dataclasses.fields(cls):
+        p = f.metadata.get("param")
+        if p is None:
+            continue
+        names = [t.strip() for t in str(f.type).split("|")]
+        kind = next(_KINDS[t] for t in names if t in _KINDS)
+        out.append(dataclasses.replace(p, field=f.name, default=f.default, kind=kind, optional="None" in names))
+    return out
+
+
+def by_key(cls) -> dict[str, Param]:
+    return {p.key: p for p in declared(cls)}
+
+
+def _converter(p: Param):
+    def convert(text: str):
+        try:
+            v = p.kind(text)
+        except ValueError:
+            raise _argparse().ArgumentTypeError(f"{text!r}: expected {'an integer' if p.kind is int else 'a number'}"
+                                                ) from None
+        return v
+    return convert
+
+
+def _argparse():
+    import argparse
+    return argparse
+
+
+def add_arguments(parser, cls, keys=None) -> None:
+    """Add a ``--key`` option to ``parser`` for each declared parameter of ``cls`` (those in ``keys``
+    only, if given); :func:`from_namespace` reads them back. Bounds are the dataclass's ``validate``'s
+    to check, in the library's words."""
+    for p in declared(cls):
+        if (keys is not None and p.key not in keys) or not p.cli:
+            continue
+        kw = dict(dest=p.field, default=p.default, help=p.describe().replace("%", "%%"))
+        if p.kind is bool:
+            kw["action"] = "store_false" if p.default else "store_true"
+        elif p.choices:
+            kw["choices"] = p.values
+        else:
+            kw["type"] = _converter(p)
+            kw["metavar"] = p.metavar or p.key.upper()
+        parser.add_argument(p.option, **kw)
+
+
+def from_namespace(cls, args, **overrides):
+    """An instance of ``cls`` from parsed arguments (fields ``add_arguments`` added; the others keep
+    their defaults), with ``overrides`` on top."""
+    values = {p.field: getattr(args, p.field) for p in declared(cls) if hasattr(args, p.field)}
+    values.update(overrides)
+    return cls(**values)
+
+
+def catalog_keys(cls) -> dict[str, tuple[str, type]]:
+    """Catalog key -> (dataclass field, kind), for the library's ``[material.*]`` tables."""
+    return {p.key: (p.field, p.kind) for p in declared(cls)}
+
+
+def markdown_table(cls) -> str:
+    """The README's table of a parameter dataclass: option, default, unit, bounds, meaning."""
+    rows = ["| option | default | unit | range | meaning |", "|---|---|---|---|---|"]
+    for p in declared(cls):
+        if p.choices:
+            rng = ", ".join(p.values)
+        elif p.minimum is not None or p.maximum is not None:
+            lo = "" if p.minimum is None else f"{p.minimum:g}"
+            hi = "" if p.maximum is None else f"{p.maximum:g}"
+            rng = f"{lo} to {hi}" if lo and hi else (f">= {lo}" if lo else f"<= {hi}")
+        else:
+            rng = ""
+        default = "" if p.default is None else (f"{p.default:g}" if isinstance(p.default, float) else str(p.default))
+        if p.kind is bool:
+            default = "off" if not p.default else "on"
+        rows.append(f"| `{p.option}` | {default} | {p.unit} | {rng} | {p.help} |")
+    return "\n".join(rows) + "\n"
+
+
+def _check_range(p: Param, v) -> None:
+    if v is None and p.optional:
+        return
+    if p.choices:
+        if v not in p.values:
+            raise BTFValueError(f"{p.key} {v!r}; expected one of {', '.join(p.values)}")
+        return
+    if p.kind in (int, float):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise BTFValueError(f"{p.key} = {v!r}; expected a finite number")
+        if p.kind is int and int(v) != v:
+            raise BTFValueError(f"{p.key} = {v}; expected an integer")
+        unit = {"deg": " degrees", "mm": " mm", "px": " px"}.get(p.unit, "")
+        if p.minimum is not None and v < p.minimum:
+            raise BTFValueError(f"{p.key} = {v}{unit}; expected >= {p.minimum:g}")
+        if p.maximum is not None and v > p.maximum:
+            raise BTFValueError(f"{p.key} = {v}{unit}; expected <= {p.maximum:g}")
+
+
+def check_ranges(obj) -> None:
+    """Check every declared field of ``obj`` against its choices and bounds (BTFValueError)."""
+    for p in declared(type(obj)):
+        _check_range(p, getattr(obj, p.field))
+
+
+#: the parameters that the Blender panel (and scenes/run_flow.py, which drives it) sets, by step
+PANEL_KEYS = {"prepare": ("lamp_azimuth", "lamp_angle", "nonrigid", "flow_spacing"),
+              "extrapolate": ("ws", "wc", "R", "theta", "descriptor", "blend"),
+              "fit": ("sheen",)}
+
+
+# ---- the engine ---------------------------------------------------------------------------------
+
+@dataclass
+class ExtrapolationParams:
+    """Parameters of the extrapolation (the paper's names; angles in degrees).
+
+    ws, wc : weights of the surface descriptors and of the colour values (eq. 11).
+    R : neighbourhood radius; constraint vectors have 14 (2R + 1)^2 values.
+    theta_deg : zenith angle of the BTF lights matched to the scans (the paper: 22).
+    descriptor : "difference" (the paper's L* differences) or "normals" (photometric normals).
+    search : "auto", "kdtree", "ivf" or "exact" (see :mod:`.extrapolate.search`).
+    nprobe : lists scanned per query by the "ivf" search (default: its own).
+    seed : seeds the search's k-means (results are reproducible).
+    blend : None (the paper: copy the nearest sample texel; the output is the sample plus an index
+        map) or K >= 1: combine the eigentexture rows of the K nearest, weighted by constraint
+        distance (:mod:`.extrapolate.blend`); the output then holds materialised eigentextures.
+        K = 1 equals plain copying bit for bit.
+    blend_bandwidth : the relative kernel width beta of :func:`.extrapolate.blend.blend_weights`.
+    """
+
+    ws: float = param(1.0, key="ws", label="w_s", minimum=0.0, soft_maximum=20.0,
+                      help="weight of the surface descriptors in the constraint vectors (the paper: 1)")
+    wc: float = param(10.0, key="wc", label="w_c", minimum=0.0, soft_maximum=50.0,
+                      help="weight of the colours under the four lights in the constraint vectors (the paper: 10)")
+    R: int = param(1, key="R", label="R", flag="-R", minimum=0, soft_maximum=4,
+                   help="neighbourhood radius: constraint vectors over (2R+1)^2 texels; 0 is fastest, 1 removes "
+                        "most noise")
+    theta_deg: float = param(22.0, key="theta", label="θ", unit="deg", minimum=0.0, maximum=89.9,
+                             soft_maximum=80.0,
+                             help="zenith angle of the BTF lights that stand in for the scanner lamp")
+    descriptor: str = param("difference", key="descriptor", label="Descriptor", choices=DESCRIPTORS,
+                            help="surface descriptor: the paper's L* differences or photometric normals")
+    search: str = param("auto", key="search", label="Search", choices=SEARCHES,
+                        help="nearest-neighbour search: auto (kd-tree up to 32 dimensions, else ivf), kdtree "
+                             "(exact), ivf (approximate, recall >= 0.99 measured), exact (brute force)")
+    nprobe: int | None = param(None, key="nprobe", label="Lists probed", minimum=1,
+                               help="ivf: lists scanned per query (more: slower, better)")
+    seed: int = param(0, key="seed", label="Seed", help="seed of the ivf index's k-means")
+    blend: int | None = param(None, key="blend", label="Blend", minimum=1, soft_maximum=16, metavar="K",
+                              ui_default=0,
+                              help="combine the coefficients of the K nearest sample texels, weighted by "
+                                   "constraint distance, instead of copying the nearest (the output stores "
+                                   "materialised eigentextures); 1 equals plain copying; none or 0 in the panel: "
+                                   "copy, as the paper")
+    blend_bandwidth: float = param(1.0, key="blend_bandwidth", label="Blend bandwidth", metavar="BETA",
+                                   help="relative kernel width of --blend, weights exp(-(d_j^2/d_1^2 - 1)/BETA); "
+                                        "--auto chooses it")
+
+    def validate(self) -> None:
+        for name in ("ws", "wc"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                raise BTFValueError(f"weight {name} = {v}; expected a finite value >= 0")
+        if self.ws == 0 and self.wc == 0:
+            raise BTFValueError("weights ws = 0 and wc = 0: every sample texel would match; expected at least one > 0")
+        if int(self.R) != self.R or self.R < 0:
+            raise BTFValueError(f"R = {self.R}; expected an integer >= 0")
+        if not (0.0 <= self.theta_deg < 90.0):
+            raise BTFValueError(f"theta = {self.theta_deg} degrees; expected 0 <= theta < 90")
+        if self.descriptor not in by_key(ExtrapolationParams)["descriptor"].values:
+            raise BTFValueError(f"descriptor {self.descriptor!r}; expected one of "
+                                f"{', '.join(v for v, _, _ in DESCRIPTORS)}")
+        if self.search not in by_key(ExtrapolationParams)["search"].values:
+            raise BTFValueError(f"search {self.search!r}; expected one of {', '.join(v for v, _, _ in SEARCHES)}")
+        if self.nprobe is not None and self.nprobe < 1:
+            raise BTFValueError(f"nprobe = {self.nprobe}; expected >= 1")
+        if self.blend is not None and (int(self.blend) != self.blend or self.blend < 1):
+            raise BTFValueError(f"blend K = {self.blend}; expected an integer >= 1 (or None: copy one texel)")
+        if not (math.isfinite(self.blend_bandwidth) and self.blend_bandwidth > 0):
+            raise BTFValueError(f"blend bandwidth {self.blend_bandwidth}; expected a finite value > 0")
+
+
+# ---- the fit ------------------------------------------------------------------------------------
+
+@dataclass
+class FitOptions:
+    """Parameters of the fit.
+
+    pairs : training (light, view) pairs per texel (a seeded subset of all sampled pairs).
+    holdout : further pairs, disjoint from the training ones, for the residual statistics.
+    iterations : Levenberg-Marquardt iterations.
+    eps : offset of the log residuals, ``log(value + eps)`` (the ABRDF's units, 1/sr).
+    sheen : "off", "on" (fit a sheen weight per texel) or "auto" (on when it lowers the held-out
+        log RMSE of a subset of texels by at least 3 %).
+    sheen_roughness : the material's constant Sheen Roughness; None: chosen from a grid.
+    block : texels per block (memory is about 200 bytes x pairs x block).
+    ao_radius_mm : reach of the horizon search of the AO map; None: 16 texels.
+    seed : seeds the choice of pairs and texels.
+    """
+
+    pairs: int = param(768, key="pairs", label="Pairs", minimum=16, metavar="N",
+                       help="training (light, view) pairs per texel")
+    holdout: int = param(512, key="holdout", label="Held-out pairs", minimum=0, metavar="N",
+                         help="held-out pairs for the residual statistics")
+    iterations: int = param(12, key="iterations", label="Iterations", minimum=0, metavar="N",
+                            help="Levenberg-Marquardt iterations")
+    eps: float = param(0.01, key="eps", label="Log offset", cli=False,
+                       help="offset of the log residuals, log(value + eps), 1/sr")
+    sheen: str = param("auto", key="sheen", label="Sheen", choices=SHEEN_MODES,
+                       help="fit a sheen layer: auto (when it lowers the held-out error by 3 %), on, off")
+    sheen_roughness: float | None = param(None, key="sheen_roughness", label="Sheen roughness", minimum=0.0,
+                                          maximum=1.0, metavar="R",
+                                          help="the material's Sheen Roughness (default: chosen from 0.3, 0.5, 0.8)")
+    block: int = param(512, key="block", label="Block", minimum=1, cli=False,
+                       help="texels per block (memory is about 200 bytes x pairs x block)")
+    ao_radius_mm: float | None = param(None, key="ao_radius_mm", label="AO radius", unit="mm", cli=False,
+                                       help="reach of the horizon search of the AO map (default: 16 texels)")
+    seed: int = param(0, key="seed", label="Seed", help="seeds the choice of pairs and texels")
+
+    def validate(self) -> None:
+        if int(self.pairs) < 16:
+            raise BTFValueError(f"pairs = {self.pairs}; expected at least 16 training pairs per texel")
+        if int(self.holdout) < 0:
+            raise BTFValueError(f"holdout = {self.holdout}; expected >= 0")
+        if int(self.iterations) < 0:
+            raise BTFValueError(f"iterations = {self.iterations}; expected >= 0")
+        if not (math.isfinite(self.eps) and self.eps > 0):
+            raise BTFValueError(f"eps = {self.eps}; expected a positive log offset")
+        if self.sheen not in by_key(FitOptions)["sheen"].values:
+            raise BTFValueError(f"sheen {self.sheen!r}; expected one of {', '.join(v for v, _, _ in SHEEN_MODES)}")
+        if self.sheen_roughness is not None and not (0.0 < self.sheen_roughness <= 1.0):
+            raise BTFValueError(f"sheen roughness {self.sheen_roughness}; expected 0 < r <= 1")
+        if int(self.block) < 1:
+            raise BTFValueError(f"block = {self.block}; expected >= 1")
+        if self.ao_radius_mm is not None and not (self.ao_radius_mm > 0):
+            raise BTFValueError(f"AO radius {self.ao_radius_mm} mm; expected > 0")
+
+
+# ---- scan preparation ---------------------------------------------------------------------------
+
+@dataclass
+class PrepareOptions:
+    """The options of ``workflow.prepare`` that a user sets (its keyword arguments of these names).
+
+    None for the lamp and the resolution: the capture folder's record, else 90 degrees, 30 degrees
+    and the files' metadata.
+    """
+
+    reference: str = param("paper", key="reference", label="Grey reference", choices=REFERENCES,
+                           help="grey reflectances of the ColorChecker row")
+    lamp_azimuth_deg: float | None = param(None, key="lamp_azimuth", label="Lamp azimuth", unit="deg",
+                                           minimum=-360.0, maximum=360.0, ui_default=90.0,
+                                           help="azimuth of the lamp in the first scan's image (x right, y up; "
+                                                "default: the capture folder's, else 90 = top)")
+    lamp_angle_deg: float | None = param(None, key="lamp_angle", label="Lamp angle", unit="deg", minimum=0.0,
+                                         maximum=89.9, soft_maximum=80.0, ui_default=30.0,
+                                         help="lamp angle from the normal, 0 to below 90 degrees (default: the "
+                                              "capture folder's, else 30)")
+    dpi: float | None = param(None, key="dpi", label="Resolution", minimum=50.0, maximum=25600.0,
+                              help="scan resolution, 50 to 25600 dpi, overriding the files' metadata")
+    nonrigid: bool = param(False, key="nonrigid", label="Non-rigid",
+                           help="also fit a smooth non-rigid residual (cloth, leather)")
+    mirror: bool = param(False, key="mirror", label="Mirror", help="also consider mirrored scans")
+    crop: str = param("material", key="crop", label="Crop", choices=CROPS,
+                      help="crop to the material all scans cover or to their whole overlap")
+    flow_spacing_mm: float | None = param(None, key="flow_spacing", label="Flow spacing", unit="mm",
+                                          minimum=0.5, soft_maximum=20.0, metavar="MM", ui_default=4.5,
+                                          help="node spacing of the non-rigid flow on the sample (default 4.5): "
+                                               "smaller follows tighter deformation, larger is steadier")
+    max_residual_px: float | None = param(None, key="max_residual", label="Max residual", unit="px", metavar="PX",
+                                          help="accept registration residuals up to PX scan pixels (a "
+                                               "known-imperfect capture; recorded in scanset.json); default: 1 "
+                                               "px, 0.3 px on a printed carrier")
+    region: str | None = param(None, key="region", label="Region", metavar="X,Y,W,H",
+                               help="register on this rectangle of scan 0 only (the sample, when it lies on a "
+                                    "printed board or a lid reflects): pixels, or millimetres when it ends in mm "
+                                    "(e.g. 5,5,40,40mm)")

@@ -1,0 +1,150 @@
+"""Every user-facing parameter is declared once (btf_core.params); the front ends must not drift."""
+
+import argparse
+import dataclasses
+import doctest
+import importlib.util
+import re
+from pathlib import Path
+
+import pytest
+
+from btf_core import library, params
+from btf_core.cli import build_parser
+from btf_core.errors import BTFValueError
+from btf_core.prepare import checks
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLES = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions}
+REQUIRED = {"prepare": ["a", "--btf", "b", "-o", "c"], "extrapolate": ["--btf", "a", "--scans", "b", "-o", "c"],
+            "fit": ["a", "-o", "b"]}
+
+
+def subparser(command):
+    ap = build_parser()
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[command]
+
+
+@pytest.mark.parametrize("command", TABLES)
+def test_each_command_offers_every_declared_option_with_its_default(command):
+    parser = subparser(command)
+    options = {o: a for a in parser._actions for o in a.option_strings}
+    ns = parser.parse_args(REQUIRED[command])
+    for p in params.declared(TABLES[command]):
+        if not p.cli:
+            assert p.option not in options
+            continue
+        assert p.option in options, p.option
+        action = options[p.option]
+        assert action.dest == p.field and getattr(ns, p.field) == p.default, (p.key, action.dest)
+        if p.choices:
+            assert tuple(action.choices) == p.values
+    # and what the command builds from them is the dataclass's default
+    assert params.from_namespace(TABLES[command], ns) == TABLES[command]()
+
+
+def test_an_option_given_reaches_the_dataclass():
+    ns = subparser("extrapolate").parse_args(REQUIRED["extrapolate"] + ["--theta", "30", "-R", "2", "--blend", "4"])
+    p = params.from_namespace(params.ExtrapolationParams, ns)
+    assert (p.theta_deg, p.R, p.blend) == (30.0, 2, 4)
+    ns = subparser("fit").parse_args(REQUIRED["fit"] + ["--sheen", "off", "--pairs", "64"])
+    assert params.from_namespace(params.FitOptions, ns) == params.FitOptions(sheen="off", pairs=64)
+
+
+def test_the_catalog_takes_the_declared_keys():
+    assert set(library.PREPARE_KEYS) == {p.key for p in params.declared(params.PrepareOptions)}
+    assert set(library.EXTRAPOLATE_KEYS) == {p.key for p in params.declared(params.ExtrapolationParams)}
+    assert set(library.FIT_KEYS) == {p.key for p in params.declared(params.FitOptions)} | {"format"}
+    assert library.EXTRAPOLATE_KEYS["theta"] == ("theta_deg", float)
+
+
+def test_run_flow_takes_the_panels_parameters_with_the_declared_defaults():
+    spec = importlib.util.spec_from_file_location("run_flow", ROOT / "scenes" / "run_flow.py")
+    run_flow = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_flow)
+    a = run_flow.parse(["-o", "x"])
+    for step, keys in params.PANEL_KEYS.items():
+        table = params.by_key(TABLES[step])
+        for key in keys:
+            assert getattr(a, table[key].field) == table[key].default, key
+
+
+def test_the_panel_keys_are_declared():
+    for step, keys in params.PANEL_KEYS.items():
+        assert set(keys) <= set(params.by_key(TABLES[step])), step
+
+
+def _below(p):
+    return p.minimum - (1 if p.kind is int else 0.5)
+
+
+def _validate(cls, **kw):
+    obj = cls(**kw)
+    if hasattr(obj, "validate"):
+        obj.validate()
+    else:  # PrepareOptions: checked before any file is read
+        checks.check_options(dpi=obj.dpi, lamp_angle_deg=obj.lamp_angle_deg, lamp_azimuth_deg=obj.lamp_azimuth_deg,
+                             max_residual_px=obj.max_residual_px)
+    params.check_ranges(obj)
+
+
+# The declared bounds are the ones the library enforces: a value at a bound passes, one beyond fails.
+BOUNDED = [(cls, p) for cls in TABLES.values() for p in params.declared(cls)
+           if (p.minimum is not None or p.maximum is not None) and p.key not in ("flow_spacing", "sheen_roughness")]
+
+
+@pytest.mark.parametrize("cls,p", BOUNDED, ids=[f"{c.__name__}.{p.key}" for c, p in BOUNDED])
+def test_declared_bounds_are_the_ones_checked(cls, p):
+    extra = {"ws": 1.0} if p.field == "wc" else {"wc": 1.0} if p.field == "ws" else {}
+    if p.minimum is not None:
+        _validate(cls, **{p.field: p.kind(p.minimum), **extra})
+        with pytest.raises(BTFValueError):
+            _validate(cls, **{p.field: p.kind(_below(p)), **extra})
+    if p.maximum is not None:
+        _validate(cls, **{p.field: p.kind(p.maximum)})
+        with pytest.raises(BTFValueError):
+            _validate(cls, **{p.field: p.maximum + (1 if p.kind is int else 0.5)})
+
+
+def test_choices_are_the_ones_checked():
+    with pytest.raises(BTFValueError, match="descriptor 'edges'; expected one of difference, normals"):
+        params.ExtrapolationParams(descriptor="edges").validate()
+    with pytest.raises(BTFValueError, match="sheen 'maybe'"):
+        params.FitOptions(sheen="maybe").validate()
+    with pytest.raises(BTFValueError, match="crop 'all'"):
+        params.check_ranges(params.PrepareOptions(crop="all"))
+
+
+def test_every_declared_parameter_has_help_and_a_known_unit():
+    for cls in TABLES.values():
+        for p in params.declared(cls):
+            assert p.help and p.label and p.unit in ("", "deg", "mm", "px"), p.key
+            assert not p.help.endswith("."), p.key  # front ends append the default
+            assert p.kind in (float, int, str, bool) and (p.default is None) <= p.optional, p.key
+            field = next(f for f in dataclasses.fields(cls) if f.name == p.field)
+            assert ("_deg" in field.name) == (p.unit == "deg"), p.key  # units in names
+            if p.unit in ("mm", "px"):
+                assert field.name.endswith("_" + p.unit), p.key
+
+
+def test_the_parameter_tables_in_the_docs_are_current():
+    text = (ROOT / "docs" / "parameters.md").read_text()
+    for step, cls in TABLES.items():
+        m = re.search(rf"<!-- {step} -->\n(.*?)<!-- /{step} -->", text, re.S)
+        assert m, step
+        assert m.group(1) == params.markdown_table(cls), f"docs/parameters.md: regenerate the {step} table"
+
+
+def test_the_doc_examples_run():
+    from btf_core.prepare import precision
+    for module in (params, precision):
+        r = doctest.testmod(module)
+        assert r.attempted and not r.failed, module.__name__
+
+
+def test_a_bad_number_on_the_command_line_is_named():
+    from btf_core.cli import main
+    with pytest.raises(SystemExit) as e:
+        main(["extrapolate"] + REQUIRED["extrapolate"] + ["-R", "one"])
+    assert e.value.code == 2
