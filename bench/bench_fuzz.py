@@ -701,7 +701,7 @@ def _fuzz(formats, mutants, seed, limit, base, jobs, keep, log):
         import multiprocessing as mp
         # imported before the workers fork: all of them run the same code, however long the run
         for m in ("btf_core.cli", "btf_core.prepare.pipeline", "btf_core.extrapolate.engine",
-                  "btf_core.fit.textureset", "btf_core.library", "btf_core.library_cli", "btf_core.imageio"):
+                  "btf_core.fit.textureset", "btf_core.library", "btf_core.cli.library", "btf_core.imageio"):
             importlib.import_module(m)
         with mp.get_context("fork").Pool(jobs, initializer=tracemalloc.start) as pool:
             for res in pool.imap_unordered(_worker, tasks):

@@ -130,7 +130,7 @@ def build_asset(library_dir, slug: str, *, pack: bool | None = None, preview_px:
         mat = build_material(str(ts), name=meta["name"], pack=pack, relative=False)
         mark_asset(mat, meta)
         set_preview(mat, render_preview(mat, ts, size=preview_px, samples=samples))
-        tmp = blend.with_name(f".{blend.stem}.tmp{os.getpid()}.blend")  # same folder: same relative paths
+        tmp = core("publish").temp_name(blend)  # same folder: same relative paths
         try:
             bpy.data.libraries.write(str(tmp), {mat}, path_remap="NONE" if pack else "RELATIVE_ALL",
                                      fake_user=True, compress=True)

@@ -157,9 +157,8 @@ def _image(path: Path, *, is_data, pack: bool, relative: bool, folder_name: str)
             dest.mkdir(parents=True, exist_ok=True)
             target = dest / path.name
             if not target.exists() or target.stat().st_mtime < path.stat().st_mtime:
-                tmp = target.with_name(f".{target.name}.tmp")
-                shutil.copy2(path, tmp)
-                tmp.replace(target)
+                with core("publish").atomic_file(target) as tmp:
+                    shutil.copy2(path, tmp)
     img = bpy.data.images.load(str(target), check_existing=True)
     if is_data is True:
         img.colorspace_settings.is_data = True

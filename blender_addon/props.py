@@ -15,6 +15,7 @@ params = core("params")
 EXTRAPOLATE = params.by_key(params.ExtrapolationParams)
 PREPARE = params.by_key(params.PrepareOptions)
 FIT = params.by_key(params.FitOptions)
+CAPTURE = params.by_key(params.CaptureOptions)
 DESCRIPTORS = list(params.DESCRIPTORS)
 
 
@@ -116,8 +117,7 @@ class BTFSettings(bpy.types.PropertyGroup):
                                 description="Where the four scans and the ColorChecker are written (a capture "
                                             "folder that Prepare scans accepts directly; an unfinished capture "
                                             "resumes)")
-    capture_dpi: IntProperty(name="Resolution", default=1200, min=50, max=4800, subtype="NONE",
-                             description="Scan resolution in dots per inch (the method: 1200)")
+    capture_dpi: declared(CAPTURE["dpi"], subtype="NONE")  # the same declaration as btf capture --dpi
     capture_area: bpy.props.FloatVectorProperty(
         name="Scan area", size=4, default=(0.0, 0.0, 0.0, 0.0), min=0.0, soft_max=300.0, subtype="NONE",
         description="Left, top, width and height of the scanned area on the glass in mm (width 0: the whole "

@@ -282,7 +282,7 @@ def render(scene, path) -> np.ndarray:
     if scene.camera is None:
         raise _errors().BTFValueError(f"scene {scene.name!r}: no camera; build it with create_cylinder_scene")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.exr")
+    tmp = core("publish").temp_name(path)
     old = scene.render.filepath
     scene.render.filepath = str(tmp)
     scene.render.use_file_extension = True

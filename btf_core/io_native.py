@@ -10,7 +10,7 @@ Layout (all little-endian)::
 The JSON header holds every scalar (size, colour model, pitch, directions in radians, the Bonn
 header fields, with byte strings in base64) and, under ``"arrays"``, one entry per array:
 ``{"dtype": "<f2", "shape": [rows, k], "offset": bytes_from_file_start}``. Any language can read
-it with a JSON parser and a memory map; see the README for a ten-line numpy reader.
+it with a JSON parser and a memory map; see docs/native-format.md for a ten-line numpy reader.
 
 An extrapolated BTF may be stored as the sample's factors plus ``index_map`` (int32 or int64,
 one entry per target texel), or materialised (target-size SxV), at the writer's choice.

@@ -5,7 +5,7 @@ The parameter dataclasses below are what the library takes (``ExtrapolationParam
 carries a :class:`Param` in its metadata, and every front end is generated from it: the ``btf``
 command's options (:func:`add_arguments`, :func:`from_namespace`), the Blender panel's and
 preferences' properties (``blender_addon/props.py``), the library catalog's keys
-(:func:`catalog_keys`) and the README's tables (:func:`markdown_table`). ``tests/test_params.py`` and
+(:func:`catalog_keys`) and the tables of docs/parameters.md (:func:`markdown_table`). ``tests/test_params.py`` and
 the Blender tests fail when a front end drifts from this file.
 
 This module imports nothing heavy: the Blender add-on reads it when it registers.
@@ -58,7 +58,9 @@ class Param:
     flag : the CLI option when it is not ``--key`` (``-R``).
     ui_default : what a user interface that cannot hold None shows for a None default (the lamp's
         90 degrees; a blend of 0, meaning "copy").
-    cli : False where the ``btf`` command spells the option by hand (a store-true flag).
+    cli : False where the ``btf`` command does not offer it.
+    convert : the parser of the option's text for values that are not one number or word (a size
+        ``WxH``: :mod:`btf_core.argtypes`).
     """
 
     key: str
@@ -73,6 +75,7 @@ class Param:
     metavar: str | None = None
     ui_default: object = None
     cli: bool = True
+    convert: object = None
     field: str = ""
     default: object = None
     kind: type = float
@@ -87,9 +90,12 @@ class Param:
         return tuple(c[0] for c in self.choices)
 
     def describe(self) -> str:
-        """The help text with its default and unit, as the CLI and the README show it."""
-        if self.default is None:
+        """The help text with its default and unit, as the CLI shows it."""
+        if self.default is None or self.kind is bool:
             return self.help
+        if isinstance(self.default, tuple):
+            sep = "x" if self.metavar == "WxH" else ","
+            return f"{self.help} (default {sep.join(str(v) for v in self.default)})"
         unit = {"deg": " degrees", "mm": " mm", "px": " px"}.get(self.unit, "")
         return f"{self.help} (default {self.default:g}{unit})" if isinstance(self.default, float) \
             else f"{self.help} (default {self.default})"
@@ -111,7 +117,7 @@ def declared(cls) -> list[Param]:
         if p is None:
             continue
         names = [t.strip() for t in str(f.type).split("|")]
-        kind = next(_KINDS[t] for t in names if t in _KINDS)
+        kind = next((_KINDS[t] for t in names if t in _KINDS), tuple)
         out.append(dataclasses.replace(p, field=f.name, default=f.default, kind=kind, optional="None" in names))
     return out
 
@@ -148,8 +154,10 @@ def add_arguments(parser, cls, keys=None) -> None:
             kw["action"] = "store_false" if p.default else "store_true"
         elif p.choices:
             kw["choices"] = p.values
+            if p.kind is int:
+                kw["type"] = int
         else:
-            kw["type"] = _converter(p)
+            kw["type"] = p.convert or _converter(p)
             kw["metavar"] = p.metavar or p.key.upper()
         parser.add_argument(p.option, **kw)
 
@@ -168,20 +176,22 @@ def catalog_keys(cls) -> dict[str, tuple[str, type]]:
 
 
 def markdown_table(cls) -> str:
-    """The README's table of a parameter dataclass: option, default, unit, bounds, meaning."""
+    """The docs' table of a parameter dataclass (docs/parameters.md): option, default, unit, bounds, meaning."""
     rows = ["| option | default | unit | range | meaning |", "|---|---|---|---|---|"]
     for p in declared(cls):
         if p.choices:
-            rng = ", ".join(p.values)
+            rng = ", ".join(map(str, p.values))
         elif p.minimum is not None or p.maximum is not None:
             lo = "" if p.minimum is None else f"{p.minimum:g}"
             hi = "" if p.maximum is None else f"{p.maximum:g}"
             rng = f"{lo} to {hi}" if lo and hi else (f">= {lo}" if lo else f"<= {hi}")
         else:
             rng = ""
-        default = "" if p.default is None else (f"{p.default:g}" if isinstance(p.default, float) else str(p.default))
-        if p.kind is bool:
-            default = "off" if not p.default else "on"
+        default = "" if p.default is None else (f"{p.default:g}" if isinstance(p.default, float) else
+                                                 ("x" if p.metavar == "WxH" else ",").join(map(str, p.default))
+                                                 if isinstance(p.default, tuple) else str(p.default))
+        if p.kind is bool:  # a flag: off unless given (--no-X for a default that is on)
+            default = "off"
         rows.append(f"| `{p.option}` | {default} | {p.unit} | {rng} | {p.help} |")
     return "\n".join(rows) + "\n"
 
@@ -191,7 +201,7 @@ def _check_range(p: Param, v) -> None:
         return
     if p.choices:
         if v not in p.values:
-            raise BTFValueError(f"{p.key} {v!r}; expected one of {', '.join(p.values)}")
+            raise BTFValueError(f"{p.key} {v!r}; expected one of {', '.join(map(str, p.values))}")
         return
     if p.kind in (int, float):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -287,6 +297,7 @@ class ExtrapolationParams:
             raise BTFValueError(f"blend K = {self.blend}; expected an integer >= 1 (or None: copy one texel)")
         if not (math.isfinite(self.blend_bandwidth) and self.blend_bandwidth > 0):
             raise BTFValueError(f"blend bandwidth {self.blend_bandwidth}; expected a finite value > 0")
+        check_ranges(self)
 
 
 # ---- the fit ------------------------------------------------------------------------------------
@@ -343,6 +354,7 @@ class FitOptions:
             raise BTFValueError(f"block = {self.block}; expected >= 1")
         if self.ao_radius_mm is not None and not (self.ao_radius_mm > 0):
             raise BTFValueError(f"AO radius {self.ao_radius_mm} mm; expected > 0")
+        check_ranges(self)
 
 
 # ---- scan preparation ---------------------------------------------------------------------------
@@ -384,3 +396,27 @@ class PrepareOptions:
                                help="register on this rectangle of scan 0 only (the sample, when it lies on a "
                                     "printed board or a lid reflects): pixels, or millimetres when it ends in mm "
                                     "(e.g. 5,5,40,40mm)")
+
+    def validate(self) -> None:
+        """The checks ``btf prepare`` makes before it reads a file, in the library's words."""
+        from .prepare.checks import check_options
+        check_options(dpi=self.dpi, lamp_angle_deg=self.lamp_angle_deg, lamp_azimuth_deg=self.lamp_azimuth_deg,
+                      max_residual_px=self.max_residual_px)
+        check_ranges(self)
+
+
+# ---- scanner capture ----------------------------------------------------------------------------
+
+@dataclass
+class CaptureOptions:
+    """The scan settings of a guided capture (``btf capture``, the panel's Capture), as
+    ``CaptureSession`` takes them."""
+
+    dpi: float = param(1200.0, key="dpi", label="Resolution", minimum=50.0, maximum=4800.0,
+                       help="scan resolution in dots per inch (the method: 1200)")
+    depth: int = param(16, key="depth", label="Bits", choices=((8, "8-bit", "8 bits per sample"),
+                                                              (16, "16-bit", "16 bits per sample")),
+                       help="bits per sample")
+
+    def validate(self) -> None:
+        check_ranges(self)

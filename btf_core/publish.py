@@ -64,6 +64,11 @@ class BTFWriteError(BTFError, OSError):
     """Writing an output failed (a full disk, no permission); nothing of the set was published."""
 
 
+def host() -> str:
+    """This machine's name as temporaries carry it (letters and digits)."""
+    return _HOST
+
+
 def temp_name(path: Path, tag: str = "tmp") -> Path:
     """The temporary name of ``path`` in its folder: ``.<stem>.tmp-<host>-<pid>-<thread><suffix>``.
 

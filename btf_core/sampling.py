@@ -1,6 +1,6 @@
 """Angular samplings: sets of directions on the upper hemisphere.
 
-Convention (see README.md, Conventions, and docs/method.md 4): right-handed frame, x = increasing
+Convention (see docs/conventions.md and docs/method.md 4): right-handed frame, x = increasing
 texel column, y = up in the image (decreasing row), z = surface normal. theta is the polar angle
 from +z, phi = atan2(y, x), both in radians inside the core; files of the Bonn database store
 radians too.

@@ -90,14 +90,19 @@ def scanset_files(folder) -> list:
 
 # ---- steps ---------------------------------------------------------------------------------------
 
-def synth_example(output, material: str = "leather", *, size=(160, 160), sample_size=(48, 48),
-                  sampling: str = "small2", k=(8,), dpi: float = 300.0, seed: int = 0, progress=None,
-                  cancel=None) -> StepResult:
-    """A small synthetic capture (``btf synth``): sample BTF, four scans, ColorChecker, ground truth."""
+def synth(material: str, output, options=None, *, preview: bool = False, progress=None, cancel=None,
+          log=None) -> StepResult:
+    """``btf synth`` on files: a synthetic capture (sample BTF, four scans, ColorChecker, ground truth)
+    of ``material`` (one of ``btf_core.synth.materials.FAMILIES``), published as one set.
+
+    options : a :class:`~btf_core.synth.generate.SynthOptions` (its defaults if None).
+    """
     from .synth.generate import SynthOptions, synthesize
+    from .synth.materials import FAMILIES
+    if material not in FAMILIES:
+        raise BTFValueError(f"material {material!r}; expected one of {', '.join(FAMILIES)}")
     t0 = time.perf_counter()
-    opts = SynthOptions(size=tuple(size), sample_size=tuple(sample_size), sampling=sampling, k=tuple(k),
-                        dpi=dpi, seed=seed, supersample=1, lamp_samples=4)
+    opts = options or SynthOptions()
     opts.validate()
 
     def prog(done, total):
@@ -106,15 +111,25 @@ def synth_example(output, material: str = "leather", *, size=(160, 160), sample_
         if progress is not None:
             progress(done, total)
 
-    synthesize(material, output, opts, progress=prog, log=lambda line: None)  # published as one set
+    synthesize(material, output, opts, preview=preview, progress=prog, log=log or (lambda line: None))
     out = Path(output)
     scans, cc = find_scans(out)
+    (w, h), (sw, sh) = opts.size, opts.sample_size
     return StepResult(outputs={"folder": str(out), "btf": str(out / "sample.btf"), "scans": [str(s) for s in scans],
                                "colorchecker": str(cc), "truth": str(out / "truth.json")},
-                      figures={"material": material, "size_texels": f"{size[0]} x {size[1]}"},
-                      lines=[f"synthetic {material}: {size[0]} x {size[1]} texels, sample {sample_size[0]} x "
-                             f"{sample_size[1]}"],
+                      figures={"material": material, "size_texels": f"{w} x {h}"},
+                      lines=[f"synthetic {material}: {w} x {h} texels, sample {sw} x {sh}"],
                       seconds=time.perf_counter() - t0)
+
+
+def synth_example(output, material: str = "leather", *, size=(160, 160), sample_size=(48, 48),
+                  sampling: str = "small2", k=(8,), dpi: float = 300.0, seed: int = 0, progress=None,
+                  cancel=None) -> StepResult:
+    """A small synthetic capture (:func:`synth` with quick settings): the panel's example and the tests'."""
+    from .synth.generate import SynthOptions
+    opts = SynthOptions(size=tuple(size), sample_size=tuple(sample_size), sampling=sampling, k=tuple(k),
+                        dpi=dpi, seed=seed, supersample=1, lamp_samples=4)
+    return synth(material, output, opts, progress=progress, cancel=cancel)
 
 
 def resolve_scans(scans, colorchecker=None, correction=None, lamp_azimuth_deg=None, lamp_angle_deg=None):
@@ -325,6 +340,192 @@ def fit(btf, output, name: str | None = None, *, sheen: str | None = None, forma
              f"held-out ABRDF RMSE {hold['rmse']:.4g}, log RMSE {hold['log_rmse']:.3f}"]
     return StepResult(outputs={"textureset": rec["json"], "folder": str(output)}, figures=figures, lines=lines,
                       seconds=time.perf_counter() - t0)
+
+
+# ---- evaluation against the ground truth (btf evaluate) -------------------------------------------
+
+def scanset_geometry(btf_path, scans=None) -> dict:
+    """Where the texels of an extrapolated BTF lie in the scans: from ``scans``/scanset.json, else from
+    the record ``<stem>.json`` that ``btf extrapolate`` wrote beside the BTF."""
+    from .errors import BTFFormatError
+    from .extrapolate.engine import side_paths
+    if scans:
+        path = Path(scans) / "scanset.json"
+    else:
+        path = side_paths(btf_path)["record"]
+    from .jsonfile import read_json
+    if not Path(path).is_file():
+        raise BTFFormatError("not found; give --scans PREPARED_DIR (the scan set the BTF was extrapolated from)",
+                             path)
+    rec = read_json(path, what="a scan set record" if scans else "the record of btf extrapolate")
+    if not isinstance(rec, dict):
+        raise BTFFormatError(f"a JSON {type(rec).__name__}; expected an object", path)
+    out = rec if scans else rec.get("scanset", {})
+    if not isinstance(out, dict):
+        raise BTFFormatError(f"scanset: a JSON {type(out).__name__}; expected an object", path)
+    return out
+
+
+def _params_of(btf_path) -> dict:
+    """The extrapolation parameters recorded beside ``btf_path`` (defaults when there is no record)."""
+    from .extrapolate.engine import ExtrapolationParams, side_paths
+    from .jsonfile import read_json
+    path = side_paths(btf_path)["record"]
+    if not path.is_file():
+        return {}
+    rec = read_json(path, what="the record of btf extrapolate")
+    params = rec.get("params", {}) if isinstance(rec, dict) else {}
+    known = ExtrapolationParams.__dataclass_fields__
+    return {k: v for k, v in params.items() if k in known} if isinstance(params, dict) else {}
+
+
+def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: int = 0,
+             paper_baselines: bool = True, render_size=None, progress=None) -> StepResult:
+    """``btf evaluate`` on files: the ABRDF error of an extrapolated BTF against the ground truth of
+    ``btf synth`` data, next to the oracle and the baselines (the sample tiled, a random texel, and
+    with ``paper_baselines`` the paper's method with colour only and surface only).
+
+    scans : the scan set ``file`` was extrapolated from (default: the folder its record names).
+    sample : the sample BTF (default: the truth folder's).
+    render_size : (W, H) to also render the cylinder scene of every method and compare with the truth's.
+    Returns ``data["report"]``, the figures of :func:`btf_core.evaluate.evaluate`.
+    """
+    import numpy as np
+
+    from .evaluate import baseline_maps, evaluate as measure
+    from .files import read
+    from .synth.truth import load_truth
+    t0 = time.perf_counter()
+    t = load_truth(truth)
+    full = read(file)
+    sample_btf = read(sample or Path(truth) / t.record["sample"]["file"])
+    geometry = scanset_geometry(file, scans)
+    u, v = t.target_positions_mm(geometry)
+    if u.shape != (full.height, full.width):
+        raise BTFValueError(f"{file}: {full.width} x {full.height} texels but the scan set has "
+                            f"{u.shape[1]} x {u.shape[0]}; expected the BTF extrapolated from that scan set")
+    methods = {"extrapolated": full, **baseline_maps(sample_btf, full.width, full.height, seed)}
+    scans_dir = scans or geometry.get("folder")
+    if paper_baselines and scans_dir and (Path(scans_dir) / "scanset.json").exists():
+        # the paper's method with colour only (w_s = 0) and surface only (w_c = 0), at FULL's other settings
+        from .extrapolate.engine import ExtrapolationParams, extrapolate as run
+        from .prepare.pipeline import open_scanset
+        params = _params_of(file)
+        with open_scanset(scans_dir) as s:
+            for name, change in (("colour only", {"ws": 0.0}), ("surface only", {"wc": 0.0})):
+                p = ExtrapolationParams(**{**params, **change})
+                if p.ws or p.wc:
+                    methods[name] = run(sample_btf, s, p).index_map.reshape(-1)
+    r = measure(sample_btf, methods, t, u, v, n_texels=texels, seed=seed, progress=progress)
+    if render_size:
+        from .evaluate import rendering_metrics
+        rb = {n: (m if not isinstance(m, np.ndarray) else sample_btf.with_index_map(m, full.width, full.height))
+              for n, m in methods.items()}
+        r["rendering"] = rendering_metrics(rb, t, u, v, full.pitch_mm or sample_btf.pitch_mm, size=render_size)
+    m = r["methods"]["extrapolated"]
+    lines = [f"{r['texels']} texels x {r['pairs']} light-view pairs: log RMSE {m['log_rmse']:.3f} "
+             f"({r['log_ratio_to_oracle']['extrapolated']:.2f} x the oracle's)"]
+    return StepResult(figures={"rmse": m["rmse"], "log_rmse": m["log_rmse"],
+                               "log_ratio_to_oracle": r["log_ratio_to_oracle"]["extrapolated"]},
+                      lines=lines, seconds=time.perf_counter() - t0, data={"report": r})
+
+
+# ---- the reference renderer (btf render) ----------------------------------------------------------
+
+def _read_record(path) -> dict:
+    from .errors import BTFFormatError
+    from .jsonfile import read_json
+    rec = read_json(path, what="a JSON record")
+    if not isinstance(rec, dict):
+        raise BTFFormatError(f"a JSON {type(rec).__name__}; expected an object", path)
+    return rec
+
+
+def _render_scanset(btf_path, truth_dir, scans, size) -> dict | None:
+    """The scan-set record that places a BTF's texels in the truth: ``scans``, else the scan set in the
+    extrapolation record ``<BTF stem>.json``, else ``TRUTH/prepared/scanset.json`` when its size is
+    the BTF's (the layout ``btf demo`` writes); None when there is none."""
+    from .errors import BTFFormatError
+    if scans:
+        path = Path(scans) / "scanset.json"
+        if not path.is_file():
+            raise BTFFormatError("no scanset.json: not a folder written by btf prepare", scans)
+        return _read_record(path)
+    beside = Path(btf_path).with_suffix(".json")
+    if beside.is_file():
+        rec = _read_record(beside)
+        rec = rec.get("scanset") if isinstance(rec, dict) else None
+        if isinstance(rec, dict) and rec.get("size_texels"):
+            return rec
+    prepared = Path(truth_dir) / "prepared" / "scanset.json"
+    if prepared.is_file():
+        rec = _read_record(prepared)
+        if isinstance(rec, dict) and list(rec.get("size_texels") or ()) == list(size):
+            return rec
+    return None
+
+
+def render(output, btf=None, *, truth=None, scans=None, scene=None, scene_options=None, exposure=None,
+           half: bool = False, progress=None) -> StepResult:
+    """``btf render`` on files: a BTF, the ground truth of a ``btf synth`` folder, or both, on the
+    reference cylinder scene; linear EXR at ``output`` (the truth's at ``<stem>_truth.exr`` when both)
+    and an sRGB PNG preview beside each, with one exposure for both.
+
+    scene : a :class:`~btf_core.render.Scene`; None: ``Scene.default_for`` the texture's size with
+        ``scene_options``. scans : the scan set the BTF was extrapolated from (which truth texels it shows).
+    """
+    from .render import Scene, render_btf, render_truth, truth_texel_mapping, write_render
+    t_start = time.perf_counter()
+    if not btf and not truth:
+        raise BTFValueError("render: give a BTF file, --truth DIR, or both")
+    if Path(output).suffix.lower() != ".exr":
+        raise BTFValueError(f"{output}: expected an .exr output (the PNG preview is written beside it)")
+    sample = material = None
+    if btf:
+        from .files import read
+        sample = read(btf)
+        if sample.pitch_mm is None:
+            raise BTFValueError(f"{btf}: no texel pitch (ppmm is 0); rendering needs the texture's size")
+        tex = (sample.width, sample.height, sample.pitch_mm)
+    if truth:
+        from .synth.truth import load_truth
+        material = load_truth(truth)
+        if sample is None:
+            tex = (*material.size, material.pitch_mm)
+    if scene is None:
+        scene = Scene.default_for(tex[0] * tex[2], tex[1] * tex[2], **(scene_options or {}))
+    texture = {"width_texels": tex[0], "height_texels": tex[1], "pitch_mm": tex[2]}
+    out = Path(output)
+    jobs = []
+    if sample is not None:
+        jobs.append(("btf", out))
+    if material is not None:
+        # Before any rendering, so that a scan set that does not fit writes nothing.
+        rec = _render_scanset(btf, truth, scans, tex[:2]) if sample is not None else None
+        mapping, how = truth_texel_mapping(material, tex[0], tex[1], rec)
+        jobs.append(("truth", out.with_name(out.stem + "_truth.exr") if sample is not None else out))
+    lines, outputs = [], {}
+    for i, (kind, path) in enumerate(jobs):
+        t0 = time.perf_counter()
+        part = None if progress is None else (lambda d, t, i=i: progress(i * 1000 + int(1000 * d / max(t, 1)),
+                                                                         1000 * len(jobs)))
+        if kind == "btf":
+            img = render_btf(sample, scene, progress=part)
+            extra = {"source": str(btf), "evaluation": "CompressedBTF.decode_at (bilinear, wrapped; "
+                                                       "barycentric directions, clamped)"}
+        else:
+            img = render_truth(material, scene, texel_to_mm=mapping, width_texels=tex[0], height_texels=tex[1],
+                               pitch_mm=tex[2], progress=part)
+            extra = {"source": str(truth), "evaluation": "ground truth (Material.evaluate)", "truth_texels": how}
+        # One exposure for both images, so their previews compare.
+        _, png, exposure = write_render(img, path, scene, exposure=exposure, texture=texture, extra=extra,
+                                        dtype="half" if half else "float")
+        outputs[kind], outputs[f"{kind}_preview"] = str(path), str(png)
+        lines.append(f"wrote {path} and {png} ({kind}, {scene.width_px} x {scene.height_px}, "
+                     f"{time.perf_counter() - t0:.1f} s, max {float(img.max()):.4g}, preview exposure {exposure:.4g}"
+                     + (f", truth texels: {how}" if kind == "truth" else "") + ")")
+    return StepResult(outputs=outputs, figures={"exposure": exposure}, lines=lines,
+                      seconds=time.perf_counter() - t_start)
 
 
 # ---- scanner capture (btf capture, one scan per call: the panel's buttons) ---------------------------

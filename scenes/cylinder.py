@@ -30,7 +30,7 @@ BTF_SUFFIXES = (".btf", ".btfn", ".ubo", ".bdi")
 
 
 def _size(text):
-    from btf_core.cli import _size as parse  # the same WxH parser and messages as btf render --size
+    from btf_core.cli.args import size as parse  # the same WxH parser and messages as btf render --size
     return parse(text)
 
 
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.context.preferences.filepaths.save_version = 0  # no .blend1 backups of the temporary file
     blend = out / f"{name}.blend"
-    tmp_blend = out / f".{name}.tmp{os.getpid()}.blend"
+    tmp_blend = core("publish").temp_name(blend)  # the tool's temporary name: a dead run's is cleaned up
     # Saved first, so that the maps can be stored relative to the .blend's folder.
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_blend))
     try:

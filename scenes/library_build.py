@@ -1,54 +1,15 @@
-"""The Blender part of ``btf library build``: assets, previews and .blend files for a built library.
+"""The Blender part of ``btf library build``, run from a checkout (``blender_addon/library_script.py``).
 
     blender --background --python scenes/library_build.py -- LIBRARY_DIR [--only SLUG ...] [--pack]
         [--register [--name NAME]] [--report FILE.json]
     python scenes/library_build.py LIBRARY_DIR ...          # with the bpy module
-
-``btf library build`` runs the core part (prepare, extrapolate, fit) and then this script; run alone, it
-(re)builds the assets whose Blender part is due in LIBRARY_DIR/library.json (or those named by --only).
---register adds LIBRARY_DIR to Blender's asset libraries and saves the user preferences. --report
-writes ``{"materials": {slug: {"status", "seconds", "blend" | "error"}}, "registered": bool}``.
 """
 
-import argparse
-import json
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def parse(argv):
-    ap = argparse.ArgumentParser(prog="library_build.py", description=__doc__.split("\n\n")[0])
-    ap.add_argument("library", help="the library folder (with library.json)")
-    ap.add_argument("--only", nargs="*", default=None, help="these materials (slugs) only")
-    ap.add_argument("--pack", action="store_true", default=None, help="pack the images into the .blend files")
-    ap.add_argument("--register", action="store_true", help="register the folder as an asset library (saved)")
-    ap.add_argument("--name", default=None, help="the asset library's name (default: the folder's name)")
-    ap.add_argument("--report", default=None, help="write the results to this JSON file")
-    return ap.parse_args(argv)
-
-
-def main(argv) -> int:
-    a = parse(argv)
-    sys.path.insert(0, str(ROOT))
-    from blender_addon import library
-    results = library.build_assets(a.library, a.only, pack=a.pack, log=lambda line: print(line, file=sys.stderr))
-    registered = False
-    if a.register:
-        library.register_library(a.library, a.name, save=True)
-        registered = True
-    for slug, r in results.items():
-        print(f"{slug}: {r['status']} in {r['seconds']:.1f} s" + (f" ({r['error']})" if "error" in r else ""))
-    if a.report:
-        tmp = Path(a.report).with_name(f".{Path(a.report).name}.tmp")
-        tmp.write_text(json.dumps({"materials": results, "registered": registered}, indent=1))
-        tmp.replace(a.report)
-    return 1 if any(r["status"] != "built" for r in results.values()) else 0
-
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from blender_addon.library_script import run  # noqa: E402
 
 if __name__ == "__main__":
-    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-    code = main(argv)
-    if code:
-        sys.exit(code)
+    run()

@@ -29,6 +29,7 @@ from btf_core.capture.session import (STEPS, CaptureSession, read_capture, remov
                                       write_manifest_for_files)
 from btf_core.cli import main
 from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
+from btf_core.publish import host as temp_host, temp_name
 
 DATA = Path(__file__).parent / "data" / "sane"
 ROOT = Path(__file__).resolve().parents[1]
@@ -656,14 +657,17 @@ def test_write_scan_cancelled_removes_its_temporary(tmp_path):
         with pytest.raises(BTFCancelled, match="writing cancelled; the file was not written"):
             acquire.write_scan(tmp_path / "s.tif", a, 300.0, cancel=cancel_at(n))
         assert list(tmp_path.iterdir()) == []
-    assert polls[-1] == [f".s.tmp{os.getpid()}.tif"]  # the last poll: the pixels are in the temporary
+    assert polls[-1] == [temp_name(tmp_path / "s.tif").name]  # the last poll: the pixels are in the temporary
     assert acquire.write_scan(tmp_path / "s.tif", a, 300.0, cancel=lambda: False).is_file()
 
 
 def test_remove_stale_temporaries_only_ours_only_of_dead_processes(tmp_path):
     dead = subprocess.Popen(["true"])
     dead.wait()
+    host = temp_host()
     names = {f".scan_0.tmp{dead.pid}.tif": False, f".colorchecker.tmp{dead.pid}.tif": False,
+             f".scan_270.tmp-{host}-{dead.pid}-123.tif": False, f".capture.tmp-{host}-{dead.pid}-5.json": False,
+             f".scan_90.tmp-{host}-{os.getpid()}-1.tif": True, f".scan_0.tmp-otherhost-{dead.pid}-1.tif": True,
              f".capture.tmp{dead.pid}.77.json": False, f".scan_90.tmp{os.getpid()}.tif": True,
              f".scan_0.tmp{dead.pid}.json": True, f".other.tmp{dead.pid}.tif": True, "scan_0.tif": True,
              f"scan_0.tmp{dead.pid}.tif": True}

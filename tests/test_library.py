@@ -277,7 +277,7 @@ extrapolated = "gone.btf"
 
 def test_cli_needs_a_blender_only_when_there_is_work(tmp_path, monkeypatch, capsys):
     from btf_core.cli import main
-    from btf_core.library_cli import blender_command
+    from btf_core.cli.library import blender_command
     monkeypatch.delenv("BTF_BLENDER", raising=False)
     monkeypatch.setenv("PATH", str(tmp_path))  # no blender on PATH
     with pytest.raises(L.BTFValueError, match="no Blender found"):
@@ -292,9 +292,11 @@ def test_cli_needs_a_blender_only_when_there_is_work(tmp_path, monkeypatch, caps
     fake = tmp_path / "python3"
     fake.write_text("#!/bin/sh\n")
     fake.chmod(0o755)
-    assert blender_command(str(fake), ["LIB"])[1:] == [str(L.Path(__file__).resolve().parents[1] / "scenes" /
-                                                            "library_build.py"), "LIB"]
+    cmd = blender_command(str(fake), ["LIB"])
+    # the add-on's script, found where this tool is installed (here: the checkout)
+    root = str(L.Path(__file__).resolve().parents[1])
+    assert cmd[1] == "-c" and repr(root) in cmd[2] and "blender_addon.library_script" in cmd[2] and cmd[3:] == ["LIB"]
     blender = tmp_path / "blender"
     shutil.copy(fake, blender)
     cmd = blender_command(str(blender), ["LIB"])
-    assert cmd[:2] == [str(blender), "--background"] and cmd[-2:] == ["--", "LIB"]
+    assert cmd[:2] == [str(blender), "--background"] and "--python-expr" in cmd and cmd[-2:] == ["--", "LIB"]

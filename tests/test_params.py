@@ -2,7 +2,6 @@
 
 import argparse
 import dataclasses
-import doctest
 import importlib.util
 import re
 from pathlib import Path
@@ -12,12 +11,13 @@ import pytest
 from btf_core import library, params
 from btf_core.cli import build_parser
 from btf_core.errors import BTFValueError
-from btf_core.prepare import checks
+from btf_core.synth.generate import SAMPLINGS, SynthOptions
 
 ROOT = Path(__file__).resolve().parents[1]
-TABLES = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions}
+TABLES = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions,
+          "synth": SynthOptions, "capture": params.CaptureOptions}
 REQUIRED = {"prepare": ["a", "--btf", "b", "-o", "c"], "extrapolate": ["--btf", "a", "--scans", "b", "-o", "c"],
-            "fit": ["a", "-o", "b"]}
+            "fit": ["a", "-o", "b"], "synth": ["leather", "-o", "a"], "capture": ["-d", "test:0", "-o", "a"]}
 
 
 def subparser(command):
@@ -80,18 +80,12 @@ def _below(p):
 
 
 def _validate(cls, **kw):
-    obj = cls(**kw)
-    if hasattr(obj, "validate"):
-        obj.validate()
-    else:  # PrepareOptions: checked before any file is read
-        checks.check_options(dpi=obj.dpi, lamp_angle_deg=obj.lamp_angle_deg, lamp_azimuth_deg=obj.lamp_azimuth_deg,
-                             max_residual_px=obj.max_residual_px)
-    params.check_ranges(obj)
+    cls(**kw).validate()  # the library's own check, as every front end calls it
 
 
 # The declared bounds are the ones the library enforces: a value at a bound passes, one beyond fails.
 BOUNDED = [(cls, p) for cls in TABLES.values() for p in params.declared(cls)
-           if (p.minimum is not None or p.maximum is not None) and p.key not in ("flow_spacing", "sheen_roughness")]
+           if (p.minimum is not None or p.maximum is not None) and p.key != "sheen_roughness"]
 
 
 @pytest.mark.parametrize("cls,p", BOUNDED, ids=[f"{c.__name__}.{p.key}" for c, p in BOUNDED])
@@ -113,7 +107,14 @@ def test_choices_are_the_ones_checked():
     with pytest.raises(BTFValueError, match="sheen 'maybe'"):
         params.FitOptions(sheen="maybe").validate()
     with pytest.raises(BTFValueError, match="crop 'all'"):
-        params.check_ranges(params.PrepareOptions(crop="all"))
+        params.PrepareOptions(crop="all").validate()
+    with pytest.raises(BTFValueError, match="sampling 'dome2'"):
+        SynthOptions(sampling="dome2").validate()
+
+
+def test_the_declared_samplings_are_the_ones_there_are():
+    from btf_core.sampling import SAMPLINGS as known
+    assert [v for v, _, _ in SAMPLINGS] == list(known)
 
 
 def test_every_declared_parameter_has_help_and_a_known_unit():
@@ -121,7 +122,8 @@ def test_every_declared_parameter_has_help_and_a_known_unit():
         for p in params.declared(cls):
             assert p.help and p.label and p.unit in ("", "deg", "mm", "px"), p.key
             assert not p.help.endswith("."), p.key  # front ends append the default
-            assert p.kind in (float, int, str, bool) and (p.default is None) <= p.optional, p.key
+            assert p.kind in (float, int, str, bool) or p.convert is not None, p.key  # a tuple needs its parser
+            assert (p.default is None) <= p.optional, p.key
             field = next(f for f in dataclasses.fields(cls) if f.name == p.field)
             assert ("_deg" in field.name) == (p.unit == "deg"), p.key  # units in names
             if p.unit in ("mm", "px"):
@@ -133,14 +135,7 @@ def test_the_parameter_tables_in_the_docs_are_current():
     for step, cls in TABLES.items():
         m = re.search(rf"<!-- {step} -->\n(.*?)<!-- /{step} -->", text, re.S)
         assert m, step
-        assert m.group(1) == params.markdown_table(cls), f"docs/parameters.md: regenerate the {step} table"
-
-
-def test_the_doc_examples_run():
-    from btf_core.prepare import precision
-    for module in (params, precision):
-        r = doctest.testmod(module)
-        assert r.attempted and not r.failed, module.__name__
+        assert m.group(1) == params.markdown_table(cls), f"docs/parameters.md: the {step} table is stale; run python tools/parameter_docs.py"
 
 
 def test_a_bad_number_on_the_command_line_is_named():

@@ -136,7 +136,7 @@ def test_fibre_is_not_a_printed_carrier(tmp_path, monkeypatch):
     synthesize("fibre", tmp_path / "synth", SynthOptions(**OPTS, warp=True, seed=0), log=lambda *a: None)
     images = [read_scan_tiff(tmp_path / "synth" / n)[0] for n in SCAN_NAMES]
     assert all(reg_mod.detect_fiducial(im) is None for im in images)
-    monkeypatch.setattr(reg_mod, "_FIDUCIAL_MIN_AXIALITY", 0.0)
+    monkeypatch.setattr(reg_mod.fiducial, "_FIDUCIAL_MIN_AXIALITY", 0.0)  # read in fiducial.py
     assert any(reg_mod.detect_fiducial(im) is not None for im in images)
 
 

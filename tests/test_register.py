@@ -386,7 +386,7 @@ def test_flow_recovers_a_large_warp_coarse_to_fine(monkeypatch):
     assert np.sqrt(np.mean((tx ** 2 + ty ** 2)[inner])) > 6.0
     err, info = rms_error()
     assert len(info["flow_level_factors"]) == 3
-    monkeypatch.setattr(reg_mod, "_FLOW_BASIN_PX", float("inf"))  # one level only
+    monkeypatch.setattr(reg_mod.flow, "_FLOW_BASIN_PX", float("inf"))  # one level only (read in flow.py)
     err_one, info_one = rms_error()
     assert len(info_one["flow_level_factors"]) == 1
     # measured 0.19 px, one level 0.49 px

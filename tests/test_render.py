@@ -13,7 +13,8 @@ from btf_core.errors import BTFError, BTFValueError
 from btf_core.files import write
 from btf_core.imageio import read_image
 from btf_core.model import CompressedBTF, Factor
-from btf_core.render import (Scene, add_parser, cmd_render, coverage, grid_texel_to_mm, preview_exposure,
+from btf_core.cli.render import add_parsers, cmd_render
+from btf_core.render import (Scene, coverage, grid_texel_to_mm, preview_exposure,
                              render_btf, render_function, render_truth, truth_texel_mapping, write_render)
 from btf_core.sampling import dome1, small_sampling
 
@@ -305,7 +306,7 @@ def test_render_truth_of_the_capture(capture):
 def _parser():
     p = argparse.ArgumentParser(prog="btf")
     sub = p.add_subparsers(dest="command", required=True)
-    add_parser(sub)
+    add_parsers(sub)
     return p
 
 

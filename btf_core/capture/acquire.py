@@ -589,7 +589,10 @@ def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = No
     if a.ndim != 3 or a.dtype not in kinds:
         raise BTFValueError(f"write_scan {path}: array {a.dtype} {a.shape}; expected (H, W, C) uint16 or uint8")
     h, w, c = a.shape
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    from ..publish import fsync_file, temp_name
+    # The tool's temporary name (a dead run's is cleaned up by the next publish in the folder); written
+    # by hand rather than in publish.atomic_file, so that a cancel is honoured between the chunks.
+    tmp = temp_name(path)
 
     def check_cancel():
         if cancel is not None and cancel():
@@ -628,8 +631,7 @@ def write_scan(path, image: np.ndarray, dpi: float, attributes: dict | None = No
         if not ok:
             raise OSError(f"{path}: writing failed ({msg or 'no reason given'})")
         check_cancel()  # the fsync is the slow part of a large scan; a stop asked before it is honoured
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        fsync_file(tmp)
         os.replace(tmp, path)
     except BaseException:
         if out is not None:  # an open file would keep its blocks (Windows: refuse the unlink)

@@ -43,7 +43,6 @@ Examples
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import datetime as _dt
 import json
@@ -57,12 +56,14 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..filenames import CAPTURE_MANIFEST, COLORCHECKER as COLORCHECKER_FILE, SCANS as SYNTH_SCANS
+from ..publish import host as temp_host
 from ..errors import BTFCancelled, BTFFormatError, BTFValueError
 from . import acquire
 from .acquire import Configuration, Scanner, ScanSettings
 from .errors import CaptureError, ScannerError
 
-MANIFEST = "capture.json"
+MANIFEST = CAPTURE_MANIFEST
 FORMAT = "btf-capture"
 VERSION = 1
 
@@ -93,18 +94,18 @@ _TURN = ("Lift the lid, turn the sample 90 degrees clockwise as seen from above 
          "close the lid gently.")
 
 STEPS: tuple[Step, ...] = (
-    Step("scan_000", "scan_0.tif", "sample", 0, "Sample, 0 degrees",
+    Step("scan_000", SYNTH_SCANS[0], "sample", 0, "Sample, 0 degrees",
          "Put the sample face down on the glass, in the middle of the scan area, flat, with nothing else on the "
          "glass. Mark one edge of the sample on its back (e.g. with tape) and put that edge towards the back of "
          "the scanner (the lid's hinge). Close the lid gently; do not move the scanner until all four scans are "
          "done."),
-    Step("scan_090", "scan_90.tif", "sample", 90, "Sample, turned 90 degrees",
+    Step("scan_090", SYNTH_SCANS[1], "sample", 90, "Sample, turned 90 degrees",
          _TURN.format(prev="the back", next="the right")),
-    Step("scan_180", "scan_180.tif", "sample", 180, "Sample, turned 180 degrees",
+    Step("scan_180", SYNTH_SCANS[2], "sample", 180, "Sample, turned 180 degrees",
          _TURN.format(prev="the right", next="the front")),
-    Step("scan_270", "scan_270.tif", "sample", 270, "Sample, turned 270 degrees",
+    Step("scan_270", SYNTH_SCANS[3], "sample", 270, "Sample, turned 270 degrees",
          _TURN.format(prev="the front", next="the left")),
-    Step("colorchecker", "colorchecker.tif", "colorchecker", None, "ColorChecker grey row",
+    Step("colorchecker", COLORCHECKER_FILE, "colorchecker", None, "ColorChecker grey row",
          "Take the sample off. Put the X-Rite ColorChecker face down with its bottom row of six grey patches "
          "(White, N8, N6.5, N5, N3.5, Black) inside the scan area and in one straight row; cover the other "
          "rows with plain white card, so that only the grey row is seen. Close the lid gently."),
@@ -123,26 +124,22 @@ def _now() -> str:
 
 
 def write_json_atomic(path, data: dict) -> Path:
-    """Write JSON under a temporary name beside ``path``, flush it to disk, rename it to ``path``."""
+    """Write JSON under a temporary name beside ``path``, flush it to disk, rename it to ``path``
+    (:func:`btf_core.publish.atomic_file`)."""
+    from ..publish import atomic_file
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.{threading.get_ident()}{path.suffix}")
-    try:
+    with atomic_file(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=2, default=str)
             f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
     return path
 
 
 #: What a killed run (SIGKILL, a power cut) can leave: acquire.write_scan's ``.<stem>.tmp<pid><suffix>``
 #: and write_json_atomic's ``.<stem>.tmp<pid>.<thread><suffix>``.
-_TEMPORARY = re.compile(r"^\.(?P<stem>[^/]+?)\.tmp(?P<pid>\d+)(?:\.\d+)?(?P<suffix>\.[A-Za-z]+)$")
+#: the temporaries of the files this module writes: publish.temp_name's form, and the earlier versions'
+_TEMPORARY = re.compile(r"^\.(?P<stem>[^/]+?)\.tmp(?:-(?P<host>[A-Za-z0-9]+)-)?(?P<pid>\d+)(?:[-.]\d+)?"
+                        r"(?P<suffix>\.[A-Za-z]+)$")
 
 
 def _process_alive(pid: int) -> bool:
@@ -175,6 +172,8 @@ def remove_stale_temporaries(folder) -> list[str]:
     for name in names:
         m = _TEMPORARY.match(name)
         if m is None or (m["stem"], m["suffix"]) not in ours or _process_alive(int(m["pid"])):
+            continue
+        if m["host"] is not None and m["host"] != temp_host():  # another machine's run on a shared folder
             continue
         try:
             os.unlink(Path(folder) / name)

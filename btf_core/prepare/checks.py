@@ -469,7 +469,7 @@ def check_against_sample(sample, scan, dpi: float, pitch_mm: float, lamp_azimuth
     Refuses a dpi under which the sample is not found while it is at another one, and a colour
     that no window of the scan comes close to; warns in the grey zone. Returns (warnings, figures).
     """
-    from .pipeline import material_mask
+    from .masks import material_mask
     from .resample import resample_to_pitch
     img, light, view = lamp_image(sample, lamp_azimuth_deg, lamp_angle_deg)
     scan = np.asarray(scan, np.float32)[..., :3]

@@ -357,7 +357,7 @@ def _remove_lamp_displacement(lin, regs, sides, band, lamp_azimuth_deg, allow_mi
     """The side scans registered on the outline's band too, and their matrices corrected by the
     fitted lamp displacement where it is significant (measured at 300 dpi: a fibre's scans from
     0.28, 0.44 and 0.34 texel off to 0.07, 0.16 and 0.18)."""
-    from .pipeline import lamp_azimuth_in_reference
+    from .masks import lamp_azimuth_in_reference
     ref = lin[0]
     outl = dict(zip(sides, map_threads(lambda i: _unchecked(ref, lin[i], {}, i, mask=band, allow_mirror=allow_mirror,
                                                             cancel=cancel, **kw), sides, threads=threads)))

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import filenames
 from ..errors import BTFFormatError, BTFValueError
 from ..imageio import dpi_from_attributes
 
@@ -17,11 +18,10 @@ ACCEPTED_FORMATS = {"uint8", "uint16", "half", "float"}
 #: A scan whose brightest pixel is darker than this (of full scale) shows nothing: all black.
 BLANK_MAX = 1.0 / 1024
 
-#: the scan file names that ``btf synth`` writes, in the order taken
-SYNTH_SCANS = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
+#: the scan file names that ``btf synth`` and ``btf capture`` write (btf_core.filenames)
+SYNTH_SCANS = filenames.SCANS
 SCAN_SUFFIXES = (".tif", ".tiff", ".png", ".exr")
-#: the capture manifest that ``btf capture`` writes (btf_core.capture); optional here
-CAPTURE_MANIFEST = "capture.json"
+CAPTURE_MANIFEST = filenames.CAPTURE_MANIFEST
 
 
 def _angle_of(name: str):

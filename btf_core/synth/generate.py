@@ -19,43 +19,73 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import colour
+from .. import argtypes, colour, filenames
 from ..build import build_compressed
 from ..errors import BTFValueError
 from ..io_bonn import write_btf
+from ..params import check_ranges, param
 from ..sampling import sampling_by_name
 from . import materials as mat
 from . import scanner as scn
 
-SCAN_NAMES = ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif")
+SCAN_NAMES = filenames.SCANS
 TRUTH_VERSION = 1
+
+
+SAMPLINGS = (("dome1", "Dome I", "the Bonn Dome I sampling of UBO2014: 151 directions up to 75 degrees"),
+             *((f"small{i}", f"Small {i}", f"a small sampling of the same extent, for tests (level {i})")
+               for i in range(3)))
+CROPS = (("tight", "Tight", "the six grey patches only, touching the border"),
+         ("card", "Card", "the grey-row card"), ("chart", "Chart", "a whole 4x6 ColorChecker"))
 
 
 @dataclass
 class SynthOptions:
-    """Parameters of a synthetic capture (units in the names)."""
+    """Parameters of a synthetic capture (units in the names); each declared once for ``btf synth``
+    and the docs (:mod:`btf_core.params`)."""
 
-    size: tuple[int, int] = (512, 512)  # whole sample, texels at the BTF pitch
-    sample_size: tuple[int, int] = (128, 128)  # the measured patch, texels
-    sample_pos: tuple[int, int] | None = None  # top-left texel of the patch; None: centred
-    pitch_mm: float = 0.1  # BTF texel pitch (the Bonn database's is about 0.1 mm)
-    sampling: str = "dome1"
-    k: tuple[int, ...] = (32, 16, 16)  # components per channel (Y', U/Y, V/Y)
+    size: tuple[int, int] = param((512, 512), key="size", label="Size", metavar="WxH", convert=argtypes.size,
+                                  help="whole sample in BTF texels")
+    sample_size: tuple[int, int] = param((128, 128), key="sample_size", label="Sample size", metavar="WxH",
+                                         convert=argtypes.size, help="measured patch in texels")
+    sample_pos: tuple[int, int] | None = param(None, key="sample_pos", label="Sample position", metavar="X,Y",
+                                               convert=argtypes.origin,
+                                               help="top-left texel of the patch (default: centred)")
+    pitch_mm: float = param(0.1, key="pitch", label="Pitch", unit="mm", metavar="PITCH",
+                            help="BTF texel pitch (the Bonn database's is about 0.1 mm)")
+    sampling: str = param("dome1", key="sampling", label="Sampling", choices=SAMPLINGS,
+                          help="angular sampling of the sample BTF")
+    k: tuple[int, ...] = param((32, 16, 16), key="k", label="Components", metavar="K[,K,K]", convert=argtypes.ks,
+                               help="SVD components per channel (Y', U/Y, V/Y)")
     # YUV: linear, so SVD truncation errors stay linear. Model 11 (log luminance, as UBO2014) turns
     # the truncation error of true-black shadows (log(1e-5)) into overshoots of 10-1000x on decoding.
-    colour_model: int = colour.YUV
-    dpi: float = 600.0
-    lamp_angle_deg: float = 30.0
-    supersample: int = 2
-    lamp_samples: int = 8
-    warp: bool = False
-    fiducial: bool = False
-    fill: bool = False  # the material fills the scans: no lid visible (scanner.scan's ``fill``)
-    noise: bool = True
-    seed: int = 0
-    colorchecker_crop: str = "card"  # framing of colorchecker.tif: tight, card or chart
-    relief_slope_deg: float = 0.0  # low-frequency wrinkles this steep (materials' relief_slope_deg); 0: flat
-    axis_scale: float = 0.003  # the scanner's carriage axis has 1 + this many pixels per mm as its CCD axis
+    colour_model: int = param(colour.YUV, key="colour_model", label="Colour model", metavar="COLOUR_MODEL",
+                              help="Bonn colour model of sample.btf: 1 YUV, 0 RGB, 11 Ylog-U/Y-V/Y as UBO2014")
+    dpi: float = param(600.0, key="dpi", label="Resolution", minimum=1.0, help="scan resolution, dpi")
+    lamp_angle_deg: float = param(30.0, key="lamp_angle", label="Lamp angle", unit="deg", minimum=0.0,
+                                  maximum=89.9, help="scanner lamp angle from the normal")
+    supersample: int = param(2, key="supersample", label="Supersampling", minimum=1,
+                             help="scan anti-aliasing samples per axis")
+    lamp_samples: int = param(8, key="lamp_samples", label="Lamp samples", minimum=1,
+                              help="directional samples along the line lamp")
+    warp: bool = param(False, key="warp", label="Warp", help="add a smooth non-rigid warp to each scan")
+    fiducial: bool = param(False, key="fiducial", label="Carrier",
+                           help="put the sample on a printed fiducial carrier")
+    fill: bool = param(False, key="fill", label="Fill",  # no lid visible (scanner.scan's ``fill``)
+                       help="the material fills the scans (the scan area lies inside the sample, no lid visible)")
+    noise: bool = param(True, key="noise", label="Noise", flag="--no-noise", help="noise-free scans")
+    seed: int = param(0, key="seed", label="Seed", help="seed of the material and the scanner")
+    colorchecker_crop: str = param("card", key="colorchecker_crop", label="ColorChecker framing", choices=CROPS,
+                                   help="framing of colorchecker.tif")
+    relief_slope_deg: float = param(0.0, key="relief", label="Relief", unit="deg", minimum=0.0,
+                                    maximum=mat.RELIEF_MAX_DEG, metavar="DEG",
+                                    help="low-frequency wrinkles whose steepest slope is DEG degrees (about 40 "
+                                         "for a hide lying unevenly), on top of the material's mesostructure; "
+                                         "0: flat")
+    axis_scale: float = param(0.003, key="axis_scale", label="Axis scale", minimum=-0.1, maximum=0.1,
+                              metavar="FRACTION",
+                              help="the scanner's carriage axis samples 1 + FRACTION times as many pixels per "
+                                   "mm as its CCD axis")
     material_overrides: dict = field(default_factory=dict)
 
     def validate(self):
@@ -79,6 +109,7 @@ class SynthOptions:
         if self.fill and self.fiducial:
             raise BTFValueError("fill and fiducial together; expected one of them (a scan inside the sample "
                                 "cannot show the carrier around it)")
+        check_ranges(self)
 
     def sample_origin(self) -> tuple[int, int]:
         if self.sample_pos is not None:
@@ -170,7 +201,7 @@ def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progr
         scn.write_scan_tiff(out / name, res)
         scans.append({"file": name, "rotation_deg_clockwise": 90 * r, **res.to_json()})
     cc = scn.colorchecker_scan(model, seed=o.seed, crop=o.colorchecker_crop)
-    scn.write_scan_tiff(out / "colorchecker.tif", cc)
+    scn.write_scan_tiff(out / filenames.COLORCHECKER, cc)
     t_scan = time.perf_counter() - t0
     log(f"scans: 4 x {'x'.join(map(str, scans[0]['image_size']))} at {o.dpi:g} dpi + colorchecker.tif ({t_scan:.1f} s)")
 
@@ -188,7 +219,7 @@ def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progr
                                                      "seeded random subset of up to 256 sample texels"},
         "scanner": model.to_json(),
         "scans": scans,
-        "colorchecker": {"file": "colorchecker.tif", **cc.to_json()},
+        "colorchecker": {"file": filenames.COLORCHECKER, **cc.to_json()},
         "timing_s": {"sample": round(t_btf, 2), "scans": round(t_scan, 2)},
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=1))

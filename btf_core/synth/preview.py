@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import filenames
 from ..colour import linear_to_srgb
 from ..files import read
 from ..imageio import read_image, write_image
@@ -49,7 +50,7 @@ def contact_sheet(folder, output) -> Path:
         top.append(linear_to_srgb(img / max(np.percentile(img, 99.5), 1e-6) * 0.9))
     top.append(np.full((TILE, TILE, 3), 0.15, np.float32))
     bottom = []
-    for name in ("scan_0.tif", "scan_90.tif", "scan_180.tif", "scan_270.tif", "colorchecker.tif"):
+    for name in (*filenames.SCANS, filenames.COLORCHECKER):
         img, _ = read_image(folder / name)
         bottom.append(img[..., :3])  # raw scanner values are already display-like (gamma encoded)
     rows = [np.concatenate([_fit(t) for t in row], axis=1) for row in (top, bottom)]

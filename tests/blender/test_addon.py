@@ -378,6 +378,9 @@ def test_panel_and_preferences_take_the_declared_parameters(addon):
         table = params.by_key(tables[step])
         for key in keys:
             check(rna, table[key])
+    # the capture's resolution, under the panel's own name
+    dpi = params.by_key(params.CaptureOptions)["dpi"]
+    assert rna["capture_dpi"].default == dpi.default and rna["capture_dpi"].hard_max == dpi.maximum
     pref_rna = prefs.BTFPreferences.bl_rna.properties
     for key in props.PARAMETERS:
         check(pref_rna, params.by_key(params.ExtrapolationParams)[key])

@@ -16,6 +16,7 @@ from btf_core import library as L
 from btf_core import workflow
 from btf_core.cli import main as btf
 
+ROOT = Path(__file__).resolve().parents[2]
 QUICK_FIT = {"pairs": 96, "holdout": 48, "iterations": 4}
 NAMES = ("Raw leather", "Prepared leather", "Extrapolated leather")
 
@@ -219,3 +220,40 @@ def test_pack_redoes_only_the_blender_part_with_packed_images(built):
     assert {r["name"]: (lib / r["textureset"]).stat().st_mtime_ns for r in m} == ts_before  # no refit
     bpy.ops.wm.open_mainfile(filepath=str(blends(lib)[NAMES[2]]))
     assert len(bpy.data.images) >= 4 and all(im.packed_file is not None for im in bpy.data.images)
+
+
+def test_an_installed_tool_builds_a_library(tmp_path):
+    """The wheel in a fresh environment (not the checkout): its btf builds a one-material library,
+    the Blender half included. The environment reuses this one's installed dependencies (bpy,
+    numpy, ...) through a .pth line, which does not run the checkout's editable-install hook."""
+    import site
+    import subprocess
+    import sysconfig
+    import venv
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
+                    str(wheels), str(ROOT)], check=True, capture_output=True)
+    wheel = next(wheels.glob("btf_extrapolation-*.whl"))
+    env = tmp_path / "env"
+    venv.create(env, with_pip=True)
+    py = env / "bin" / "python"
+    dest = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               check=True, capture_output=True, text=True).stdout.strip())
+    (dest / "deps.pth").write_text("\n".join(site.getsitepackages() + [sysconfig.get_paths()["purelib"]]) + "\n")
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)], check=True,
+                   capture_output=True)
+    where = subprocess.run([str(py), "-c", "import btf_core, blender_addon.library_script as s; "
+                                           "print(btf_core.__file__); print(s.__file__)"],
+                           check=True, capture_output=True, text=True, cwd=tmp_path).stdout.split()
+    assert all(Path(w).is_relative_to(dest) for w in where), where  # the wheel's, not the checkout's
+    r = workflow.synth_example(tmp_path / "capture", size=(96, 96), sample_size=(32, 32))
+    cat = tmp_path / "CATALOG.toml"
+    cat.write_text(f'[[material]]\nname = "Installed leather"\nbtf = "{r.outputs["btf"]}"\n'
+                   f'scans = "{r.outputs["folder"]}"\n[material.extrapolate]\nR = 0\n'
+                   f"[material.fit]\n{toml_table(QUICK_FIT)}\n")
+    p = subprocess.run([str(env / "bin" / "btf"), "library", "build", str(cat), "-o", str(tmp_path / "lib"),
+                        "--blender", str(py)], capture_output=True, text=True, cwd=tmp_path, timeout=900)
+    assert p.returncode == 0, p.stdout + p.stderr
+    m = L.read_manifest(tmp_path / "lib")
+    rec = m["materials"]["installed-leather"]
+    assert (tmp_path / "lib" / rec["blend"]).is_file() and (tmp_path / "lib" / rec["textureset"]).is_file()

@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 
+from .. import params
 from ..errors import BTFCancelled
 
 
@@ -32,9 +33,9 @@ def _option(text: str) -> tuple[str, str]:
 # ---- btf scanners -----------------------------------------------------------------------------
 
 def cmd_scanners(args) -> int:
-    from .devices import list_scanners
+    from ..capture.devices import list_scanners
     if args.options:
-        from .acquire import Scanner
+        from ..capture.acquire import Scanner
         with Scanner(args.options) as sc:
             opts = sc.options()
         if args.json:
@@ -147,7 +148,7 @@ def _scan_in_worker(session, step, stream, interrupt: _Interrupt) -> object:
 
 
 def cmd_capture(args) -> int:
-    from .session import CaptureSession
+    from ..capture.session import CaptureSession
     out = sys.stdout
     with _Interrupt() as interrupt:
         options = dict(args.option or [])
@@ -229,7 +230,7 @@ def _capture_steps(args, session, interrupt: _Interrupt, out) -> int:
     return 1
 
 
-def add_parser(sub):
+def add_parsers(sub):
     """Add ``btf scanners`` and ``btf capture`` to an argparse subparsers object ``sub``."""
     s = sub.add_parser("scanners", help="list the scanners SANE sees, and USB scanners it has no backend for",
                        description="List the scanners SANE sees (use the name with btf capture -d), and, through "
@@ -254,8 +255,7 @@ def add_parser(sub):
                                    "message names the scan to repeat), 130 when interrupted.")
     s.add_argument("-d", "--device", required=True, help="SANE device name (btf scanners lists them), e.g. test:0")
     s.add_argument("-o", "--output", required=True, metavar="CAPTURE_DIR", help="capture folder")
-    s.add_argument("--dpi", type=float, default=1200.0, help="resolution in dots per inch (default 1200)")
-    s.add_argument("--depth", type=int, default=16, choices=(8, 16), help="bits per sample (default 16)")
+    params.add_arguments(s, params.CaptureOptions)
     s.add_argument("--area", type=_area, default=None, metavar="L,T,W,H",
                    help="scan area on the bed in mm: left, top, width, height (default: the whole bed)")
     s.add_argument("--option", type=_option, action="append", metavar="NAME=VALUE",

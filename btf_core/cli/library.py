@@ -1,8 +1,10 @@
 """``btf library build CATALOG.toml -o LIBRARY_DIR [--pack] [--register] [--blender PATH]``.
 
 The core part (prepare, extrapolate, fit) runs in this process; the Blender part (materials, asset
-marks, previews, .blend files) runs in a subprocess, ``scenes/library_build.py``, under the Blender
-named by ``--blender``: a ``blender`` binary (run ``--background``) or a Python with the ``bpy`` module.
+marks, previews, .blend files) runs in a subprocess, ``blender_addon.library_script``, under the
+Blender named by ``--blender``: a ``blender`` binary (run ``--background``) or a Python with the
+``bpy`` module. The script is found where this tool is installed (the wheel ships ``blender_addon``
+beside ``btf_core``; a checkout has both at its top), so an installed tool builds libraries too.
 """
 
 from __future__ import annotations
@@ -17,13 +19,27 @@ import tempfile
 import time
 from pathlib import Path
 
-from .errors import BTFError, BTFValueError
+from ..errors import BTFError, BTFValueError
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scenes" / "library_build.py"
+SCRIPT_MODULE = "blender_addon.library_script"
+
+
+def addon_root() -> Path | None:
+    """The folder that holds the ``blender_addon`` package of this installation (found without
+    importing it: it needs ``bpy``), or None."""
+    import importlib.util
+    try:
+        spec = importlib.util.find_spec("blender_addon")
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.origin:
+        return Path(spec.origin).resolve().parents[1]
+    beside = Path(__file__).resolve().parents[2]  # a checkout run without installing the add-on package
+    return beside if (beside / "blender_addon" / "library_script.py").is_file() else None
 
 
 def blender_command(blender: str | None, args: list, *, factory: bool = True) -> list:
-    """The command line that runs ``scenes/library_build.py ARGS`` under ``blender``.
+    """The command line that runs ``blender_addon.library_script ARGS`` under ``blender``.
 
     blender : a Blender binary or a Python with ``bpy``; None: ``$BTF_BLENDER``, else ``blender`` on PATH.
     factory : start Blender with factory settings (user add-ons off); off when the user preferences
@@ -36,16 +52,21 @@ def blender_command(blender: str | None, args: list, *, factory: bool = True) ->
     found = shutil.which(exe) or (exe if Path(exe).is_file() else None)
     if not found:
         raise BTFValueError(f"--blender {exe}: no such program; expected a blender binary or a Python with bpy")
-    if not SCRIPT.is_file():
-        raise BTFError(f"{SCRIPT}: the Blender-side script is missing (run from a checkout of the tool)")
+    root = addon_root()
+    if root is None:
+        raise BTFError("the Blender add-on package (blender_addon) is not installed beside btf_core; reinstall "
+                       "the tool")
+    # Appended, not prepended: Blender's own numpy must win over an installation's site-packages.
+    expr = (f"import sys; sys.path.append({str(root)!r}); "
+            f"from {SCRIPT_MODULE} import run; run()")
     if re.match(r"python[0-9.]*(\.exe)?$", Path(found).name, re.I):
-        return [found, str(SCRIPT), *args]
+        return [found, "-c", expr, *args]
     return [found, "--background", *(["--factory-startup"] if factory else []), "--python-exit-code", "1",
-            "--python", str(SCRIPT), "--", *args]
+            "--python-expr", expr, "--", *args]
 
 
 def cmd_build(args) -> int:
-    from . import library, workflow
+    from .. import library, workflow
     t0 = time.perf_counter()
     if args.register or library.has_work(args.catalog, args.output, pack=args.pack):
         blender_command(args.blender, [])  # no Blender: say so before the core part runs for minutes
@@ -77,9 +98,9 @@ def cmd_build(args) -> int:
     return 1 if report.failed else 0
 
 
-def add_parser(sub) -> None:
+def add_parsers(sub) -> None:
     p = sub.add_parser("library", help="batch-process a catalog of captures into a Blender asset library",
-                       description="Material libraries for artists: see the README's 'Asset libraries'.")
+                       description="Material libraries for artists: see docs/library.md.")
     lsub = p.add_subparsers(dest="library_command", required=True)
     s = lsub.add_parser("build", help="build (or update) an asset library from CATALOG.toml",
                         description="For each material of the catalog that is new or whose inputs or parameters "

@@ -6,7 +6,7 @@ from __future__ import annotations
 from .. import params
 
 
-def add_parser(sub):
+def add_parsers(sub):
     """Add the ``fit`` subcommand to an argparse subparsers object ``sub``."""
     s = sub.add_parser(
         "fit", help="fit a Principled BSDF per texel and write a texture set for Blender",

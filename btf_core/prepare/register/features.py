@@ -1,0 +1,37 @@
+"""The single-channel features that ECC matches: grey values, gradient magnitude, chromaticity
+gradients."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .base import _gradmag, _grey
+
+
+# ----------------------------------------------------------------------------------------------
+# ECC features
+
+
+def _chromaticity(a: np.ndarray) -> np.ndarray:
+    """(H, W, 2) float32: r / (r + g + b) and b / (r + g + b); independent of the shading's strength."""
+    s = a.sum(axis=2, keepdims=True)
+    return (a[..., (0, 2)] / np.maximum(s, 1e-3)).astype(np.float32)
+
+
+def _feature(a: np.ndarray, kind: str) -> np.ndarray:
+    """Single-channel float32 image that ECC matches.
+
+    "intensity": grey values (flat print only); "gradient": gradient magnitude of grey;
+    "chroma-gradient": gradient magnitude of the chromaticity, which follows albedo edges only
+    and is blind to shading, but is noise where the material has little colour contrast.
+    """
+    if kind == "intensity":
+        return _grey(a)
+    if kind == "gradient":
+        return _gradmag(_grey(a), 1.0)
+    if kind == "chroma-gradient":
+        c = _chromaticity(a)
+        return cv2.magnitude(_gradmag(np.ascontiguousarray(c[..., 0]), 1.0),
+                             _gradmag(np.ascontiguousarray(c[..., 1]), 1.0))
+    raise AssertionError(kind)
