@@ -21,6 +21,7 @@ ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -41,6 +42,10 @@ REFERENCES = (("paper", "Paper", "the paper's grey reflectances"),
               ("colour-science-2014", "colour-science 2014", "ColorChecker 2014 reflectances of colour-science"))
 CROPS = (("material", "Material", "the material all scans cover"),
          ("overlap", "Overlap", "the scans' whole overlap"))
+
+
+#: how a unit reads after a number in a message or a help text
+_UNIT_WORDS = {"deg": " degrees", "mm": " mm", "px": " px"}
 
 
 @dataclass(frozen=True)
@@ -96,7 +101,7 @@ class Param:
         if isinstance(self.default, tuple):
             sep = "x" if self.metavar == "WxH" else ","
             return f"{self.help} (default {sep.join(str(v) for v in self.default)})"
-        unit = {"deg": " degrees", "mm": " mm", "px": " px"}.get(self.unit, "")
+        unit = _UNIT_WORDS.get(self.unit, "")
         return f"{self.help} (default {self.default:g}{unit})" if isinstance(self.default, float) \
             else f"{self.help} (default {self.default})"
 
@@ -131,15 +136,10 @@ def _converter(p: Param):
         try:
             v = p.kind(text)
         except ValueError:
-            raise _argparse().ArgumentTypeError(f"{text!r}: expected {'an integer' if p.kind is int else 'a number'}"
-                                                ) from None
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {'an integer' if p.kind is int else 'a number'}"
+                                             ) from None
         return v
     return convert
-
-
-def _argparse():
-    import argparse
-    return argparse
 
 
 def add_arguments(parser, cls, keys=None) -> None:
@@ -208,7 +208,7 @@ def _check_range(p: Param, v) -> None:
             raise BTFValueError(f"{p.key} = {v!r}; expected a finite number")
         if p.kind is int and int(v) != v:
             raise BTFValueError(f"{p.key} = {v}; expected an integer")
-        unit = {"deg": " degrees", "mm": " mm", "px": " px"}.get(p.unit, "")
+        unit = _UNIT_WORDS.get(p.unit, "")
         if p.minimum is not None and v < p.minimum:
             raise BTFValueError(f"{p.key} = {v}{unit}; expected >= {p.minimum:g}")
         if p.maximum is not None and v > p.maximum:

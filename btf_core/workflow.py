@@ -582,7 +582,8 @@ def capture_scan(device: str, output, step: str, *, dpi: float = 1200.0, area_mm
 def library_material(entry, library_dir, *, progress=None, cancel=None, log=None) -> dict:
     """Prepare, extrapolate and fit one entry into ``LIBRARY_DIR/<slug>/`` (replaced atomically).
 
-    One material of :func:`library_build`. Returns the manifest record of the material (paths relative to ``library_dir``) without its keys.
+    One material of :func:`library_build`. Returns the manifest record of the material (paths
+    relative to ``library_dir``) without its keys.
     """
     from .library import check_material_folder
     from .params import FitOptions
@@ -601,16 +602,16 @@ def library_material(entry, library_dir, *, progress=None, cancel=None, log=None
             scans = entry.inputs.get("scanset")
             if entry.kind == "scans":
                 r = prepare(entry.inputs["scans"], entry.inputs["btf"], tmp / "scans",
-                                     colorchecker=entry.inputs.get("colorchecker"), progress=progress,
-                                     cancel=cancel, log=log, **entry.prepare)
+                            colorchecker=entry.inputs.get("colorchecker"), progress=progress, cancel=cancel,
+                            log=log, **entry.prepare)
                 steps["prepare"] = r.figures
                 scans = r.outputs["scans"]
             r = extrapolate(entry.inputs["btf"], scans, tmp / f"{entry.slug}.btf", dict(entry.extrapolate),
-                                     progress=progress, cancel=cancel, log=log)
+                            progress=progress, cancel=cancel, log=log)
             steps["extrapolate"] = r.figures
             btf = r.outputs["btf"]
         r = fit(btf, tmp / "textures", entry.slug, format=fmt, options=FitOptions(**fit_kw),
-                         progress=progress, cancel=cancel, log=log)
+                progress=progress, cancel=cancel, log=log)
         steps["fit"] = r.figures
         ts_name = Path(r.outputs["textureset"]).name
     return {"name": entry.name, "slug": entry.slug, "kind": entry.kind,
@@ -619,7 +620,7 @@ def library_material(entry, library_dir, *, progress=None, cancel=None, log=None
             "built": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
-def library_build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None) :
+def library_build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None):
     """The core part of ``btf library build``: plan, then prepare/extrapolate/fit what changed.
 
     One material's failure (any :class:`~btf_core.errors.BTFError` or a Python error in a step) is

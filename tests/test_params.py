@@ -135,7 +135,8 @@ def test_the_parameter_tables_in_the_docs_are_current():
     for step, cls in TABLES.items():
         m = re.search(rf"<!-- {step} -->\n(.*?)<!-- /{step} -->", text, re.S)
         assert m, step
-        assert m.group(1) == params.markdown_table(cls), f"docs/parameters.md: the {step} table is stale; run python tools/parameter_docs.py"
+        assert m.group(1) == params.markdown_table(cls), \
+            f"docs/parameters.md: the {step} table is stale; run python tools/parameter_docs.py"
 
 
 def test_a_bad_number_on_the_command_line_is_named():
