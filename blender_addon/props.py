@@ -16,7 +16,6 @@ EXTRAPOLATE = params.by_key(params.ExtrapolationParams)
 PREPARE = params.by_key(params.PrepareOptions)
 FIT = params.by_key(params.FitOptions)
 CAPTURE = params.by_key(params.CaptureOptions)
-DESCRIPTORS = list(params.DESCRIPTORS)
 
 
 def declared(p, **overrides):
