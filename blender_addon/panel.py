@@ -122,6 +122,9 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         row = col.row()
         row.active = s.nonrigid
         row.prop(s, "flow_spacing")
+        # the ways forward when a registration is refused (its message names them)
+        col.prop(s, "max_residual")
+        col.prop(s, "region")
         col = layout.column(align=True)
         col.prop(s, "fit_quality")
         col.prop(s, "sheen")

@@ -27,6 +27,8 @@ def declared(p, **overrides):
         return EnumProperty(items=[tuple(c) for c in p.choices], **{**kw, **overrides})
     if p.kind is bool:
         return BoolProperty(**{**kw, **overrides})
+    if p.kind is str:  # an optional text: empty for None
+        return StringProperty(**{**kw, "default": default or "", **overrides})
     if p.minimum is not None:
         kw["min"] = min(p.minimum, default) if default is not None else p.minimum
     if p.maximum is not None:
@@ -40,12 +42,14 @@ def declared(p, **overrides):
 def values(settings, table, keys) -> dict:
     """``{field: value}`` of the declared parameters ``keys`` of ``table`` (``EXTRAPOLATE``, ...) as the
     core takes them: a property holding its None stand-in below the declared minimum (a blend of 0)
-    gives None."""
+    gives None, and so does an empty optional text."""
     out = {}
     for key in keys:
         p = table[key]
         v = getattr(settings, key)
         if p.default is None and p.minimum is not None and p.ui_default is not None and v < p.minimum:
+            v = None
+        elif p.default is None and p.kind is str and not v.strip():
             v = None
         out[p.field] = v
     return out
@@ -100,6 +104,8 @@ class BTFSettings(bpy.types.PropertyGroup):
     lamp_angle: declared(PREPARE["lamp_angle"])
     nonrigid: declared(PREPARE["nonrigid"])
     flow_spacing: declared(PREPARE["flow_spacing"])
+    max_residual: declared(PREPARE["max_residual"])
+    region: declared(PREPARE["region"])
     sheen: declared(FIT["sheen"])
     fit_quality: EnumProperty(name="Fit", default="FULL", items=[
         ("PREVIEW", "Preview", "A quick fit of the texture set: fewer light and view pairs and iterations"),

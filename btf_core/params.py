@@ -222,7 +222,7 @@ def check_ranges(obj) -> None:
 
 
 #: the parameters that the Blender panel (and scenes/run_flow.py, which drives it) sets, by step
-PANEL_KEYS = {"prepare": ("lamp_azimuth", "lamp_angle", "nonrigid", "flow_spacing"),
+PANEL_KEYS = {"prepare": ("lamp_azimuth", "lamp_angle", "nonrigid", "flow_spacing", "max_residual", "region"),
               "extrapolate": ("ws", "wc", "R", "theta", "descriptor", "blend"),
               "fit": ("sheen",)}
 
@@ -389,9 +389,10 @@ class PrepareOptions:
                                           help="node spacing of the non-rigid flow on the sample (default 4.5): "
                                                "smaller follows tighter deformation, larger is steadier")
     max_residual_px: float | None = param(None, key="max_residual", label="Max residual", unit="px", metavar="PX",
+                                          minimum=0.01, soft_maximum=10.0, ui_default=0.0,
                                           help="accept registration residuals up to PX scan pixels (a "
-                                               "known-imperfect capture; recorded in scanset.json); default: 1 "
-                                               "px, 0.3 px on a printed carrier")
+                                               "known-imperfect capture; recorded in scanset.json); default "
+                                               "(0 in the panel): 1 px, 0.3 px on a printed carrier")
     region: str | None = param(None, key="region", label="Region", metavar="X,Y,W,H",
                                help="register on this rectangle of scan 0 only (the sample, when it lies on a "
                                     "printed board or a lid reflects): pixels, or millimetres when it ends in mm "

@@ -122,7 +122,8 @@ def register_onto_prediction(lin, warped, valid, k: int, *, mask=None, cancel=No
     return dataclasses.replace(r, method="lamp-matched", details={**r.details, "lamp_matched_onto": "prediction"})
 
 
-def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, levels_factor: float = 1.0) -> dict:
+def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, levels_factor: float = 1.0,
+                         with_precision: bool = True) -> dict:
     """Correlation (with its null) and corner-box residual of scan ``k`` against its prediction.
 
     ``carrier``: the printed carrier's pixels in the reference frame, left out of the correlation
@@ -131,7 +132,8 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
     Returns a dict: ``correlation``, ``correlation_null_median``, ``residual_px`` (RMS over the four
     corner boxes of the translation left between the scan and its prediction, reference pixels;
     never below half the largest of them), ``residual_boxes`` and ``precision_px``
-    (:func:`precision.affine_precision_px` of the scan against its prediction).
+    (:func:`precision.affine_precision_px` of the scan against its prediction; nan without
+    ``with_precision``, where the caller has no use for it).
     """
     P, m = prediction(warped, valid, k)
     v = m & np.asarray(valid[k], bool)
@@ -147,7 +149,8 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
                                                outline_grey=reg_mod._grey(np.asarray(warped[0], np.float32)))
     res, nq = reg_mod._split_residual(P, Wk, "gradient", None, v, levels_factor)
     out.update(correlation=float(corr), correlation_null_median=float(null), residual_px=float(res),
-               residual_boxes=int(nq), precision_px=precision.affine_precision_px(P, Wk, v))
+               residual_boxes=int(nq),
+               precision_px=precision.affine_precision_px(P, Wk, v) if with_precision else float("nan"))
     return out
 
 
@@ -168,11 +171,14 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     against scan 0 on its print, the part of the scan the lamp does not change.
     """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
+    on_carrier = carrier is not None and not lamp_matched_residual
     out = [None]
     for k in range(1, 4):
         r = regs[k]
+        # On a carrier the floor is measured on its print instead (below).
         f = lamp_matched_figures(warped, valid, k, mask=mask, carrier=carrier,
-                                 levels_factor=r.details.get("ecc_levels", [1.0])[-1])
+                                 levels_factor=r.details.get("ecc_levels", [1.0])[-1],
+                                 with_precision=precision_floor and not on_carrier)
         pair_null = r.details.get("correlation_null_median", float("nan"))
         pair = (r.correlation, pair_null) if r.method != "lamp-matched" else (float("nan"), float("nan"))
         corr, null = max([pair, (f["correlation"], f["correlation_null_median"])],
@@ -184,7 +190,7 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
             residual = max(residual, gap)
         prec = float("nan")
         if precision_floor:
-            if carrier is not None and not lamp_matched_residual:
+            if on_carrier:
                 on_print = np.asarray(carrier, bool) & np.asarray(valid[0], bool) & np.asarray(valid[k], bool)
                 prec = precision.affine_precision_px(warped[0], warped[k], on_print, kind="intensity")
             else:

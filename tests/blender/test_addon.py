@@ -196,6 +196,23 @@ def test_prepare_takes_the_non_rigid_settings(addon, example, tmp_path):
     assert rec["quality"]["nonrigid"] is not None  # the lamp-model test ran
 
 
+def test_prepare_takes_the_ways_forward_of_a_refusal(addon, example, tmp_path):
+    s = bpy.context.scene.btf
+    use_example(s, example, tmp_path)
+    # unset (0 and empty) is the method's own limit and the whole scan, as on the command line
+    assert props_values(s)["max_residual_px"] is None and props_values(s)["region"] is None
+    s.max_residual, s.region = 2.5, "1,1,19,19mm"  # the sample and its outline
+    assert bpy.ops.btf.prepare_scans() == {"FINISHED"}
+    q = json.loads((tmp_path / "prepared" / "scanset.json").read_text())["quality"]
+    assert q["max_residual_px"] == pytest.approx(2.5)
+    assert q["registration_region"][-1] == "mm" and q["registration_region"][2] == pytest.approx(19.0)
+
+
+def props_values(s):
+    from blender_addon import props
+    return props.values(s, props.PREPARE, ("max_residual", "region"))
+
+
 def test_automatic_parameters_are_the_default_and_reported(addon, example, tmp_path):
     s = bpy.context.scene.btf
     assert s.auto  # the panel offers --auto by default
@@ -366,6 +383,9 @@ def test_panel_and_preferences_take_the_declared_parameters(addon):
         default = p.ui_default if p.default is None else p.default
         if p.choices:
             assert [i.identifier for i in prop.enum_items] == list(p.values) and prop.default == default, p.key
+            return
+        if p.kind is str:
+            assert prop.type == "STRING" and prop.default == (default or ""), p.key
             return
         assert prop.default == pytest.approx(default), p.key
         if p.maximum is not None:
