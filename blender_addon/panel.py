@@ -128,6 +128,11 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(s, "fit_quality")
         col.prop(s, "sheen")
+        col = layout.column(align=True)  # where Extrapolate and Build library run
+        col.prop(s, "scheduler")
+        row = col.row()
+        row.active = not s.scheduler.strip()
+        row.prop(s, "workers")
         layout.operator("btf.use_default_parameters", icon="LOOP_BACK")
 
 

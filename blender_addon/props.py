@@ -16,6 +16,7 @@ EXTRAPOLATE = params.by_key(params.ExtrapolationParams)
 PREPARE = params.by_key(params.PrepareOptions)
 FIT = params.by_key(params.FitOptions)
 CAPTURE = params.by_key(params.CaptureOptions)
+CLUSTER = params.by_key(params.ClusterOptions)
 
 
 def declared(p, **overrides):
@@ -107,6 +108,9 @@ class BTFSettings(bpy.types.PropertyGroup):
     max_residual: declared(PREPARE["max_residual"])
     region: declared(PREPARE["region"])
     sheen: declared(FIT["sheen"])
+    # where Extrapolate and Build library run: here, a running Dask cluster, or N local workers
+    scheduler: declared(CLUSTER["scheduler"])
+    workers: declared(CLUSTER["workers"])
     fit_quality: EnumProperty(name="Fit", default="FULL", items=[
         ("PREVIEW", "Preview", "A quick fit of the texture set: fewer light and view pairs and iterations"),
         ("FULL", "Full", "The full fit of the texture set (btf fit's defaults)"),

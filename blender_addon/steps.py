@@ -26,7 +26,8 @@ from . import prefs, props
 from ._core import core
 
 #: the declared parameters (btf_core.params) that the panel sets, by step
-PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS = (props.params.PANEL_KEYS[k] for k in ("prepare", "extrapolate", "fit"))
+PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS, CLUSTER_KEYS = (props.params.PANEL_KEYS[k] for k in
+                                                          ("prepare", "extrapolate", "fit", "cluster"))
 
 
 def abspath(path: str) -> str:
@@ -160,7 +161,14 @@ def _extrapolate_inputs(context):
         raise _error(f"prepared scans {prepared or '(none)'}: no scanset.json; run Prepare scans first")
     return {"btf": _file(s.btf_path, "sample BTF"), "scans": prepared,
             "output": str(output_dir(context) / "full.btf"), "auto": s.auto,
-            "params": props.values(s, props.EXTRAPOLATE, EXTRAPOLATE_KEYS)}
+            "params": props.values(s, props.EXTRAPOLATE, EXTRAPOLATE_KEYS), **_where(s)}
+
+
+def _where(s) -> dict:
+    """Where the heavy steps run (``scheduler``, ``workers``), checked as the command line checks them."""
+    kw = props.values(s, props.CLUSTER, CLUSTER_KEYS)
+    props.params.ClusterOptions(**kw).validate()
+    return kw
 
 
 def _extrapolate_run(**kw):
@@ -359,7 +367,7 @@ def _library_inputs(context):
     if not abspath(s.library_dir):
         raise _error("no library folder given")
     return {"catalog": _file(s.library_catalog, "catalog"), "output": abspath(s.library_dir),
-            "pack": s.library_pack}
+            "pack": s.library_pack, **_where(s)}
 
 
 def _library_run(**kw):

@@ -49,7 +49,9 @@ def write_image(path, image, *, dtype: str | None = None, attributes: dict | Non
         spec = oiio.ImageSpec(w, h, c, types[dtype])
         if c == 3:
             spec.channelnames = ("R", "G", "B")
-        for k, v in (attributes or {}).items():
+        # No write time unless asked for: OpenEXR stamps one otherwise, and the same data would
+        # give other bytes on every run (a library is content-hashed; a cluster run must match).
+        for k, v in {"DateTime": "", **(attributes or {})}.items():
             spec.attribute(k, v)
         # A Ctrl-C between open and write left libpng to print "No IDATs written into file" under
         # btf's one line (1 of 20 interrupted fits): the image is written whole, then the interrupt.
@@ -131,7 +133,9 @@ def write_image_rows(path, width: int, height: int, channels: int, rows, *, dtyp
         spec = oiio.ImageSpec(int(width), int(height), int(channels), types[dtype])
         if channels == 3:
             spec.channelnames = ("R", "G", "B")
-        for k, v in (attributes or {}).items():
+        # No write time unless asked for: OpenEXR stamps one otherwise, and the same data would
+        # give other bytes on every run (a library is content-hashed; a cluster run must match).
+        for k, v in {"DateTime": "", **(attributes or {})}.items():
             spec.attribute(k, v)
         if not out.open(str(tmp), spec):
             raise image_write_error(path, out.geterror())

@@ -224,7 +224,7 @@ def check_ranges(obj) -> None:
 #: the parameters that the Blender panel (and scenes/run_flow.py, which drives it) sets, by step
 PANEL_KEYS = {"prepare": ("lamp_azimuth", "lamp_angle", "nonrigid", "flow_spacing", "max_residual", "region"),
               "extrapolate": ("ws", "wc", "R", "theta", "descriptor", "blend"),
-              "fit": ("sheen",)}
+              "fit": ("sheen",), "cluster": ("scheduler", "workers")}
 
 
 # ---- the engine ---------------------------------------------------------------------------------
@@ -421,3 +421,23 @@ class CaptureOptions:
 
     def validate(self) -> None:
         check_ranges(self)
+
+
+# ---- where the heavy steps run --------------------------------------------------------------------
+
+@dataclass
+class ClusterOptions:
+    """Where ``btf extrapolate`` and ``btf library build`` run (:mod:`btf_core.cluster`): in this
+    process (neither given), on a running Dask cluster, or on a local one of N worker processes."""
+
+    scheduler: str | None = param(None, key="scheduler", label="Scheduler", metavar="ADDRESS",
+                                  help="run on the Dask cluster of this scheduler (e.g. tcp://host:8786); inputs "
+                                       "and outputs must lie on a path that every worker sees")
+    workers: int | None = param(None, key="workers", label="Workers", minimum=1, soft_maximum=64, ui_default=0,
+                                metavar="N", help="run on a local Dask cluster of N worker processes on this "
+                                                  "machine (0 in the panel: in this process)")
+
+    def validate(self) -> None:
+        check_ranges(self)
+        if self.scheduler is not None and self.workers is not None:
+            raise BTFValueError(f"--scheduler {self.scheduler} and --workers {self.workers}: expected one of them")

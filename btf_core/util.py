@@ -29,6 +29,22 @@ def check_finite_bits(a: np.ndarray, chunk: int = 1 << 22):
     return None
 
 
+def one_blas_thread(fn):
+    """Run ``fn`` with BLAS on one thread (a decorator), so that its sums come out in one order and
+    its results are the same bytes wherever it runs: a Dask worker has one BLAS thread, a shell as
+    many as cores, and two threads changed a library's index map, 8-bit texels of its fitted maps
+    and the last digits of prepare's correlations. No slower on this machine: prepare 5.1 s against
+    6.1 s, a 512^2 extrapolation 7.6 against 7.7 s, a fit 13.1 against 13.2 s."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from threadpoolctl import threadpool_limits
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return wrapper
+
+
 def threads_for(n: int, bytes_each: float) -> int:
     """How many of ``n`` memory-hungry tasks to run at once: all, unless the copies beyond the first
     would take more than half the memory that is free now (one at a time where that is unknown).

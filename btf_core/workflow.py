@@ -17,6 +17,7 @@ in a worker thread and keep only the result.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -240,7 +241,8 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
 
 
 def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: str | None = None,
-                band_texels: int | None = None, progress=None, cancel=None, log=None) -> StepResult:
+                band_texels: int | None = None, progress=None, cancel=None, log=None, scheduler: str | None = None,
+                workers: int | None = None) -> StepResult:
     """``btf extrapolate`` on files: the BTF of the whole sample from a sample BTF and a prepared scan set.
 
     params : :class:`~btf_core.extrapolate.engine.ExtrapolationParams` or a dict of its fields.
@@ -249,6 +251,8 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
         is not found; ``params.blend`` is kept).
     band_texels : target texels per band (memory and progress granularity; the engine's default if None).
     progress : reports the search and then the writing as one ``(done, total)`` sequence.
+    scheduler, workers : search the bands as tasks of a Dask cluster (:mod:`btf_core.cluster`): a
+        running scheduler's address, or a local cluster of N worker processes. The output is the same.
     """
     from .extrapolate.engine import ExtrapolationParams, extrapolate as run, write_extrapolation
     from .files import read
@@ -268,8 +272,11 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
         return lambda done, total: progress(int(1000 * (offset + (0.8 if offset == 0 else 0.2) * done / max(total, 1))),
                                             1000)
 
-    with open_scanset(scans) as s:
+    from . import cluster
+    with open_scanset(scans) as s, cluster.session(scheduler, workers, log=log) as client:
         extra = {} if band_texels is None else {"band_texels": int(band_texels)}
+        if client is not None:
+            extra["bands"] = cluster.band_runner(client, cancel=cancel, log=log)
         if auto:
             from .extrapolate.autoparams import auto_extrapolate
             result = auto_extrapolate(sample, s, params, blend=params.blend, progress=part(0), cancel=cancel,
@@ -620,7 +627,8 @@ def library_material(entry, library_dir, *, progress=None, cancel=None, log=None
             "built": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
-def library_build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None):
+def library_build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None,
+                  scheduler: str | None = None, workers: int | None = None):
     """The core part of ``btf library build``: plan, then prepare/extrapolate/fit what changed.
 
     One material's failure (any :class:`~btf_core.errors.BTFError` or a Python error in a step) is
@@ -629,7 +637,11 @@ def library_build(catalog_path, library_dir, *, pack: bool = False, progress=Non
     catalogs file. The Blender part is due for ``report.pending``.
 
     progress : ``progress(done, total, name)`` per material (materials done out of all to build).
+    scheduler, workers : build the materials as tasks of a Dask cluster (:mod:`btf_core.cluster`): a
+        running scheduler's address, or a local cluster of N worker processes; the materials then
+        finish in any order, and their rows keep the catalog's.
     """
+    from . import cluster
     from .library import (BuildReport, Row, load_catalog, plan, read_manifest, write_catalogs,
                           write_manifest)
     t0 = time.perf_counter()
@@ -644,39 +656,60 @@ def library_build(catalog_path, library_dir, *, pack: bool = False, progress=Non
         log(f"skipped: {msg}")
     pending = []
     todo = [it for it in items if it.action == "build"]
+    outcome = {}  # slug -> its row, in the plan's order below
+
+    def finished(it, status, value, seconds):
+        e = it.entry
+        if status == "failed":
+            outcome[e.slug] = Row(e.name, "failed", seconds, value)
+            log(f"failed: {e.name}: {value}")
+            # an earlier build's record (and folder, untouched by the failed one) stays: the old
+            # asset is still valid, and its hash no longer matches, so the next build tries again
+            return
+        value.update(hash=it.hash, pending_asset_key=it.asset_key, pack=bool(pack))
+        manifest["materials"][e.slug] = value
+        write_manifest(lib, manifest)
+        outcome[e.slug] = Row(e.name, "built", seconds, it.reason)
+        pending.append(e.slug)
+
     for it in items:
         e = it.entry
         if it.action == "skip":
-            rows.append(Row(e.name, "skipped", note=it.reason))
-            continue
-        if it.action == "assets":
+            outcome[e.slug] = Row(e.name, "skipped", note=it.reason)
+        elif it.action == "assets":
             rec = dict(manifest["materials"][e.slug], asset=e.metadata(), name=e.name)
             rec.update(pending_asset_key=it.asset_key, pack=bool(pack))
             manifest["materials"][e.slug] = rec
-            rows.append(Row(e.name, "assets", note=it.reason))
+            outcome[e.slug] = Row(e.name, "assets", note=it.reason)
             pending.append(e.slug)
-            continue
-        i = todo.index(it)
-        if progress is not None:
-            progress(i, len(todo), e.name)
-        log(f"building {e.name} ({it.reason})")
-        t1 = time.perf_counter()
-        try:
-            rec = library_material(e, lib, cancel=cancel, log=log)
-        except BTFCancelled:
-            raise
-        except Exception as err:  # reported with the entry's name; the others go on
-            msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
-            rows.append(Row(e.name, "failed", time.perf_counter() - t1, msg))
-            log(f"failed: {e.name}: {msg}")
-            # an earlier build's record (and folder, untouched by the failed one) stays: the old
-            # asset is still valid, and its hash no longer matches, so the next build tries again
-            continue
-        rec.update(hash=it.hash, pending_asset_key=it.asset_key, pack=bool(pack))
-        manifest["materials"][e.slug] = rec
-        write_manifest(lib, manifest)
-        rows.append(Row(e.name, "built", time.perf_counter() - t1, it.reason))
-        pending.append(e.slug)
+    with cluster.session(scheduler, workers, log=log) if todo else contextlib.nullcontext() as client:
+        if client is None:
+            for i, it in enumerate(todo):
+                if progress is not None:
+                    progress(i, len(todo), it.entry.name)
+                log(f"building {it.entry.name} ({it.reason})")
+                t1 = time.perf_counter()
+                try:
+                    rec = library_material(it.entry, lib, cancel=cancel, log=log)
+                except BTFCancelled:
+                    raise
+                except Exception as err:  # reported with the entry's name; the others go on
+                    msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
+                    finished(it, "failed", msg, time.perf_counter() - t1)
+                    continue
+                finished(it, "built", rec, time.perf_counter() - t1)
+        else:
+            by_slug = {it.entry.slug: it for it in todo}
+            for it in todo:
+                log(f"building {it.entry.name} ({it.reason}) on the cluster")
+            run = cluster.material_runner(client, library_material, cancel=cancel)
+            for n, (entry, status, value, lines, seconds) in enumerate(run([it.entry for it in todo], lib)):
+                for line in lines:
+                    log(line)
+                finished(by_slug[entry.slug], status, value, seconds)
+                if progress is not None:  # the materials finish in any order: each is named as it does
+                    progress(n, len(todo), f"{entry.name}: {status} on the cluster")
+    rows += [outcome[it.entry.slug] for it in items]
     if progress is not None:
         progress(len(todo), len(todo), "")
     write_manifest(lib, manifest)
@@ -684,12 +717,13 @@ def library_build(catalog_path, library_dir, *, pack: bool = False, progress=Non
     return BuildReport(lib, rows, pending, time.perf_counter() - t0)
 
 
-def library_core(catalog, output, *, pack: bool = False, progress=None, cancel=None, log=None) -> StepResult:
+def library_core(catalog, output, *, pack: bool = False, progress=None, cancel=None, log=None,
+                 scheduler: str | None = None, workers: int | None = None) -> StepResult:
     """The core part of ``btf library build``: prepare, extrapolate and fit every material that is new
     or changed. The Blender part (materials, previews, .blend files) is due for ``data["report"].pending``.
     """
     t0 = time.perf_counter()
-    report = library_build(catalog, output, pack=pack, cancel=cancel, log=log,
+    report = library_build(catalog, output, pack=pack, cancel=cancel, log=log, scheduler=scheduler, workers=workers,
                            progress=None if progress is None else (lambda d, t, name: progress(d, max(t, 1))))
     counts = {}
     for row in report.rows:

@@ -16,6 +16,8 @@ from btf_core.synth.generate import SAMPLINGS, SynthOptions
 ROOT = Path(__file__).resolve().parents[1]
 TABLES = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions,
           "synth": SynthOptions, "capture": params.CaptureOptions}
+#: the panel's tables: the commands' and where the heavy steps run
+PANEL_TABLES = {**TABLES, "cluster": params.ClusterOptions}
 REQUIRED = {"prepare": ["a", "--btf", "b", "-o", "c"], "extrapolate": ["--btf", "a", "--scans", "b", "-o", "c"],
             "fit": ["a", "-o", "b"], "synth": ["leather", "-o", "a"], "capture": ["-d", "test:0", "-o", "a"]}
 
@@ -59,20 +61,37 @@ def test_the_catalog_takes_the_declared_keys():
     assert library.EXTRAPOLATE_KEYS["theta"] == ("theta_deg", float)
 
 
+@pytest.mark.parametrize("command", [("extrapolate",), ("library", "build")])
+def test_the_heavy_commands_take_where_to_run(command):
+    parser = subparser(command[0])
+    if len(command) > 1:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[command[1]]
+    required = REQUIRED["extrapolate"] if command[0] == "extrapolate" else ["CATALOG.toml", "-o", "lib"]
+    ns = parser.parse_args(required + ["--workers", "3"])
+    assert params.from_namespace(params.ClusterOptions, ns) == params.ClusterOptions(workers=3)
+    ns = parser.parse_args(required + ["--scheduler", "tcp://h:8786"])
+    assert params.from_namespace(params.ClusterOptions, ns).scheduler == "tcp://h:8786"
+    with pytest.raises(BTFValueError, match="expected one of them"):
+        params.ClusterOptions("tcp://h:8786", 2).validate()
+    with pytest.raises(BTFValueError, match="workers"):
+        params.ClusterOptions(workers=0).validate()
+
+
 def test_run_flow_takes_the_panels_parameters_with_the_declared_defaults():
     spec = importlib.util.spec_from_file_location("run_flow", ROOT / "scenes" / "run_flow.py")
     run_flow = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(run_flow)
     a = run_flow.parse(["-o", "x"])
     for step, keys in params.PANEL_KEYS.items():
-        table = params.by_key(TABLES[step])
+        table = params.by_key(PANEL_TABLES[step])
         for key in keys:
             assert getattr(a, table[key].field) == table[key].default, key
 
 
 def test_the_panel_keys_are_declared():
     for step, keys in params.PANEL_KEYS.items():
-        assert set(keys) <= set(params.by_key(TABLES[step])), step
+        assert set(keys) <= set(params.by_key(PANEL_TABLES[step])), step
 
 
 def _below(p):

@@ -8,10 +8,13 @@ from ..util import Progress
 
 def cmd_extrapolate(args) -> int:
     from .. import workflow
+    where = params.from_namespace(params.ClusterOptions, args)
+    where.validate()
     with Progress("extrapolating (auto)" if args.auto else "extrapolating") as bar:
         res = workflow.extrapolate(args.btf, args.scans, args.output,
                                    params.from_namespace(params.ExtrapolationParams, args),
-                                   auto=args.auto, format=args.format, progress=bar)
+                                   auto=args.auto, format=args.format, progress=bar, scheduler=where.scheduler,
+                                   workers=where.workers)
     r, p, paths = res.data["record"], res.data["params"], res.outputs
     sw, sh = res.data["sample_size"]
     (w, h), s = r["target"]["size_texels"], r["search"]
@@ -71,4 +74,5 @@ def add_parsers(sub) -> None:
     s.add_argument("--format", choices=("dfmf", "fmf", "native"), default=None,
                    help="output container (default: native for .btfn, else the sample's layout)")
     s.add_argument("-o", "--output", required=True, help="output BTF file")
+    params.add_arguments(s, params.ClusterOptions)
     s.set_defaults(func=cmd_extrapolate)

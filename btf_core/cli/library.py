@@ -1,6 +1,7 @@
 """``btf library build CATALOG.toml -o LIBRARY_DIR [--pack] [--register] [--blender PATH]``.
 
-The core part (prepare, extrapolate, fit) runs in this process; the Blender part (materials, asset
+The core part (prepare, extrapolate, fit) runs in this process, or with ``--scheduler ADDRESS`` /
+``--workers N`` one task per material on a Dask cluster (docs/cluster.md); the Blender part (materials, asset
 marks, previews, .blend files) runs in a subprocess, ``blender_addon.library_script``, under the
 Blender named by ``--blender``: a ``blender`` binary (run ``--background``) or a Python with the
 ``bpy`` module. The script is found where this tool is installed (the wheel ships ``blender_addon``
@@ -19,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from .. import params
 from ..errors import BTFError, BTFValueError
 
 SCRIPT_MODULE = "blender_addon.library_script"
@@ -68,12 +70,14 @@ def blender_command(blender: str | None, args: list, *, factory: bool = True) ->
 def cmd_build(args) -> int:
     from .. import library, workflow
     t0 = time.perf_counter()
+    where = params.from_namespace(params.ClusterOptions, args)
+    where.validate()
     if args.register or library.has_work(args.catalog, args.output, pack=args.pack):
         blender_command(args.blender, [])  # no Blender: say so before the core part runs for minutes
     report = workflow.library_build(
-        args.catalog, args.output, pack=args.pack,
+        args.catalog, args.output, pack=args.pack, scheduler=where.scheduler, workers=where.workers,
         progress=lambda done, total, name: name and print(f"[{done + 1}/{total}] {name}", flush=True),
-        log=lambda line: line.startswith(("failed", "skipped")) and print(line, file=sys.stderr))
+        log=lambda line: line.startswith(("failed", "skipped", "cluster", "local cluster")) and print(line, file=sys.stderr))
     slugs = list(report.pending)
     if slugs or args.register:
         with tempfile.TemporaryDirectory() as d:
@@ -118,4 +122,5 @@ def add_parsers(sub) -> None:
     s.add_argument("--blender", default=None,
                    help="a blender binary or a Python with bpy (default: $BTF_BLENDER, else blender on PATH)")
     s.add_argument("--json", default=None, help="also write the summary to this JSON file")
+    params.add_arguments(s, params.ClusterOptions)
     s.set_defaults(func=cmd_build)

@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from ..errors import BTFCancelled, BTFValueError
+from ..util import one_blas_thread
 from ..metrics import log_error
 from . import blend as bl
 from . import constraints as con
@@ -301,8 +302,9 @@ class _Decoder:
         return float(np.sqrt(np.mean(lg ** 2))), float(np.sqrt(np.mean((v - true_vals) ** 2)))
 
 
+@one_blas_thread
 def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progress=None, cancel=None, log=None,
-                     band_texels: int | None = None, n_queries: int = N_QUERIES, exclusion: int = EXCLUSION,
+                     band_texels: int | None = None, bands=None, n_queries: int = N_QUERIES, exclusion: int = EXCLUSION,
                      **grid):
     """``btf extrapolate --auto``: locate the sample, calibrate on the overlap, choose the parameters
     by held-out retrieval and extrapolate with them. Where the sample is not found, the paper's
@@ -310,7 +312,8 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
 
     Returns the engine's :class:`~.engine.Extrapolation`; its record has an ``auto`` entry (the
     location, calibration residuals, chosen parameters, held-out score and table, the time of each
-    step). ``progress(done, total)`` runs over all steps; ``cancel`` stops any of them.
+    step). ``progress(done, total)`` runs over all steps; ``cancel`` stops any of them. ``bands``: where
+    the final extrapolation's search runs (:func:`.engine.extrapolate`).
     """
     from .calibrate import calibrate
     from .engine import BAND_TEXELS, ExtrapolationParams, check_compatible, extrapolate
@@ -367,7 +370,7 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
         progress(pre, total)
     t0 = time.perf_counter()
     result = extrapolate(btf, scans, run_params, progress=stage(pre, total - pre), cancel=cancel, log=log,
-                         band_texels=band_texels or BAND_TEXELS, calibration=calibration)
+                         band_texels=band_texels or BAND_TEXELS, calibration=calibration, bands=bands)
     times["extrapolate_s"] = round(time.perf_counter() - t0, 3)
     auto["timing_s"] = times
     auto["params"] = asdict(run_params)

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFValueError
+from ..util import one_blas_thread
 from ..params import ExtrapolationParams  # noqa: F401 (the engine's parameters; declared with the others)
 from . import constraints as con
 from . import descriptors as desc
@@ -85,8 +86,9 @@ def check_compatible(btf, scans, params: ExtrapolationParams) -> None:
                             f"{params.R}; expected K <= {n_cand}")
 
 
+@one_blas_thread
 def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progress=None, cancel=None,
-                log=None, band_texels: int = BAND_TEXELS, calibration=None) -> Extrapolation:
+                log=None, band_texels: int = BAND_TEXELS, calibration=None, bands=None) -> Extrapolation:
     """Extrapolate ``btf`` (the sample) to the whole sample seen by ``scans``.
 
     Parameters
@@ -105,6 +107,11 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         own colour transform instead of the mean ratio of eq. 3-5, and, where its descriptor model is
         "affine", the scans' raw descriptors are mapped to the sample's and standardised with the
         sample's statistics. None: the paper's method, exactly.
+    bands : how pass 3 runs: ``bands(work, scans, ranges)`` yields a :class:`BandResult` for every
+        ``(y0, y1)`` of ``ranges``, in any order, from :meth:`BandWork.run` (:func:`local_bands`, the
+        default, runs them here one after another; :func:`btf_core.cluster.band_runner` as tasks of a
+        Dask cluster). The result does not depend on where the bands ran, nor on BLAS's threads
+        (:func:`~btf_core.util.one_blas_thread`).
     """
     p = params or ExtrapolationParams()
     p.validate()
@@ -144,28 +151,15 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         tick(min(band, H - y0))
     scan_means = sums / (4.0 * H * W)
     f = colour_factors(btf_means, scan_means).astype(np.float32)
-    if calibration is None:
-        def colour(ims):
-            return [im * f for im in ims]
-
-        def raw_scan(ims):
-            return desc.raw_surface(ims, p.descriptor, scan_dirs)
-    else:
-        dcal = calibration.descriptors.get(p.descriptor)
-
-        def colour(ims):
-            return [calibration.colour.apply(k, im) for k, im in enumerate(ims)]
-
-        def raw_scan(ims):
-            raw = desc.raw_surface(ims, p.descriptor, scan_dirs)
-            return raw if dcal is None else dcal.apply(raw)
+    dcal = None if calibration is None else calibration.descriptors.get(p.descriptor)
+    scan_dirs = desc.light_vectors(scans.lamp_azimuths_deg, scans.lamp_angle_deg)
+    side = ScanSide(p.descriptor, scan_dirs, f, calibration, dcal)
 
     # pass 2: descriptor statistics of the scans
-    scan_dirs = desc.light_vectors(scans.lamp_azimuths_deg, scans.lamp_angle_deg)
     moments = desc.Moments(2)
     for y0 in range(0, H, band):
-        ims = colour(scans.rows(y0, min(H, y0 + band)))
-        moments.add(raw_scan(ims))
+        ims = side.colour(scans.rows(y0, min(H, y0 + band)))
+        moments.add(side.raw(ims))
         tick(min(band, H - y0))
     scan_stats = (moments.mean, moments.std)
     timings["scan_statistics_s"] = time.perf_counter() - t0
@@ -183,38 +177,28 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     index = NearestSearch(vectors_b, p.search, nprobe=p.nprobe, seed=p.seed)
     K = None if p.blend is None else int(p.blend)
     if K is not None:
-        from . import blend as bl
         blended = [np.empty((H * W, fct.k), np.asarray(fct.SxV[:1]).dtype) for fct in btf.factors]
     timings["index_s"] = time.perf_counter() - t0
     tick(0, f"index: {index.method} over {vectors_b.shape[0]} sample vectors of {vectors_b.shape[1]} values")
 
-    # 3. pass 3: target constraint vectors and the search, band by band
+    # 3. pass 3: target constraint vectors and the search, band by band (here, or as tasks of a
+    # cluster: bands(work, scans, ranges) yields every band's result, in any order)
+    work = BandWork(side, scan_stats, p.ws, p.wc, R, H, W, index, candidates, K, p.blend_bandwidth,
+                    None if K is None else [fct.SxV for fct in btf.factors])
+    ranges = [(y0, min(H, y0 + band)) for y0 in range(0, H, band)]
     t0 = time.perf_counter()
     index_map = np.empty((H, W), np.int32)
     distance = np.empty((H, W), np.float32)
     t_vec = t_search = 0.0
-    for y0 in range(0, H, band):
-        y1 = min(H, y0 + band)
-        top, bottom = max(0, y0 - R), min(H, y1 + R)
-        ts = time.perf_counter()
-        ims = colour(scans.rows(top, bottom))
-        d_s = desc.standardise(raw_scan(ims), *scan_stats, name=f"scans: {p.descriptor} descriptor")
-        feats = con.texel_features(ims, d_s, p.ws, p.wc)
-        q = con.target_vectors(feats, R, y0, y1, halo=(top, H))
-        t_vec += time.perf_counter() - ts
-        ts = time.perf_counter()
-        if K is None:
-            idx, d2 = index.query(q)
-        else:
-            idx_k, d2_k = bl.knn_query(index, q, K)
-            idx, d2 = idx_k[:, 0], d2_k[:, 0]
-            wts = bl.blend_weights(d2_k, p.blend_bandwidth)
-            src = candidates[idx_k]
-            for fi, fct in enumerate(btf.factors):
-                blended[fi][y0 * W:y1 * W] = bl.blend_rows(fct.SxV, src, wts)
-        t_search += time.perf_counter() - ts
-        index_map[y0:y1] = candidates[idx].reshape(y1 - y0, W)
-        distance[y0:y1] = np.sqrt(np.maximum(d2, 0)).reshape(y1 - y0, W)
+    for r in (bands or local_bands)(work, scans, ranges):
+        y0, y1 = r.rows
+        index_map[y0:y1] = r.index_rows
+        distance[y0:y1] = r.distance_rows
+        if K is not None:
+            for fi, rows in enumerate(r.blended_rows):
+                blended[fi][y0 * W:y1 * W] = rows
+        t_vec += r.vectors_s
+        t_search += r.search_s
         tick(y1 - y0)
     timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
 
@@ -265,6 +249,95 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     if calibration is not None:
         record["calibration"] = calibration.to_json()
     return Extrapolation(out, index_map, distance, record)
+
+
+@dataclass
+class ScanSide:
+    """The scans' colour alignment and raw descriptors (eq. 3-5; with a calibration, its own)."""
+
+    descriptor: str
+    directions: np.ndarray
+    factors: np.ndarray
+    calibration: object = None
+    descriptor_calibration: object = None
+
+    def colour(self, ims) -> list:
+        if self.calibration is None:
+            return [im * self.factors for im in ims]
+        return [self.calibration.colour.apply(k, im) for k, im in enumerate(ims)]
+
+    def raw(self, ims) -> np.ndarray:
+        raw = desc.raw_surface(ims, self.descriptor, self.directions)
+        d = self.descriptor_calibration
+        return raw if self.calibration is None or d is None else d.apply(raw)
+
+
+@dataclass
+class BandResult:
+    """One band of pass 3: rows ``(y0, y1)`` of the index map and distance, with the blended
+    eigentexture rows (one array per factor) where blending, and the seconds spent."""
+
+    rows: tuple
+    index_rows: np.ndarray
+    distance_rows: np.ndarray
+    blended_rows: list | None
+    vectors_s: float
+    search_s: float
+
+
+@dataclass
+class BandWork:
+    """Everything the search of one band needs besides the scan rows: the scan side, the scans'
+    descriptor statistics, the weights, the index over the sample's constraint vectors and, to
+    blend, the sample's eigentexture rows. Plain data, so a cluster ships it to its workers once."""
+
+    side: ScanSide
+    scan_stats: tuple
+    ws: float
+    wc: float
+    R: int
+    H: int
+    W: int
+    index: NearestSearch
+    candidates: np.ndarray
+    K: int | None = None
+    bandwidth: float = 1.0
+    sxv: list | None = None
+
+    def halo(self, y0: int, y1: int) -> tuple[int, int]:
+        """The scan rows that band ``(y0, y1)`` reads: R rows of context each side."""
+        return max(0, y0 - self.R), min(self.H, y1 + self.R)
+
+    def run(self, ims, y0: int, y1: int) -> BandResult:
+        """The band's matches from ``ims``, the four scans' rows :meth:`halo` ``(y0, y1)``."""
+        top, _ = self.halo(y0, y1)
+        ts = time.perf_counter()
+        ims = self.side.colour(ims)
+        d_s = desc.standardise(self.side.raw(ims), *self.scan_stats, name=f"scans: {self.side.descriptor} descriptor")
+        feats = con.texel_features(ims, d_s, self.ws, self.wc)
+        q = con.target_vectors(feats, self.R, y0, y1, halo=(top, self.H))
+        t_vec = time.perf_counter() - ts
+        ts = time.perf_counter()
+        rows = None
+        if self.K is None:
+            idx, d2 = self.index.query(q)
+        else:
+            from . import blend as bl
+            idx_k, d2_k = bl.knn_query(self.index, q, self.K)
+            idx, d2 = idx_k[:, 0], d2_k[:, 0]
+            wts = bl.blend_weights(d2_k, self.bandwidth)
+            src = self.candidates[idx_k]
+            rows = [bl.blend_rows(sxv, src, wts) for sxv in self.sxv]
+        h = y1 - y0
+        return BandResult((y0, y1), self.candidates[idx].reshape(h, self.W).astype(np.int32, copy=False),
+                          np.sqrt(np.maximum(d2, 0)).reshape(h, self.W).astype(np.float32, copy=False), rows,
+                          t_vec, time.perf_counter() - ts)
+
+
+def local_bands(work: BandWork, scans, ranges):
+    """Pass 3 in this process, band after band (the default of :func:`extrapolate`)."""
+    for y0, y1 in ranges:
+        yield work.run(scans.rows(*work.halo(y0, y1)), y0, y1)
 
 
 def constraint_vectors(btf, scans, params: ExtrapolationParams | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -138,6 +138,7 @@ class NearestSearch:
             raise BTFValueError(f"search data of shape {self.data.shape}; expected (n >= 1, d)")
         self.method = choose_method(method, self.data.shape[1])
         self.params = {}
+        self._threads = int(threads) if threads else None  # the kd-tree's default: every core
         t0 = time.perf_counter()
         if self.method == "kdtree":
             from scipy.spatial import cKDTree
@@ -188,6 +189,20 @@ class NearestSearch:
         if getattr(self, "_pool", None) is None:
             self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="btf-ivf")
         return self._pool
+
+    def use_threads(self, n: int) -> None:
+        """Query with ``n`` threads from now on (on a cluster's worker: its share of the cores, not all
+        of the machine's). The results do not depend on it."""
+        n = max(1, int(n))
+        if n != self._threads:
+            self.close()
+            self._threads = n
+            if "threads" in self.params:
+                self.params = {**self.params, "threads": n}
+
+    def __getstate__(self):
+        # shipped to a cluster's workers: a thread pool does not travel (each worker makes its own)
+        return {**self.__dict__, "_pool": None}
 
     def close(self) -> None:
         """Stop the worker threads (they also stop with the index or at exit)."""
@@ -253,7 +268,7 @@ class NearestSearch:
         if q.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.float32)
         if self.method == "kdtree":
-            d, i = self._tree.query(q, k=1, workers=-1)
+            d, i = self._tree.query(q, k=1, workers=self._threads or -1)
             return i.astype(np.int64), (d * d).astype(np.float32)
         if self.method == "exact":
             i, d2 = self._brute(q)

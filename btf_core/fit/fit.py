@@ -44,6 +44,7 @@ import numpy as np
 
 from .. import metrics, params
 from ..errors import BTFCancelled, BTFFormatError, BTFValueError
+from ..util import one_blas_thread
 from ..params import FitOptions
 from . import principled as pm
 
@@ -449,6 +450,7 @@ def ambient_occlusion(height_mm, texel_mm, radius_mm: float | None = None, n_azi
 
 # ---- the whole fit ---------------------------------------------------------------------------
 
+@one_blas_thread
 def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None, cancel=None, log=None) -> FitResult:
     """Fit the Principled BSDF to every texel of ``btf`` (a :class:`~btf_core.model.CompressedBTF`).
 
@@ -461,6 +463,9 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
     progress : optional ``progress(done, total)`` callback (fitted texels).
     cancel : optional callable; when it returns True the fit stops with :class:`BTFCancelled`.
     log : optional callable taking one line of text.
+
+    BLAS runs on one thread (:func:`~btf_core.util.one_blas_thread`): the maps are the same bytes
+    wherever the fit runs.
     """
     o = options or FitOptions()
     o.validate()

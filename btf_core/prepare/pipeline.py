@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
-from ..util import map_threads
+from ..util import map_threads, one_blas_thread
 from . import checks, colour_fit, register, resample
 from . import lamp_matched as lamp_matched_mod
 # the scan-area geometry, here for the callers that import it from the pipeline
@@ -75,6 +75,7 @@ def photometric_consistency(images, mask=None) -> dict:
     return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
 
 
+@one_blas_thread
 def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorchecker_name: str = "colorchecker",
                   correction=None, reference: str = "paper", lamp_azimuth_deg: float = 90.0,
                   lamp_angle_deg: float = 30.0, nonrigid: bool = False, allow_mirror: bool = False,

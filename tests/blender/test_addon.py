@@ -184,6 +184,22 @@ def test_background_flow_prepare_and_extrapolate(addon, example, tmp_path):
     assert rec["params"]["R"] == 0 and rec["params"]["wc"] == pytest.approx(s.wc)
     r = steps.results(s)
     assert set(r) == {"prepare", "extrapolate"} and r["extrapolate"]["figures"]["output_bytes"] > 0
+    # on a local Dask cluster of two workers: the same index map
+    index = (tmp_path / "full_index.png").read_bytes()
+    s.output_dir = str(tmp_path / "on_cluster")
+    s.prepared_dir = str(tmp_path / "prepared")
+    s.workers = 2
+    try:
+        assert bpy.ops.btf.extrapolate() == {"FINISHED"}
+    finally:
+        s.workers = 0
+    assert (tmp_path / "on_cluster" / "full_index.png").read_bytes() == index
+    s.scheduler, s.workers = "tcp://127.0.0.1:9", 2  # both: refused before anything runs, naming them
+    try:
+        with pytest.raises(RuntimeError, match="--scheduler tcp://127.0.0.1:9 and --workers 2"):
+            bpy.ops.btf.extrapolate()
+    finally:
+        s.scheduler, s.workers = "", 0
 
 
 def test_prepare_takes_the_non_rigid_settings(addon, example, tmp_path):
@@ -376,7 +392,8 @@ def test_build_library_button(addon, example, tmp_path):
 def test_panel_and_preferences_take_the_declared_parameters(addon):
     from btf_core import params
     from blender_addon import prefs, props
-    tables = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions}
+    tables = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions,
+              "cluster": params.ClusterOptions}
 
     def check(rna, p):
         prop = rna[p.key]
