@@ -49,7 +49,8 @@ def render_preview(material, textureset, *, size: int = PREVIEW_PX, samples: int
     from . import scene as scn
     from .material import load_textureset
     w_mm, h_mm = load_textureset(textureset)["size_mm"]
-    params = core("render").Scene.default_for(float(w_mm), float(h_mm), size=(int(size), int(size)))
+    # framed so that the material fills the thumbnail (the test scene's framing leaves 4/5 backdrop)
+    params = core("render").Scene.filling_for(float(w_mm), float(h_mm), size=(int(size), int(size)))
     # create_cylinder_scene replaces objects of these names: keep the user's out of its way
     hidden = {}
     for name in (scn.CYLINDER, scn.CAMERA, scn.LIGHT):

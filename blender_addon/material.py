@@ -49,6 +49,7 @@ import numpy as np
 from ._core import core
 
 __all__ = ["TEXTURESET_FORMAT", "load_textureset", "build_material", "uv_unwrap_cylinder", "ensure_metric_uvs",
+           "uv_box_metric", "set_metric_uvs", "UV_MODES",
            "principled_input"]
 
 TEXTURESET_FORMAT = "btf-textureset"
@@ -433,3 +434,75 @@ def ensure_metric_uvs(obj, uv_map: str | None = None) -> float:
     layer.data.foreach_set("uv", uv.astype(np.float32).ravel())
     me.update()
     return s
+
+
+def box_uvs(points, normals) -> np.ndarray:
+    """Metric UVs of a box projection (bpy-free): each point (n, 3) in metres onto the world axis
+    plane its face's normal (n, 3) is nearest to, seen from outside (not mirrored: u x v is the
+    normal's side), v up the world z on the side faces. Returns (n, 2) UVs in metres.
+
+    >>> box_uvs(np.array([[1.0, 2.0, 3.0]]), np.array([[0.0, 0.0, 1.0]])).tolist()
+    [[1.0, 2.0]]
+    """
+    p, n = np.asarray(points, np.float64), np.asarray(normals, np.float64)
+    axis = np.argmax(np.abs(n), axis=1)
+    sign = np.where(n[np.arange(len(n)), axis] >= 0, 1.0, -1.0)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    u = np.select([axis == 0, axis == 1], [sign * y, -sign * x], x)
+    v = np.select([axis == 2], [sign * y], z)
+    return np.stack([u, v], axis=1)
+
+
+def uv_box_metric(obj, uv_map: str | None = None):
+    """Metric UVs of a box projection in world axes (:func:`box_uvs`): faces of one orientation
+    continue each other across the object, and across objects. Returns the UV layer."""
+    E = _errors()
+    me = obj.data
+    if not hasattr(me, "loops") or len(me.polygons) == 0:
+        raise E.BTFValueError(f"object {obj.name!r}: not a mesh with faces")
+    co = np.empty(len(me.vertices) * 3, np.float64)
+    me.vertices.foreach_get("co", co)
+    lv = np.empty(len(me.loops), np.int64)
+    me.loops.foreach_get("vertex_index", lv)
+    start = np.empty(len(me.polygons), np.int64)
+    total = np.empty(len(me.polygons), np.int64)
+    normal = np.empty(len(me.polygons) * 3, np.float64)
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", total)
+    me.polygons.foreach_get("normal", normal)
+    M = np.array(obj.matrix_world)
+    world = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+    nw = normal.reshape(-1, 3) @ np.linalg.inv(M[:3, :3])  # normals: the inverse transpose
+    face = np.empty(len(me.loops), np.int64)
+    for f, (a, b) in enumerate(zip(start, total)):
+        face[a:a + b] = f
+    uv = box_uvs(world[lv], nw[face])
+    layer = _uv_layer(me, uv_map)
+    layer.data.foreach_set("uv", uv.astype(np.float32).ravel())
+    me.uv_layers.active = layer
+    me.update()
+    return layer
+
+
+#: the ways :func:`set_metric_uvs` (the operator *Set Metric UVs*) gives an object metric UVs
+UV_MODES = (("KEEP", "Keep Unwrap", "Keep the object's own unwrap and rescale it to metres of surface"),
+            ("BOX", "Box", "Project each face onto the world axis plane it faces most, in metres"),
+            ("CYLINDER", "Cylinder", "Unwrap round the object's local z axis, in metres"))
+
+
+def set_metric_uvs(obj, mode: str = "KEEP", uv_map: str | None = None) -> str:
+    """Give ``obj`` the metric UVs the material expects (module notes): ``mode`` one of
+    :data:`UV_MODES`. Returns a line saying what was done (the headless form of the operator)."""
+    E = _errors()
+    if obj is None or obj.type != "MESH":
+        raise E.BTFValueError(f"object {getattr(obj, 'name', None)!r}: expected a mesh object")
+    if mode == "KEEP":
+        s = ensure_metric_uvs(obj, uv_map)
+        return f"{obj.name}: its unwrap scaled by {s:.4g} to metres of surface"
+    if mode == "BOX":
+        uv_box_metric(obj, uv_map)
+        return f"{obj.name}: box-projected UVs in metres"
+    if mode == "CYLINDER":
+        uv_unwrap_cylinder(obj, uv_map=uv_map or "UVMap")
+        return f"{obj.name}: cylinder UVs in metres round its z axis"
+    raise E.BTFValueError(f"UV mode {mode!r}; expected one of {', '.join(m for m, _, _ in UV_MODES)}")

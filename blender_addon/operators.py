@@ -15,6 +15,7 @@ import sys
 import bpy
 
 from . import jobs, steps
+from . import material as material_mod
 from ._core import core
 
 TIMER_S = 0.1
@@ -323,10 +324,33 @@ class BTF_OT_cancel(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class BTF_OT_set_metric_uvs(bpy.types.Operator):
+    """Give the active object the UVs the BTF materials expect: metres of surface"""
+    bl_idname = "btf.set_metric_uvs"
+    bl_label = "Set Metric UVs"
+    bl_options = {"REGISTER", "UNDO"}
+
+    mode: bpy.props.EnumProperty(name="Mode", items=[tuple(m) for m in material_mod.UV_MODES], default="KEEP")
+
+    @classmethod
+    def poll(cls, context):
+        ob = context.active_object
+        return ob is not None and ob.type == "MESH" and context.mode == "OBJECT"
+
+    def execute(self, context):
+        try:
+            line = material_mod.set_metric_uvs(context.active_object, self.mode)
+        except core("errors").BTFError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, line)
+        return {"FINISHED"}
+
+
 classes = (BTF_OT_make_example, BTF_OT_prepare_scans, BTF_OT_extrapolate, BTF_OT_build_material,
            BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan, BTF_OT_capture_refresh,
            BTF_OT_build_library,
-           BTF_OT_use_default_parameters, BTF_OT_cancel)
+           BTF_OT_use_default_parameters, BTF_OT_cancel, BTF_OT_set_metric_uvs)
 
 
 register, unregister = bpy.utils.register_classes_factory(classes)

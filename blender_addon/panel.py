@@ -10,6 +10,7 @@ import json
 import bpy
 
 from . import jobs, steps
+from . import material as material_mod
 from .props import PARAMETERS
 
 STEP_ORDER = ("prepare", "extrapolate", "material", "scene", "render")
@@ -237,7 +238,44 @@ def _wrap(text: str, width: int) -> list:
     return textwrap.wrap(text, width)
 
 
-classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture, BTF_PT_library)
+def _draw_metric_uvs(layout, context):
+    """The three ways to give the active object metric UVs (shared by both sidebars)."""
+    ob = context.active_object
+    col = layout.column(align=True)
+    col.label(text=f"Active: {ob.name}" if ob is not None else "No active object", icon="OBJECT_DATA")
+    for mode, label, _ in material_mod.UV_MODES:
+        col.operator("btf.set_metric_uvs", text=f"Set Metric UVs: {label}").mode = mode
+
+
+class BTF_PT_object(SidebarPanel, bpy.types.Panel):
+    """The BTF material on any object: the UVs it expects (metres of surface)."""
+    bl_idname = "BTF_PT_object"
+    bl_label = "Object"
+    bl_parent_id = "BTF_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        _draw_metric_uvs(self.layout, context)
+
+
+class BTF_PT_node_editor(bpy.types.Panel):
+    """The same, in the Shader Editor's sidebar, where the material is edited."""
+    bl_idname = "BTF_PT_node_editor"
+    bl_label = "BTF Material"
+    bl_space_type = "NODE_EDITOR"
+    bl_region_type = "UI"
+    bl_category = "BTF"
+
+    @classmethod
+    def poll(cls, context):
+        return getattr(context.space_data, "tree_type", "") == "ShaderNodeTree"
+
+    def draw(self, context):
+        _draw_metric_uvs(self.layout, context)
+
+
+classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture, BTF_PT_library,
+           BTF_PT_object, BTF_PT_node_editor)
 
 
 register, unregister = bpy.utils.register_classes_factory(classes)

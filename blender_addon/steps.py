@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 from . import prefs, props
 from ._core import core
@@ -273,7 +274,14 @@ def _render_finish(context, result):
     context.scene.btf.render_path = result["path"]
     img = bpy.data.images.load(result["path"], check_existing=True)
     img.reload()
-    return [f"rendered {Path(result['path']).name}: {image.shape[1]} x {image.shape[0]} px, "
+    # and a PNG beside the linear EXR, exposed as btf render's preview, for any image viewer
+    render = core("render")
+    params = render.Scene.from_json(context.scene["btf_scene"]) if "btf_scene" in context.scene else None
+    exposure = render.preview_exposure(image, params) if params is not None else 1.0
+    png = Path(result["path"]).with_suffix(".png")
+    core("imageio").write_image(png, core("colour").linear_to_srgb(np.clip(image * exposure, 0.0, 1.0)),
+                                dtype="uint8")
+    return [f"rendered {Path(result['path']).name} and {png.name}: {image.shape[1]} x {image.shape[0]} px, "
             f"largest value {float(image.max()):.3g}"]
 
 

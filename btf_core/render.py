@@ -226,6 +226,30 @@ class Scene:
                    light_intensity=intensity, background=float(background), samples=int(samples),
                    texture_scale=s)
 
+    @classmethod
+    def filling_for(cls, width_mm: float, height_mm: float, *, size=(128, 128), fov_deg: float = 30.0,
+                    margin: float = 0.97, **kw) -> "Scene":
+        """:meth:`default_for` with the camera moved in until the cylinder fills the frame (an asset
+        preview shows the material, not the backdrop: the default frames the whole cylinder, which
+        covers about a fifth of a square thumbnail). The light stays where the default puts it.
+
+        The silhouette's half width, ``asin(r / D)``, reaches the frame's side at ``D = r /
+        sin(fov_h / 2)``; the front surface, at ``D - r``, spans the frame's height at ``D = r + (h / 2)
+        / tan(fov_v / 2)``. The nearer of the two fills both ways; ``margin`` (< 1) comes a little
+        nearer still, so that no background shows at the grazing sides.
+
+        >>> s = Scene.filling_for(16.0, 16.0, size=(32, 32))
+        >>> float(coverage(s).min())
+        1.0
+        """
+        base = cls.default_for(width_mm, height_mm, size=size, fov_deg=fov_deg, **kw)
+        r, h = base.radius_mm, base.height_mm
+        tan_v = math.tan(math.radians(fov_deg) / 2)
+        tan_h = tan_v * base.width_px / max(base.height_px, 1)
+        d = margin * min(r / math.sin(math.atan(tan_h)), r + h / 2 / tan_v)
+        kw.setdefault("light_distance_mm", float(np.linalg.norm(base.light_position_mm)))
+        return cls.default_for(width_mm, height_mm, size=size, fov_deg=fov_deg, camera_distance_mm=d, **kw)
+
     def with_(self, **changes) -> "Scene":
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)

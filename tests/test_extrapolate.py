@@ -18,6 +18,7 @@ from btf_core.extrapolate.matching import btf_images, matching_lights
 from btf_core.extrapolate.engine import (ExtrapolationParams, extrapolate, read_index_map, side_paths,
                                          write_extrapolation)
 from btf_core.files import read
+from btf_core.imageio import read_image
 from btf_core.prepare.pipeline import ScanSet, open_scanset, read_scanset
 from btf_core.synth.truth import load_truth
 
@@ -148,6 +149,15 @@ def test_output_files(result, parts, tmp_path):
     np.testing.assert_array_equal(read_index_map(paths["index"], btf.width), result.index_map)
     rec = json.loads(paths["record"].read_text())
     assert rec["output"]["index_map"] == paths["index"].name
+    # the pictures to look at: the source's column and row across 0..255, the distance in grey
+    view, _ = read_image(paths["index_view"])
+    col, row = result.index_map % btf.width, result.index_map // btf.width
+    np.testing.assert_allclose(view[..., 0] * 255, col * 255 / (btf.width - 1), atol=0.51)
+    np.testing.assert_allclose(view[..., 1] * 255, row * 255 / (btf.height - 1), atol=0.51)
+    assert view[..., 0].max() - view[..., 0].min() > 0.5  # visible, not the near-black 16-bit map
+    dist, _ = read_image(paths["distance_view"])
+    white = rec["output"]["distance_view_white"]
+    np.testing.assert_allclose(dist[..., 0], np.clip(result.distance / white, 0, 1), atol=0.51 / 255)
     # an independent Bonn reader reads it, with the same values
     from pysmtb.btf import read_ubo_btf_dfmf
     meta, data = read_ubo_btf_dfmf(str(out))

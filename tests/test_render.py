@@ -353,3 +353,15 @@ def test_cmd_render_errors(tmp_path, capture):
     assert not list(tmp_path.glob("x*"))
     with pytest.raises(SystemExit):
         _parser().parse_args(["render", "f.btf", "-o", "x.exr", "--size", "12"])
+
+
+@pytest.mark.parametrize("size_mm", [(16.0, 16.0), (25.6, 16.0), (100.0, 5.0), (5.0, 100.0)])
+def test_the_asset_preview_framing_fills_the_thumbnail(size_mm):
+    from btf_core.render import Scene, coverage
+    default = Scene.default_for(*size_mm, size=(48, 48))
+    full = Scene.filling_for(*size_mm, size=(48, 48))
+    assert coverage(default).mean() < 0.5  # the whole cylinder, with the backdrop round it
+    assert coverage(full).min() == 1.0  # the material everywhere
+    # the light is where the test scene has it: the irradiance at the axis is the same
+    assert np.linalg.norm(full.light_position_mm) == pytest.approx(np.linalg.norm(default.light_position_mm))
+    assert full.light_intensity == pytest.approx(default.light_intensity)

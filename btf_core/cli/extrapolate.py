@@ -52,6 +52,7 @@ def cmd_extrapolate(args) -> int:
                   f"{a['exclusion_texels']} texels")
         print(f"  auto: {', '.join(f'{k} {v:.1f} s' for k, v in a['timing_s'].items())}")
     print(f"  index map {paths['index']}, distance {paths['distance']}, record {paths['record']}")
+    print(f"  to look at: {paths['index_view']} (the source's column and row as red and green), {paths['distance_view']}")
     return 0
 
 
@@ -62,7 +63,8 @@ def add_parsers(sub) -> None:
                                    "the sample texel whose constraint vector (surface descriptors and colours under "
                                    "four lights, over a (2R+1)^2 window) is nearest. Writes the BTF, its index map "
                                    "(<stem>_index.png: R = sample column, G = sample row, 16-bit), the match "
-                                   "distance (<stem>_distance.exr) and a record (<stem>.json).")
+                                   "distance (<stem>_distance.exr), a record (<stem>.json) and two pictures to "
+                                   "look at (<stem>_index_view.png, <stem>_distance.png).")
     s.add_argument("--btf", required=True, help="the sample BTF")
     s.add_argument("--scans", required=True, help="a scan set folder written by btf prepare")
     params.add_arguments(s, params.ExtrapolationParams)

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFCancelled, BTFValueError
-from ..util import one_blas_thread
 from ..params import ExtrapolationParams  # noqa: F401 (the engine's parameters; declared with the others)
+from ..util import one_blas_thread
 from . import constraints as con
 from . import descriptors as desc
 from .matching import btf_images, colour_factors, matching_lights
@@ -359,11 +359,30 @@ def constraint_vectors(btf, scans, params: ExtrapolationParams | None = None) ->
 
 
 def side_paths(output) -> dict:
-    """The files written beside an extrapolated BTF ``output``: index map, distance map, record."""
+    """The files written beside an extrapolated BTF ``output``: index map, distance map, record, and
+    two pictures to look at (the index map colour-coded, the distance map in grey)."""
     out = Path(output)
     stem = out.with_suffix("")
     return {"index": Path(f"{stem}_index.png"), "distance": Path(f"{stem}_distance.exr"),
-            "record": Path(f"{stem}.json")}
+            "record": Path(f"{stem}.json"), "index_view": Path(f"{stem}_index_view.png"),
+            "distance_view": Path(f"{stem}_distance.png")}
+
+
+def index_view_image(index_map: np.ndarray, sample_width: int, sample_height: int) -> np.ndarray:
+    """(H, W, 3) uint8 picture of an index map that any viewer shows: R = the source's column, G = its
+    row (0 to 255 across the sample), B = 128. The 16-bit index map holds texel numbers (0 .. 48 of
+    65535 for a 48-texel sample), which look black."""
+    im = np.asarray(index_map)
+    out = np.full(im.shape + (3,), 128, np.uint8)
+    out[..., 0] = np.round((im % sample_width) * (255.0 / max(sample_width - 1, 1)))
+    out[..., 1] = np.round((im // sample_width) * (255.0 / max(sample_height - 1, 1)))
+    return out
+
+
+def distance_view_image(distance: np.ndarray, scale: float) -> np.ndarray:
+    """(H, W, 1) uint8 picture of a distance map: 0 black, ``scale`` and above white."""
+    return np.round(np.clip(np.asarray(distance, np.float32) / max(scale, 1e-12), 0.0, 1.0) * 255.0
+                    ).astype(np.uint8)[..., None]
 
 
 def index_map_image(index_map: np.ndarray, sample_width: int) -> np.ndarray:
@@ -386,8 +405,9 @@ def read_index_map(path, sample_width: int) -> np.ndarray:
 def write_extrapolation(result: Extrapolation, output, *, format: str | None = None, progress=None,
                         cancel=None, inputs=()) -> dict:
     """Write the extrapolated BTF to ``output`` and, beside it, ``<stem>_index.png`` (the index map:
-    16-bit RGB, R = sample column, G = sample row), ``<stem>_distance.exr`` (constraint distance)
-    and ``<stem>.json`` (the record). The four are one output set (:func:`btf_core.publish.output_set`,
+    16-bit RGB, R = sample column, G = sample row), ``<stem>_distance.exr`` (constraint distance),
+    ``<stem>.json`` (the record) and two pictures, ``<stem>_index_view.png`` (:func:`index_view_image`)
+    and ``<stem>_distance.png`` (:func:`distance_view_image`). They are one output set (:func:`btf_core.publish.output_set`,
     manifest ``.<stem>.btfset.json``): they appear together or not at all, a side file this tool did
     not write is never replaced, and ``inputs`` (the sample, the scan set) are never written over.
     Returns the paths.
@@ -423,10 +443,22 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
                          ((y, index_map_image(result.index_map[y:y + 256], sw)) for y in range(0, H, 256)))
         write_image_rows(tmp / paths["distance"].name, result.distance.shape[1], H, 1,
                          ((y, result.distance[y:y + 256, :, None]) for y in range(0, H, 256)), dtype="float")
+        W = result.index_map.shape[1]
+        write_image_rows(tmp / paths["index_view"].name, W, H, 3,
+                         ((y, index_view_image(result.index_map[y:y + 256], sw, sh)) for y in range(0, H, 256)),
+                         dtype="uint8")
+        # white from 1.25 x the 95th percentile: the worst-matched texels stand out, the rest keep a range
+        scale = 1.25 * float(result.record.get("distance", {}).get("p95") or result.distance.max() or 1.0)
+        write_image_rows(tmp / paths["distance_view"].name, W, H, 1,
+                         ((y, distance_view_image(result.distance[y:y + 256], scale)) for y in range(0, H, 256)),
+                         dtype="uint8")
         staged = files.write(result.btf, tmp / output.name, format=format, progress=prog)
         written = output.parent / Path(staged).name
         rec = dict(result.record, output={"file": str(written), "format": format or "default",
-                                          "index_map": paths["index"].name, "distance": paths["distance"].name})
+                                          "index_map": paths["index"].name, "distance": paths["distance"].name,
+                                          "index_view": paths["index_view"].name,
+                                          "distance_view": paths["distance_view"].name,
+                                          "distance_view_white": scale})
         rec["timing_s"] = dict(rec.get("timing_s", {}), write_s=round(time.perf_counter() - t0, 3))
         (tmp / paths["record"].name).write_text(json.dumps(rec, indent=1))
         if cancel is not None and cancel():

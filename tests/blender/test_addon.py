@@ -12,10 +12,12 @@ import blender_addon
 from blender_addon import jobs, operators, panel, steps
 
 OPERATORS = ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview",
-             "find_scanners", "capture_scan", "capture_refresh", "build_library", "use_default_parameters", "cancel")
+             "find_scanners", "capture_scan", "capture_refresh", "build_library", "use_default_parameters", "cancel",
+             "set_metric_uvs")
 
 
-PANELS = ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps", "BTF_PT_capture", "BTF_PT_library")
+PANELS = ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps", "BTF_PT_capture", "BTF_PT_library",
+          "BTF_PT_object", "BTF_PT_node_editor")
 
 
 def registered() -> dict:
@@ -130,6 +132,7 @@ def test_panel_draws_with_every_call_valid(addon, example, tmp_path):
     assert "choose the sample BTF" in labels
     ops = [kw["operator"] for name, kw in log if name == "operator"]
     assert ops[:1] == ["btf.make_example"] and "btf.prepare_scans" in ops and "btf.render_preview" in ops
+    assert ops.count("btf.set_metric_uvs") == 6  # three ways, in the 3D view's and the Shader Editor's sidebars
     use_example(s, example, tmp_path)
     s.scan_source = "FILES"
     log.clear()

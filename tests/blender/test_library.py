@@ -118,6 +118,9 @@ def test_assets_listed_with_catalogs_tags_and_previews(built):
         prev.image_pixels_float.foreach_get(px)
         rgb = px.reshape(128, 128, 4)[..., :3]
         assert rgb.std() > 0.02 and 0.02 < rgb.mean() < 0.95  # a picture, not a flat or blank square
+        # the material fills it: next to no pixel shows the backdrop (radiance 0.1, in display values)
+        backdrop = 1.055 * 0.1 ** (1 / 2.4) - 0.055
+        assert np.all(np.abs(rgb - backdrop) < 0.01, axis=-1).mean() < 0.05
         for im in bpy.data.images:  # relative, inside the library: the folder can be moved
             assert im.filepath.startswith("//") and not im.packed_file
             assert Path(bpy.path.abspath(im.filepath)).resolve().is_relative_to(lib.resolve())

@@ -231,3 +231,64 @@ def test_metric_uvs():
     assert per_face.max() == pytest.approx(r * 2 * np.pi / 2.0, rel=1e-6)
     with pytest.raises(BTFValueError, match="texture_scale"):
         bmat.uv_unwrap_cylinder(cyl, texture_scale=0)
+
+
+def _uvs(obj) -> np.ndarray:
+    layer = obj.data.uv_layers.active
+    uv = np.empty(len(layer.data) * 2)
+    layer.data.foreach_get("uv", uv)
+    return uv.reshape(-1, 2)
+
+
+def test_set_metric_uvs_box_keeps_metres_on_every_face_and_is_not_mirrored():
+    me = bpy.data.meshes.new("box")
+    import bmesh
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    bm.to_mesh(me)
+    bm.free()
+    obj = bpy.data.objects.new("box", me)
+    obj.scale = (2.0, 0.5, 0.25)  # a 2 x 0.5 x 0.25 m box: every face a different size
+    obj.location = (3.0, 0.0, 0.0)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.update()
+    line = bmat.set_metric_uvs(obj, "BOX")
+    assert "box" in line
+    uv = _uvs(obj)
+    M = np.array(obj.matrix_world)
+    for poly in me.polygons:
+        loops = list(poly.loop_indices)
+        world = [M[:3, :3] @ np.array(me.vertices[me.loops[i].vertex_index].co) + M[:3, 3] for i in loops]
+        # every edge as long in UV as on the object: metres of surface
+        for a, b in zip(range(len(loops)), list(range(1, len(loops))) + [0]):
+            assert np.linalg.norm(uv[loops[a]] - uv[loops[b]]) == pytest.approx(np.linalg.norm(world[a] - world[b]))
+        # seen from outside, the texture is not mirrored: the UV winding follows the face's
+        q = uv[loops]
+        signed = 0.5 * np.sum(q[:, 0] * np.roll(q[:, 1], -1) - np.roll(q[:, 0], -1) * q[:, 1])
+        assert signed > 0, poly.normal
+
+
+def test_set_metric_uvs_operator_and_its_errors(tmp_path):
+    import blender_addon
+    blender_addon.register()
+    try:
+        obj = grid_plane(2.0, 0.5)
+        bpy.context.view_layer.objects.active = obj
+        assert bpy.ops.btf.set_metric_uvs(mode="KEEP") == {"FINISHED"}
+        uv = _uvs(obj)
+        # the 1 m^2 plane's square unwrap: 1 m^2 of UV, its top left at the origin
+        assert np.ptp(uv[:, 0]) * np.ptp(uv[:, 1]) == pytest.approx(1.0)
+        assert uv[:, 0].min() == pytest.approx(0) and uv[:, 1].max() == pytest.approx(0)
+        obj.scale = (4.0, 1.0, 1.0)  # 4 m^2 now: the unwrap scaled to match
+        bpy.context.view_layer.update()
+        assert bpy.ops.btf.set_metric_uvs(mode="KEEP") == {"FINISHED"}
+        assert np.ptp(_uvs(obj)[:, 0]) * np.ptp(_uvs(obj)[:, 1]) == pytest.approx(4.0)
+        assert bpy.ops.btf.set_metric_uvs(mode="CYLINDER") == {"FINISHED"}
+        empty = bpy.data.objects.new("empty", None)
+        bpy.context.scene.collection.objects.link(empty)
+        bpy.context.view_layer.objects.active = empty
+        assert not bpy.ops.btf.set_metric_uvs.poll()  # a mesh only
+        with pytest.raises(BTFValueError, match="UV mode 'SPHERE'"):
+            bmat.set_metric_uvs(obj, "SPHERE")
+    finally:
+        blender_addon.unregister()

@@ -22,10 +22,15 @@ def test_whole_flow_on_synthetic_data_writes_a_blend_and_a_render(tmp_path):
     from btf_core.imageio import read_image
     img, _ = read_image(summary["render"])
     assert float(img[..., :3].max()) > 0.05
+    png, _ = read_image(Path(summary["render"]).with_suffix(".png"))  # a picture any viewer shows
+    assert png.shape[:2] == img.shape[:2] and png[..., :3].std() > 0.02
     bpy.ops.wm.open_mainfile(filepath=summary["blend"])
     assert summary["material"] in bpy.data.materials and bpy.context.scene.camera is not None
     cyl = [o for o in bpy.data.objects if o.type == "MESH" and o.active_material is not None]
     assert cyl and cyl[0].active_material.name == summary["material"]
+    # the test scene only: the startup file's cube, light and camera are gone
+    from blender_addon import scene
+    assert sorted(o.name for o in bpy.data.objects) == sorted([scene.CYLINDER, scene.CAMERA, scene.LIGHT])
 
 
 def test_bad_input_fails_with_a_clear_message(tmp_path):
