@@ -35,7 +35,7 @@ import time
 import uuid
 import warnings
 
-from .errors import BTFCancelled, BTFError, BTFValueError
+from .errors import BTFCancelled, BTFValueError
 
 POLL_S = 0.2        # how often the client looks at cancel() while it waits for tasks
 EVENT_POLL_S = 0.5  # how often a task asks the scheduler whether the build was cancelled
@@ -71,14 +71,11 @@ def session(scheduler: str | None = None, workers: int | None = None, *, log=Non
     if scheduler is None and workers is None:
         yield None
         return
-    if scheduler is not None and workers is not None:
-        raise BTFValueError(f"--scheduler {scheduler} and --workers {workers}: expected one of them (a running "
-                            "cluster, or a local one of N workers)")
+    from .params import ClusterOptions
+    ClusterOptions(scheduler, workers).validate()
     dist = _distributed()
     if workers is not None:
         n = int(workers)
-        if n < 1:
-            raise BTFValueError(f"--workers {workers}: expected at least 1 worker process")
         import logging
 
         import dask
@@ -239,24 +236,17 @@ def _event_cancel(name: str):
 
 
 def _material_task(build, entry, library_dir, event_name):
-    """One material's core part on a worker, ``build(entry, library_dir, cancel=, log=)``:
-    ``("built", record, log lines, seconds)`` or ``("failed", message, log lines, seconds)``; a
-    cancel raises."""
+    """One material's core part on a worker, ``build(entry, library_dir, cancel=, log=)`` returning
+    ``(status, record or message, seconds)`` (the material's own failure caught, as in a local
+    build, so it is not retried); returns that with the log lines before the seconds."""
     lines = []
-    t0 = time.perf_counter()
-    try:
-        rec = build(entry, library_dir, cancel=_event_cancel(event_name), log=lines.append)
-    except BTFCancelled:
-        raise
-    except Exception as err:  # the material's own failure, as in a local build: not retried
-        msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
-        return "failed", msg, lines, time.perf_counter() - t0
-    return "built", rec, lines, time.perf_counter() - t0
+    status, value, seconds = build(entry, library_dir, cancel=_event_cancel(event_name), log=lines.append)
+    return status, value, lines, seconds
 
 
 def material_runner(client, build, *, cancel=None):
-    """Run ``build`` (:func:`btf_core.workflow.library_material`, a module-level function: the workers
-    import it by name) for many entries on ``client``'s cluster.
+    """Run ``build`` (:func:`btf_core.workflow.library_material_outcome`, a module-level function: the
+    workers import it by name) for many entries on ``client``'s cluster.
 
     Returns ``run(entries, library_dir)``, which yields ``(entry, status, record or message, lines,
     seconds)`` as the materials finish, in any order.

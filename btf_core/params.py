@@ -438,6 +438,9 @@ class ClusterOptions:
                                                   "machine (0 in the panel: in this process)")
 
     def validate(self) -> None:
-        check_ranges(self)
         if self.scheduler is not None and self.workers is not None:
-            raise BTFValueError(f"--scheduler {self.scheduler} and --workers {self.workers}: expected one of them")
+            raise BTFValueError(f"--scheduler {self.scheduler} and --workers {self.workers}: expected one of them "
+                                "(a running cluster, or a local one of N workers)")
+        if isinstance(self.workers, int) and not isinstance(self.workers, bool) and self.workers < 1:
+            raise BTFValueError(f"--workers {self.workers}: expected at least 1 worker process")
+        check_ranges(self)

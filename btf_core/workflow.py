@@ -627,6 +627,21 @@ def library_material(entry, library_dir, *, progress=None, cancel=None, log=None
             "built": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
+def library_material_outcome(entry, library_dir, *, cancel=None, log=None) -> tuple[str, object, float]:
+    """:func:`library_material` with the material's own failure (any :class:`~btf_core.errors.BTFError`
+    or a Python error in a step) caught: ``("built", record, seconds)`` or ``("failed", message,
+    seconds)``; a cancel raises. One material of a local build and of a cluster's."""
+    t0 = time.perf_counter()
+    try:
+        rec = library_material(entry, library_dir, cancel=cancel, log=log)
+    except BTFCancelled:
+        raise
+    except Exception as err:  # reported with the entry's name; the others go on
+        msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
+        return "failed", msg, time.perf_counter() - t0
+    return "built", rec, time.perf_counter() - t0
+
+
 def library_build(catalog_path, library_dir, *, pack: bool = False, progress=None, cancel=None, log=None,
                   scheduler: str | None = None, workers: int | None = None):
     """The core part of ``btf library build``: plan, then prepare/extrapolate/fit what changed.
@@ -688,21 +703,12 @@ def library_build(catalog_path, library_dir, *, pack: bool = False, progress=Non
                 if progress is not None:
                     progress(i, len(todo), it.entry.name)
                 log(f"building {it.entry.name} ({it.reason})")
-                t1 = time.perf_counter()
-                try:
-                    rec = library_material(it.entry, lib, cancel=cancel, log=log)
-                except BTFCancelled:
-                    raise
-                except Exception as err:  # reported with the entry's name; the others go on
-                    msg = str(err) if isinstance(err, BTFError) else f"{type(err).__name__}: {err}"
-                    finished(it, "failed", msg, time.perf_counter() - t1)
-                    continue
-                finished(it, "built", rec, time.perf_counter() - t1)
+                finished(it, *library_material_outcome(it.entry, lib, cancel=cancel, log=log))
         else:
             by_slug = {it.entry.slug: it for it in todo}
             for it in todo:
                 log(f"building {it.entry.name} ({it.reason}) on the cluster")
-            run = cluster.material_runner(client, library_material, cancel=cancel)
+            run = cluster.material_runner(client, library_material_outcome, cancel=cancel)
             for n, (entry, status, value, lines, seconds) in enumerate(run([it.entry for it in todo], lib)):
                 for line in lines:
                     log(line)
