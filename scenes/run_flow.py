@@ -80,9 +80,11 @@ def run(a) -> int:
     out = Path(a.output).resolve()
     out.mkdir(parents=True, exist_ok=True)
     # A headless run starts from Blender's startup file: its cube enclosed the test scene and
-    # darkened the backdrop (0.012 against 0.349), and its light and camera stayed beside ours.
-    for ob in list(bpy.data.objects):
-        bpy.data.objects.remove(ob, do_unlink=True)
+    # darkened the backdrop (0.012 against 0.349), and its light and camera stayed beside ours. A
+    # .blend the user opened with it keeps its objects.
+    if not bpy.data.filepath:
+        for ob in list(bpy.data.objects):
+            bpy.data.objects.remove(ob, do_unlink=True)
     s = bpy.context.scene.btf
     s.output_dir = str(out)
     s.auto = a.auto
