@@ -240,7 +240,13 @@ def _material_task(build, entry, library_dir, event_name):
     ``(status, record or message, seconds)`` (the material's own failure caught, as in a local
     build, so it is not retried); returns that with the log lines before the seconds."""
     lines = []
-    status, value, seconds = build(entry, library_dir, cancel=_event_cancel(event_name), log=lines.append)
+    t0 = time.perf_counter()
+    try:
+        status, value, seconds = build(entry, library_dir, cancel=_event_cancel(event_name), log=lines.append)
+    except BTFCancelled:
+        # a result, not an error: an error is logged by the worker with its traceback, under the
+        # client's one line of an interrupt
+        return "cancelled", None, lines, time.perf_counter() - t0
     return status, value, lines, seconds
 
 
@@ -282,5 +288,7 @@ def material_runner(client, build, *, cancel=None):
                 yield futures[f], "failed", f"on the cluster: {type(error).__name__}: {error}", [], 0.0
                 continue
             status, value, lines, seconds = result
+            if status == "cancelled":
+                raise BTFCancelled("cancelled; the cluster's tasks were stopped")
             yield futures[f], status, value, lines, seconds
     return run
