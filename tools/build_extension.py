@@ -82,15 +82,17 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def pip_download(dest: Path, platform: str, python: str, requirements: list[str]) -> list[Path]:
-    """Download the wheels for one (platform, Python); returns the files pip placed in ``dest``."""
-    before = set(dest.glob("*.whl"))
+def pip_download(dest: Path, platform: str, python: str, requirements: list[str]) -> None:
+    """Download the wheels for one (platform, Python) into ``dest``; files already there are kept.
+
+    What pip placed is not what this returns: a wheel shared between Pythons (``abi3``, ``py3``) that is
+    already in ``dest`` from the other Python is not downloaded again, so "new files" would drop it.
+    """
     cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--disable-pip-version-check", "--no-deps",
            "--only-binary=:all:", "--implementation", "cp", "--python-version", python, "--dest", str(dest)]
     for tag in PLATFORMS[platform]:
         cmd += ["--platform", tag]
     subprocess.run(cmd + requirements, check=True)
-    return sorted(set(dest.glob("*.whl")) - before) or sorted(before)
 
 
 def lock(platforms, pythons) -> None:
@@ -117,21 +119,47 @@ def lock(platforms, pythons) -> None:
     print(f"wrote {LOCK.relative_to(ROOT)}: {len(wheels)} wheels")
 
 
+def locked_wheels() -> dict[str, list[str]]:
+    """The lock's requirement -> the wheel file names it lists (the ``# name`` lines above each pin)."""
+    if not LOCK.is_file():
+        raise BuildError(f"{LOCK} missing: run python tools/build_extension.py --lock")
+    files, out = [], {}
+    for line in LOCK.read_text().splitlines():
+        if line.startswith("# ") and line.endswith(".whl"):
+            files.append(line[2:].strip())
+        elif "==" in line and not line.startswith((" ", "#")):
+            out[line.split()[0]] = files
+            files = []
+    return out
+
+
 def locked_hashes() -> set[str]:
     if not LOCK.is_file():
         raise BuildError(f"{LOCK} missing: run python tools/build_extension.py --lock")
     return {part.split(":", 1)[1] for part in LOCK.read_text().split() if part.startswith("--hash=sha256:")}
 
 
-def fetch_wheels(platforms, pythons) -> list[Path]:
-    """The locked wheels for ``platforms`` x ``pythons``, downloaded once into build/extension/wheels."""
-    WHEEL_CACHE.mkdir(parents=True, exist_ok=True)
+def fetch_wheels(platforms, pythons, cache: Path = WHEEL_CACHE) -> list[Path]:
+    """The locked wheels for ``platforms`` x ``pythons``: one per requirement and (platform, Python).
+
+    Downloaded once into ``cache`` (build/extension/wheels); chosen from the lock's file list, so a
+    wheel is bundled whether this run downloaded it or an earlier one did.
+    """
+    cache.mkdir(parents=True, exist_ok=True)
     hashes = locked_hashes()
+    by_req = locked_wheels()
     wanted = []
     for platform in platforms:
         for python in pythons:
-            got = pip_download(WHEEL_CACHE, platform, python, ["--require-hashes", "-r", str(LOCK)])
-            wanted += [w for w in got if _wheel_matches(w.name, platform, python)]
+            pip_download(cache, platform, python, ["--require-hashes", "-r", str(LOCK)])
+            for req in REQUIREMENTS:
+                names = [n for n in by_req.get(req, []) if _wheel_matches(n, platform, python)]
+                if len(names) != 1:
+                    raise BuildError(f"{LOCK.name}: {req} lists {len(names)} wheels for {platform}, Python "
+                                     f"{python}; expected exactly one (re-lock: --lock)")
+                if not (cache / names[0]).is_file():
+                    raise BuildError(f"{cache / names[0]}: pip did not download it; expected it for {req}")
+                wanted.append(cache / names[0])
     wanted = sorted(set(wanted))
     for w in wanted:
         if sha256(w) not in hashes:
@@ -178,7 +206,8 @@ def run_ext(blender_ext: Path, *args) -> str:
     return r.stdout
 
 
-def build(platforms, pythons, output: Path, blender_ext: Path | None = None) -> list[Path]:
+def build(platforms, pythons, output: Path, blender_ext: Path | None = None,
+          cache: Path = WHEEL_CACHE) -> list[Path]:
     """Build and validate one zip per (Blender range, platform); returns their paths.
 
     The names say both: ``btf_extrapolation-<version>-blender4.2-linux_x64.zip`` (Blender 4.2 to 5.0,
@@ -191,7 +220,7 @@ def build(platforms, pythons, output: Path, blender_ext: Path | None = None) -> 
     output.mkdir(parents=True, exist_ok=True)
     zips = []
     for python in pythons:
-        wheels = fetch_wheels(platforms, (python,))
+        wheels = fetch_wheels(platforms, (python,), cache)
         src = stage(ROOT / "build" / "extension" / f"stage-py{python}", wheels, platforms, python)
         name = f"{meta['id']}-{meta['version']}-blender{BLENDER_RANGES[python][0].rsplit('.', 1)[0]}.zip"
         args = ["build", "--source-dir", str(src), "--output-filepath", str(output / name), "--split-platforms"]

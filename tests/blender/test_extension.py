@@ -14,9 +14,14 @@ import build_extension  # noqa: E402
 
 @pytest.fixture(scope="module")
 def extension_zip(tmp_path_factory):
-    """tools/build_extension.py for this machine's platform (both Pythons' wheels, as shipped)."""
+    """tools/build_extension.py for this machine's platform (both Pythons' wheels, as shipped).
+
+    From an empty wheel cache, as on a fresh machine: wheels shared by both Pythons (abi3, py3) were
+    once dropped from the second zip when the first had just downloaded them.
+    """
     out = tmp_path_factory.mktemp("dist")
-    zips = build_extension.build(("linux-x64",), build_extension.PYTHONS, out)
+    zips = build_extension.build(("linux-x64",), build_extension.PYTHONS, out,
+                                 cache=tmp_path_factory.mktemp("wheel-cache"))
     assert [z.name for z in zips] == ["btf_extrapolation-0.1.0-blender4.2-linux_x64.zip",
                                       "btf_extrapolation-0.1.0-blender5.1-linux_x64.zip"]
     return zips[1] if sys.version_info >= (3, 13) else zips[0]  # the one for this bpy: 5.1+ or 4.2-5.0
@@ -37,6 +42,26 @@ def test_zip_is_valid_and_has_no_numpy(extension_zip):
     assert 'blender_version_min = "5.1.0"' in other.read("blender_manifest.toml").decode()
     assert not any("numpy" in n for n in wheels)
     assert not any("__pycache__" in n for n in names)
+
+
+def test_every_zip_bundles_each_locked_wheel_once(extension_zip):
+    import hashlib
+    import zipfile
+    hashes = build_extension.locked_hashes()
+    for python, blender in (("3.11", "blender4.2"), ("3.13", "blender5.1")):
+        z = zipfile.ZipFile(extension_zip.with_name(extension_zip.name.replace("blender5.1", blender)
+                                                    .replace("blender4.2", blender)))
+        wheels = {n[len("wheels/"):]: hashlib.sha256(z.read(n)).hexdigest()
+                  for n in z.namelist() if n.startswith("wheels/") and n.endswith(".whl")}
+        expected = set()
+        for req, files in build_extension.locked_wheels().items():
+            mine = [f for f in files if build_extension._wheel_matches(f, "linux-x64", python)]
+            assert len(mine) == 1, (req, python, files)
+            expected.add(mine[0])
+        assert set(wheels) == expected, (blender, sorted(set(wheels) ^ expected))
+        assert all(h in hashes for h in wheels.values()), blender
+        manifest = z.read("blender_manifest.toml").decode()
+        assert all(f"./wheels/{w}" in manifest for w in expected), blender
 
 
 def test_install_with_blenders_operator_and_run_the_flow(extension_zip, tmp_path):
