@@ -126,32 +126,83 @@ def atomic_output(path, *, fsync: bool = True):
     return atomic_file(path, fsync=fsync)
 
 
-class Progress:
-    """A progress callback ``progress(done, total)`` that draws a bar on stderr.
+#: How much the command line says: 0 with ``-q`` (results, warnings and errors only), 1 by default,
+#: 2 with ``-v`` (every step's messages, progress lines every tenth). Set by :func:`set_verbosity`.
+VERBOSITY = 1
 
-    The bar appears only once the work has taken more than ``delay`` seconds, so quick runs stay
-    quiet, and never when stderr is not a terminal unless ``force`` is set.
+
+def set_verbosity(level: int) -> None:
+    """Set :data:`VERBOSITY` (0 quiet, 1 normal, 2 verbose) for :class:`Progress` and :func:`info`."""
+    global VERBOSITY
+    VERBOSITY = int(level)
+
+
+def info(line: str) -> None:
+    """Print one informational line (a step's message) unless ``-q``; the ``log`` of the commands."""
+    if VERBOSITY >= 1:
+        print(line, flush=True)
+
+
+def detail(line: str) -> None:
+    """Print one line of a step's detail only with ``-v``."""
+    if VERBOSITY >= 2:
+        print(line, flush=True)
+
+
+class Progress:
+    """A progress callback ``progress(done, total)`` for the command line, on stderr.
+
+    On a terminal it draws a bar, once the work has taken more than ``delay`` seconds, so quick runs
+    stay quiet. Elsewhere (piped, logged, a job system) it prints lines: ``desc: 50% (2/4), 3.1 s``
+    at each quarter once ``delay`` has passed (each tenth with ``-v``), and ``desc: done (4) in
+    6.2 s`` when the work is complete, so a log shows one line per step at least. ``-q`` silences it.
+    ``force`` draws the bar on any stream.
     """
 
     def __init__(self, desc: str, delay: float = 1.0, force: bool = False, stream=None):
         self.desc = desc
         self.delay = delay
         self.stream = stream or sys.stderr
-        self.enabled = force or getattr(self.stream, "isatty", lambda: False)()
+        tty = force or getattr(self.stream, "isatty", lambda: False)()
+        self.mode = "off" if VERBOSITY <= 0 else ("bar" if tty else "lines")
         self.start = time.monotonic()
         self._bar = None
+        self._shown = -1  # the last fraction step printed in line mode
+        self._finished = False
 
     def __call__(self, done, total):
-        if not self.enabled:
+        if self.mode == "off":
+            return
+        elapsed = time.monotonic() - self.start
+        if self.mode == "lines":
+            self._line(done, total, elapsed)
             return
         if self._bar is None:
-            if time.monotonic() - self.start < self.delay:
+            if elapsed < self.delay:
                 return
             from tqdm import tqdm
-            self._bar = tqdm(total=total, desc=self.desc, file=self.stream, leave=False, dynamic_ncols=True)
+            # initial=done: the rate counts from here; counted from 0 it read millions of it/s when the
+            # bar first appeared mid-way (after the fit's sheen trials)
+            self._bar = tqdm(total=total, initial=done, desc=self.desc, file=self.stream, leave=False,
+                             dynamic_ncols=True)
         self._bar.total = total
         self._bar.n = done
         self._bar.refresh()
+
+    def _line(self, done, total, elapsed):
+        if total and done >= total:
+            if not self._finished:
+                self._finished = True
+                print(f"{self.desc}: done ({total}) in {elapsed:.1f} s", file=self.stream, flush=True)
+            return
+        if not total or elapsed < self.delay:
+            return
+        steps = 10 if VERBOSITY >= 2 else 4
+        k = int(steps * done / total)
+        if k > self._shown and k > 0:
+            self._shown = k
+            print(f"{self.desc}: {100 * done / total:.0f}% ({done}/{total}), {elapsed:.1f} s", file=self.stream,
+                  flush=True)
 
     def close(self):
         if self._bar is not None:

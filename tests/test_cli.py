@@ -108,3 +108,18 @@ def test_demo_runs_the_main_job(tmp_path):
     assert m, r.stdout
     tiled, extrapolated, log_tiled, log_extrapolated = (float(v) for v in m.groups())
     assert extrapolated < tiled and log_extrapolated < log_tiled
+
+
+def test_quiet_and_verbose_on_a_pipe(tmp_path):
+    """A piped run (a log, a job system) shows one progress line per step; -q only the result; -v more."""
+    args = ["synth", "cloth", "--size", "64x64", "--sample-size", "32x32", "--sampling", "small1", "--k", "4"]
+    normal = run(*args, "-o", tmp_path / "a")
+    assert "sample BTF: done (" in normal.stderr and "scans: 4 x" in normal.stdout
+    quiet = run("-q", *args, "-o", tmp_path / "b")
+    assert quiet.stderr == "" and len(quiet.stdout.splitlines()) == 1
+    assert quiet.stdout.startswith(f"wrote {tmp_path / 'b'} in ") and len(normal.stdout.splitlines()) > 1
+    assert run(*args, "-o", tmp_path / "c", "--quiet").stderr == ""
+    p = run(*args, "-o", tmp_path / "d", "-q", "-v", check=False)
+    assert p.returncode == 2 and "not allowed with argument" in p.stderr
+    p = run("-q", *args, "-o", tmp_path / "e", "-v", check=False)
+    assert p.returncode == 2 and "-q and -v" in p.stderr

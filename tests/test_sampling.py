@@ -56,3 +56,36 @@ def test_progress_bar_appears_only_after_the_delay():
     bar(1, 4)
     bar.close()
     assert quiet.getvalue() == ""
+
+
+def test_progress_off_a_terminal_prints_lines_and_the_end_once(monkeypatch):
+    from btf_core import util
+    out = io.StringIO()  # not a terminal: lines, not a bar
+    bar = Progress("work", delay=0.0, stream=out)
+    for done in range(0, 101):
+        bar(done, 100)
+    bar(100, 100)
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert [l.split(":")[1].split("%")[0].strip() for l in lines[:-1]] == ["25", "50", "75"]
+    assert lines[-1].startswith("work: done (100) in ") and len(lines) == 4
+    monkeypatch.setattr(util, "VERBOSITY", 2)
+    out = io.StringIO()
+    bar = Progress("work", delay=0.0, stream=out)
+    for done in range(0, 101):
+        bar(done, 100)
+    assert len(out.getvalue().splitlines()) == 10  # each tenth, then done
+    monkeypatch.setattr(util, "VERBOSITY", 0)
+    out = io.StringIO()
+    bar = Progress("work", delay=0.0, force=True, stream=out)
+    bar(100, 100)
+    assert out.getvalue() == ""
+
+
+def test_progress_bar_rate_counts_from_where_it_appears():
+    out = io.StringIO()
+    bar = Progress("work", delay=0.0, force=True, stream=out)
+    bar(9_000_000, 10_000_000)  # work done before the bar shows (the fit's sheen trials) is no rate
+    assert bar._bar.format_dict["initial"] == 9_000_000
+    assert "?it/s" in out.getvalue() or " 0.00it/s" in out.getvalue()
+    bar.close()

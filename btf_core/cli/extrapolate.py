@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .. import params
-from ..util import Progress
+from ..util import Progress, detail
 
 
 def cmd_extrapolate(args) -> int:
@@ -14,7 +14,7 @@ def cmd_extrapolate(args) -> int:
         res = workflow.extrapolate(args.btf, args.scans, args.output,
                                    params.from_namespace(params.ExtrapolationParams, args),
                                    auto=args.auto, format=args.format, progress=bar, scheduler=where.scheduler,
-                                   workers=where.workers)
+                                   workers=where.workers, log=detail)
     r, p, paths = res.data["record"], res.data["params"], res.outputs
     sw, sh = res.data["sample_size"]
     (w, h), s = r["target"]["size_texels"], r["search"]

@@ -27,11 +27,11 @@ def add_parsers(sub):
 
 
 def cmd_fit(args) -> int:
-    from ..util import Progress
+    from ..util import Progress, info
     from ..workflow import fit
     opts = params.from_namespace(params.FitOptions, args)
     with Progress("fit") as bar:
-        res = fit(args.file, args.output, args.name, format=args.format, options=opts, progress=bar, log=print)
+        res = fit(args.file, args.output, args.name, format=args.format, options=opts, progress=bar, log=info)
     f = res.figures
     print(f"{res.outputs['textureset']}: {f['size_texels']} texels ({f['texels_fitted']} fitted, "
           f"{f['per_texel_ms']:.2f} ms each), sheen {'on' if f['sheen'] else 'off'}; "

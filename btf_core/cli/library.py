@@ -22,6 +22,7 @@ from pathlib import Path
 
 from .. import params
 from ..errors import BTFError, BTFValueError
+from ..util import info
 
 SCRIPT_MODULE = "blender_addon.library_script"
 
@@ -67,6 +68,14 @@ def blender_command(blender: str | None, args: list, *, factory: bool = True) ->
             "--python-expr", expr, "--", *args]
 
 
+def _library_log(line: str) -> None:
+    """A material that failed or was skipped always shows; where it runs unless -q; the rest with -v."""
+    from ..util import VERBOSITY
+    if line.startswith(("failed", "skipped")) or (VERBOSITY >= 1 and line.startswith(("cluster", "local cluster"))) \
+            or VERBOSITY >= 2:
+        print(line, file=sys.stderr, flush=True)
+
+
 def cmd_build(args) -> int:
     from .. import library, workflow
     t0 = time.perf_counter()
@@ -76,8 +85,8 @@ def cmd_build(args) -> int:
         blender_command(args.blender, [])  # no Blender: say so before the core part runs for minutes
     report = workflow.library_build(
         args.catalog, args.output, pack=args.pack, scheduler=where.scheduler, workers=where.workers,
-        progress=lambda done, total, name: name and print(f"[{done + 1}/{total}] {name}", flush=True),
-        log=lambda line: line.startswith(("failed", "skipped", "cluster", "local cluster")) and print(line, file=sys.stderr))
+        progress=lambda done, total, name: name and info(f"[{done + 1}/{total}] {name}"),
+        log=_library_log)
     slugs = list(report.pending)
     if slugs or args.register:
         with tempfile.TemporaryDirectory() as d:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .. import params
 from ..errors import BTFValueError
-from ..util import Progress
+from ..util import Progress, detail, info
 
 
 def cmd_prepare(args) -> int:
@@ -25,10 +25,10 @@ def cmd_prepare(args) -> int:
                             "in the order SCAN_0 SCAN_90 SCAN_180 SCAN_270, or one btf capture folder")
     if isinstance(scans, str):
         used, cc, _, _ = workflow.resolve_scans(scans, args.colorchecker, args.correction)
-        print(f"folder {scans}: {', '.join(q.name for q in used)}" + (f", {cc.name}" if cc else ""))
+        info(f"folder {scans}: {', '.join(q.name for q in used)}" + (f", {cc.name}" if cc else ""))
     with Progress("preparing") as bar:
         res = workflow.prepare(scans, args.btf, args.output, colorchecker=args.colorchecker,
-                               correction=args.correction, debug_dir=args.debug_dir, progress=bar,
+                               correction=args.correction, debug_dir=args.debug_dir, progress=bar, log=detail,
                                **dataclasses.asdict(opts))
     r, used = res.data["record"], res.data["scans"]
     print(f"wrote {args.output}: 4 x {res.figures['size_texels']} texels at {res.figures['pitch_mm']:g} mm "

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .. import params
-from ..util import Progress
+from ..util import Progress, info
 
 
 def cmd_synth(args) -> int:
@@ -11,7 +11,7 @@ def cmd_synth(args) -> int:
     from ..workflow import synth
     with Progress("sample BTF") as bar:
         res = synth(args.material, args.output, params.from_namespace(SynthOptions, args), preview=args.preview,
-                    progress=bar, log=print)
+                    progress=bar, log=info)
     print(f"wrote {args.output} in {res.seconds:.1f} s")
     return 0
 
