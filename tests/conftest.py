@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -51,3 +53,11 @@ def make_capture(folder, material="leather", size=(160, 160), sample_size=(48, 4
 def capture(tmp_path_factory):
     """Leather, 160 x 160 texels with a 48 x 48 sample (small2 sampling): about 6 s."""
     return make_capture(tmp_path_factory.mktemp("capture") / "leather")
+
+
+_PROGRESS_LINE = re.compile(r"^[\w ()]+: (\d+% \(\d+/\d+\), [\d.]+ s|done \(\d+\) in [\d.]+ s)$")
+
+
+def messages(stderr: str) -> list:
+    """The lines of ``stderr`` that are not progress lines (``btf_core.util.Progress`` off a terminal)."""
+    return [line for line in stderr.strip().splitlines() if not _PROGRESS_LINE.match(line)]

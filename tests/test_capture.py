@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import messages
 from btf_core.capture import acquire, devices
 from btf_core.capture.acquire import OptionInfo, Scanner, choose_off_value, parse_option_value, thumbnail
 from btf_core.capture.errors import CaptureError, ScannerError
@@ -548,7 +549,7 @@ class LiveBtf:
         err = self.p.stderr.read().decode(errors="replace")
         rc = self.p.wait(60)
         self._reader.join(10)
-        return rc, err.strip().splitlines(), time.monotonic() - t0
+        return rc, messages(err), time.monotonic() - t0
 
 
 def assert_interrupted(rc, lines, folder):
@@ -607,7 +608,7 @@ def test_ctrl_c_at_every_moment_of_btf_capture_then_resume(tmp_path, sane_config
         (out / name).write_bytes(b"partial")
     r = run_btf([*args, "--yes"], sane_config)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert r.stdout.count("wrote ") == 4 and "capture complete" in r.stdout and r.stderr == ""
+    assert r.stdout.count("wrote ") == 4 and "capture complete" in r.stdout and messages(r.stderr) == []
     assert f"removed what an earlier run that was killed left half-written: {', '.join(sorted(stale))}" in r.stdout
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == sorted([live, foreign])
     assert digest(out / "scan_0.tif") == kept and read_capture(out).scans[0] == out / "scan_0.tif"

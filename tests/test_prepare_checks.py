@@ -9,6 +9,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
+from conftest import messages
 from btf_core import BTFError
 from btf_core.cli import main
 from btf_core.files import read
@@ -78,7 +79,7 @@ def test_a_bad_parameter_is_one_line_and_exit_2(option, value, tmp_path, capsys)
     out = tmp_path / "out"
     rc = main(["prepare", *(str(tmp_path / n) for n in SCAN_NAMES), "--btf", str(tmp_path / "sample.btf"),
                "-o", str(out), f"{option}={value}"])
-    err = capsys.readouterr().err.strip().splitlines()
+    err = messages(capsys.readouterr().err)
     assert rc == 2 and len(err) == 1, err
     assert err[0].startswith(f"btf prepare: error: {option} {value}") and "expected" in err[0], err[0]
     assert not out.exists()
@@ -118,7 +119,7 @@ def test_dpi_coarser_than_the_btf_is_a_warning():
 def test_four_copies_of_one_scan_are_refused(captures, tmp_path, capsys):
     s = captures["leather"]
     rc = main(["prepare", *(str(s / "scan_0.tif"),) * 4, "--btf", str(s / "sample.btf"), "-o", str(tmp_path / "o")])
-    err = capsys.readouterr().err.strip().splitlines()
+    err = messages(capsys.readouterr().err)
     assert rc == 2 and len(err) == 1 and "the same pixels as" in err[0] and "scan_0.tif" in err[0], err
     scans = loaded(s)[0]
     with pytest.raises(BTFError, match="scan_90.tif: the same pixels as scan_0.tif turned by 90 degrees"):
@@ -181,7 +182,7 @@ def test_warnings_go_into_scanset_json_and_are_printed(capture, captures, tmp_pa
     out = tmp_path / "prepared"
     rc = main(["prepare", *(str(capture / n) for n in SCAN_NAMES), "--btf", str(wood), "--colorchecker",
                str(capture / "colorchecker.tif"), "-o", str(out)])
-    err = capsys.readouterr().err.strip().splitlines()
+    err = messages(capsys.readouterr().err)
     rec = json.loads((out / "scanset.json").read_text())
     assert rc == 0 and len(rec["warnings"]) == 1 and "colour unlike the BTF's sample" in rec["warnings"][0], rec
     assert err == [f"btf prepare: warning: {rec['warnings'][0]}"], err

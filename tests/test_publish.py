@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import messages
 from btf_core.errors import BTFValueError
 from btf_core.publish import (foreign_files, is_temporary, output_set, read_manifest, recover,
                               verify)
@@ -202,7 +203,7 @@ def small_disk(tmp_path):
 
 
 def one_line_error(r, *words):
-    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    lines = messages(r.stderr)
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "Traceback" not in r.stderr
     for w in words:
@@ -261,7 +262,7 @@ def test_ctrl_c_at_any_moment_exits_130_with_one_line(capture, tmp_path, delay_s
                           str(capture / "prepared"), "-o", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, preexec_fn=default_sigint)
     code, err = interrupt_after(p, "_multiarray_umath", delay_s)
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = messages(err)
     state = verify(tmp_path, "full")
     if code == 0:  # it finished before the signal
         assert state.state == "complete"
@@ -314,7 +315,7 @@ def test_ctrl_c_in_other_commands_exits_130_and_leaves_no_output(capture, tmp_pa
     p = subprocess.Popen([PY, "-m", "btf_core", *map(str, argv)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, preexec_fn=default_sigint)
     code, err = interrupt_after(p, "_multiarray_umath", 1.5)
-    lines = [line for line in err.splitlines() if line.strip()]
+    lines = messages(err)
     if code == 0:
         pytest.fail(f"btf {command} finished before the interrupt: make its data larger")
     assert code == 130 and len(lines) == 1 and "interrupted" in lines[0], (code, err)
