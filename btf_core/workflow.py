@@ -338,13 +338,19 @@ def fit(btf, output, name: str | None = None, *, sheen: str | None = None, forma
     rec = write_texture_set(result, output, name or path.stem, fmt=format, source=path, inputs=[path])
     st = result.stats
     hold = st["holdout"] if st["holdout"]["values"] else st["train"]
-    files = [Path(output) / f for f in rec["maps"].values()] + [Path(rec["json"])]
+    diag = rec["diagnostics"]
+    files = [Path(output) / f for f in rec["maps"].values()] + [Path(rec["json"])] + [
+        Path(output) / diag[k] for k in ("fit_error", "fit_error_view", "contact_sheet") if k in diag]
     figures = {"size_texels": f"{result.width} x {result.height}", "texels_fitted": st["texels_fitted"],
                "holdout_rmse": float(hold["rmse"]), "holdout_log_rmse": float(hold["log_rmse"]),
                "sheen": result.sheen is not None, "per_texel_ms": float(st["timing_s"]["per_texel_ms"]),
+               "fit_error_p99": float(diag["fit_error_view_scale"]) if "fit_error_view_scale" in diag else None,
                "output_bytes": sum(_size_bytes(f) for f in files)}
     lines = [f"texture set {rec['name']}: {result.width} x {result.height} texels ({st['texels_fitted']} fitted)",
              f"held-out ABRDF RMSE {hold['rmse']:.4g}, log RMSE {hold['log_rmse']:.3f}"]
+    if "fit_error" in diag:
+        lines.append(f"fit-error map {diag['fit_error']} (99th percentile {diag['fit_error_view_scale']:.3f} log "
+                     f"RMSE, view {diag['fit_error_view']}), contact sheet {diag['contact_sheet']}")
     return StepResult(outputs={"textureset": rec["json"], "folder": str(output)}, figures=figures, lines=lines,
                       seconds=time.perf_counter() - t0)
 

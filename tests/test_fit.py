@@ -12,7 +12,7 @@ from btf_core.errors import BTFCancelled, BTFFormatError, BTFValueError
 from btf_core.fit import principled as pm
 from btf_core.fit.fit import (FitOptions, ambient_occlusion, decode_block, fit_btf, integrate_normals,
                               texel_plan)
-from btf_core.fit.textureset import map_files, read_texture_set, write_texture_set
+from btf_core.fit.textureset import diagnostic_files, map_files, read_texture_set, write_texture_set
 from btf_core.model import CompressedBTF, Factor
 from btf_core.sampling import small_sampling
 
@@ -170,7 +170,7 @@ def test_gather_through_index_map_equals_fitting_the_full_btf(tmp_path):
     a = fit_btf(target, opts)
     b = fit_btf(target.materialise(), opts)
     assert a.stats["texels_fitted"] < b.stats["texels_fitted"] == 20
-    for k in ("base_color", "normal", "roughness", "specular", "height_mm", "ao"):
+    for k in ("base_color", "normal", "roughness", "specular", "height_mm", "ao", "fit_error"):
         np.testing.assert_allclose(getattr(a, k), getattr(b, k), atol=1e-12)
     # the same through btf extrapolate's files beside a Bonn file (index PNG + record)
     out = tmp_path / "full.btf"
@@ -260,7 +260,7 @@ def test_file_names_match_node_wranglers_tags(name):
         assert hits == ([expected[key]] if expected[key] else []), (fname, hits)
 
 
-def fake_result(W=6, H=4, sheen=False):
+def fake_result(W=6, H=4, sheen=False, fit_error=True):
     from btf_core.fit.fit import FitResult
     rng = np.random.default_rng(0)
     n = unit(np.concatenate([rng.uniform(-0.3, 0.3, (H, W, 2)), np.ones((H, W, 1))], -1))
@@ -268,7 +268,8 @@ def fake_result(W=6, H=4, sheen=False):
                      rng.uniform(0, 1, (H, W)) if sheen else None, rng.normal(0, 0.02, (H, W)),
                      rng.uniform(0.5, 1, (H, W)), (0.1, 0.1),
                      {"ior": 1.5, **({"sheen_roughness": 0.5, "sheen_tint": [1, 1, 1]} if sheen else {})},
-                     {"holdout": {"rmse": 0.01, "log_rmse": 0.1, "values": 10}})
+                     {"holdout": {"rmse": 0.01, "log_rmse": 0.1, "values": 10}},
+                     rng.gamma(2.0, 0.05, (H, W)) if fit_error else None)
 
 
 @pytest.mark.parametrize("fmt", ["png", "exr"])
@@ -276,6 +277,7 @@ def test_texture_set_round_trip(tmp_path, fmt):
     r = fake_result(sheen=True)
     rec = write_texture_set(r, tmp_path, "mat", fmt=fmt)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(list(map_files("mat", fmt=fmt, sheen=True).values())
+                                                              + list(diagnostic_files("mat").values())
                                                               + ["mat_textureset.json", ".mat_textureset.btfset.json"])
     disk = json.loads((tmp_path / "mat_textureset.json").read_text())
     assert disk["format"] == "btf-textureset" and disk["version"] == 1 and disk["size_mm"] == pytest.approx([0.6, 0.4])
@@ -289,6 +291,8 @@ def test_texture_set_round_trip(tmp_path, fmt):
     np.testing.assert_allclose(t.roughness, r.roughness, atol=tol)
     np.testing.assert_allclose(t.sheen, r.sheen, atol=tol)
     np.testing.assert_allclose(t.height_mm, r.height_mm - r.height_mm.mean(), atol=1e-6)
+    np.testing.assert_allclose(t.fit_error, r.fit_error, rtol=1e-6)  # a float EXR, whatever the set's format
+    assert disk["diagnostics"]["fit_error"] == "mat_fiterror.exr" and "fit_error" not in disk["maps"]
 
 
 def test_texture_set_bad_input(tmp_path):

@@ -107,6 +107,9 @@ def test_fit_writes_a_texture_set(small_capture, tmp_path):
     assert ts["name"] == "leather" and (ts["width"], ts["height"]) == (48, 48)
     assert all((tmp_path / "tex" / m).is_file() for m in ts["maps"].values())
     assert np.isfinite(f.figures["holdout_log_rmse"]) and f.figures["output_bytes"] > 0
+    d = ts["diagnostics"]
+    assert all((tmp_path / "tex" / d[k]).is_file() for k in ("fit_error", "fit_error_view", "contact_sheet"))
+    assert f.figures["fit_error_p99"] == d["fit_error_view_scale"] > 0 and "fit-error map" in f.lines[-1]
 
 
 def test_human_size():

@@ -15,7 +15,8 @@ def add_parsers(sub):
                     "pairs, in log space, with a forward model calibrated against Cycles. Integrates the normals "
                     "to a height map (mm) and derives an ambient-occlusion map. For an extrapolated BTF only the "
                     "sample texels its index map uses are fitted. Writes <name>_basecolor/_normal/_roughness/"
-                    "_specular/_ao (16-bit PNG or EXR), <name>_height.exr, optionally <name>_sheen, and "
+                    "_specular/_ao (16-bit PNG or EXR), <name>_height.exr, optionally <name>_sheen, the fit-error map "
+                    "<name>_fiterror.exr (and _fiterror_view.png), a contact sheet <name>_contactsheet.png and "
                     "<name>_textureset.json (names Node Wrangler matches).")
     s.add_argument("file", help="the BTF (Bonn .btf or native .btfn)")
     s.add_argument("-o", "--output", required=True, metavar="TEXTURE_DIR", help="folder for the texture set")

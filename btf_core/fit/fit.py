@@ -17,6 +17,11 @@ field (Frankot-Chellappa, FFT, periodic) at the BTF's physical pitch, and an **a
 map from that height (horizon-based: ``1 - mean over azimuths of sin^2(horizon elevation)``, the
 cosine-weighted visible fraction of the hemisphere).
 
+The **fit error** of every texel (:attr:`FitResult.fit_error`): the log RMSE of its fitted model
+against its own ABRDF over the held-out pairs (the training pairs when none are held out), in the
+units of the aggregate residuals of ``stats`` (the root mean square of the map over the fitted
+texels is ``stats["holdout"]["log_rmse"]``).
+
 Extrapolated BTFs: only the sample texels that the index map uses are fitted and the maps are
 gathered through it (the copies share the sample's ABRDFs), so the cost of the fit does not grow
 with the target size; the index map is the BTF's own (native files) or ``<stem>_index.png`` beside
@@ -68,7 +73,9 @@ class FitResult:
     (x right, y up, z out: OpenGL); roughness, specular : (H, W) Roughness and Specular IOR Level;
     sheen : (H, W) Sheen Weight or None; height_mm : (H, W) mm, mean zero; ao : (H, W) in [0, 1];
     texel_mm : (du, dv) mm per texel; constants : per-material scalars (ior, sheen_roughness,
-    sheen_tint); stats : residuals, counts, timings.
+    sheen_tint); stats : residuals, counts, timings; fit_error : (H, W) float64 natural-log RMSE of
+    each texel's fitted model against its ABRDF over the held-out pairs (``stats["fit_error"]``
+    says which pairs), >= 0, or None (a result made without it).
     """
 
     base_color: np.ndarray
@@ -81,6 +88,7 @@ class FitResult:
     texel_mm: tuple
     constants: dict
     stats: dict = field(default_factory=dict)
+    fit_error: np.ndarray | None = None
 
     @property
     def width(self) -> int:
@@ -326,17 +334,29 @@ def _bound_hi(j):
 
 
 class _Residuals:
-    """Running sums of squared errors of the fitted model against the BTF (linear and log)."""
+    """Running sums of squared errors of the fitted model against the BTF (linear and log), in
+    total and, for the log error, per fitted row (the fit-error map)."""
 
     def __init__(self, eps):
         self.eps = eps
         self.lin = self.log = 0.0
         self.count = 0
+        self.row_sse, self.row_values = [], 0
 
     def add(self, obs, model_values):
+        """``obs`` and ``model_values`` (n, m, 3): n rows of one block, m pairs."""
         self.lin += float(np.sum((model_values - obs) ** 2))
-        self.log += float(np.sum(metrics.log_error(model_values, obs, self.eps) ** 2))
+        sq = metrics.log_error(model_values, obs, self.eps) ** 2
+        self.log += float(np.sum(sq))
         self.count += obs.size
+        self.row_sse.append(np.sum(sq, axis=(1, 2)))
+        self.row_values = int(obs.shape[1] * obs.shape[2])
+
+    def row_log_rmse(self) -> np.ndarray:
+        """(rows,) log RMSE of each row added, in the order added."""
+        if not self.row_sse:
+            return np.zeros(0)
+        return np.sqrt(np.concatenate(self.row_sse) / self.row_values)
 
     def to_json(self):
         if self.count == 0:
@@ -487,6 +507,9 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
         raise BTFCancelled("fit cancelled")
 
     H, W = btf.height, btf.width
+    # the held-out error is the honest one; without held-out pairs the training error is all there is
+    err_from = rhold if hold.size else rtrain
+    fit_error = err_from.row_log_rmse()[gather].reshape(H, W)
     th = theta[gather]
     base = th[:, 0:3].reshape(H, W, 3)
     normal = _Model.normal(th[:, 3:5]).reshape(H, W, 3)
@@ -501,10 +524,13 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
         "pairs": {"train": int(train.size), "holdout": int(hold.size), "of": int(btf.n_rows)},
         "residual_space": f"log(value + {o.eps:g}) for the fit; value = ABRDF including cos(theta_light), 1/sr",
         "train": rtrain.to_json(), "holdout": rhold.to_json(),
+        "fit_error": {"pairs": "holdout" if hold.size else "train", "values_per_texel": int(err_from.row_values),
+                      "unit": "natural-log RMSE per texel (the residual space)"},
         "sheen": sheen_rec or {"decision": "off"},
         "options": asdict(o),
         "timing_s": {"fit": round(t_fit, 3), "per_texel_ms": round(1e3 * t_fit / max(rows.size, 1), 4),
                      "maps": round(time.perf_counter() - t0 - t_fit, 3)},
     }
     return FitResult(base, normal, th[:, 5].reshape(H, W), th[:, 6].reshape(H, W),
-                     th[:, 7].reshape(H, W) if sheen else None, height, ao, texel_mm, constants, stats)
+                     th[:, 7].reshape(H, W) if sheen else None, height, ao, texel_mm, constants, stats,
+                     fit_error)

@@ -47,7 +47,7 @@ def test_model_predicts_cycles(view):
 
 def test_texture_set_names_match_node_wrangler():
     """Node Wrangler's own matcher (utils/paths.py) and default tags, as its Principled setup uses them."""
-    from btf_core.fit.textureset import map_files
+    from btf_core.fit.textureset import diagnostic_files, map_files
     addon_utils = importlib.import_module("addon_utils")
     addon_utils.enable("node_wrangler", default_set=True)
     tags = bpy.context.preferences.addons["node_wrangler"].preferences.principled_tags
@@ -65,8 +65,14 @@ def test_texture_set_names_match_node_wrangler():
             self.name = name
 
     files = map_files("red_wool", sheen=True)
-    paths.match_files_to_socket_names([File(f) for f in files.values()], sockets)
-    got = {s[0]: s[2] for s in sockets if s[2]}
-    assert got == {"Displacement": files["height"], "Base Color": files["basecolor"],
-                   "Specular IOR Level": files["specular"], "Roughness": files["roughness"],
-                   "Normal": files["normal"], "Ambient Occlusion": files["ao"]}
+    want = {"Displacement": files["height"], "Base Color": files["basecolor"],
+            "Specular IOR Level": files["specular"], "Roughness": files["roughness"],
+            "Normal": files["normal"], "Ambient Occlusion": files["ao"]}
+    # the whole folder selected, diagnostics and record included: the same maps
+    extra = list(diagnostic_files("red_wool").values()) + ["red_wool_textureset.json"]
+    for names in (list(files.values()), list(files.values()) + extra, extra + list(files.values())):
+        for s in sockets:
+            s[2] = None
+        paths.match_files_to_socket_names([File(f) for f in names], sockets)
+        got = {s[0]: s[2] for s in sockets if s[2]}
+        assert got == want, names
