@@ -2,10 +2,10 @@
 
 Node setup (one Principled BSDF, Cycles and EEVEE, Blender 4.2 to 5.x)::
 
-    UV Map -> Mapping -> Image Textures -> Principled BSDF -> Material Output
-                                       \\-> Normal Map --/           /
-                                        \\-> Displacement ----------/
-                                         (AO loaded, not connected, as Node Wrangler does)
+    UV Map ------> Mapping -> Image Textures -> Principled BSDF -> Material Output
+    size inputs --/                         \\-> Normal Map --/           /
+                                             \\-> Displacement ----------/
+                                              (AO loaded, not connected, as Node Wrangler does)
 
 with frames "Texture coordinates", "Texture maps" and "Surface".
 
@@ -22,6 +22,20 @@ UVs for a cylinder (``u = r phi`` counter-clockwise from +x seen from above, ``v
 reference renderer's mapping, btf_core/render.py); :func:`ensure_metric_uvs` rescales an object's
 existing unwrap to metres (uniformly, from the ratio of surface area to UV area) and moves the top
 left of its UV bounds to the origin.
+
+Real-world size: the Mapping's Scale is not a constant but comes from four Value nodes in the
+"Texture coordinates" frame, which an artist can edit in the Shader Editor: *Texture width (mm)*
+and *Texture height (mm)* (the texture set's ``size_mm``) and *UV span u (m)*, *UV span v (m)*, the
+metres of surface one UV unit spans (1 for metric UVs, the default)::
+
+    Scale = (span_u * 1000 / width_mm, span_v * 1000 / height_mm, 1)     (Math nodes, Combine XYZ)
+
+so for metric UVs the image coordinates are the formula above, as the constant Scale of earlier
+versions made them (bit for bit where the sizes are exact in float32). An object with 0-1 UVs
+keeps them and gets span = its size instead: :func:`set_real_world_size` (the operator *Real-world
+Size*) sets the size and/or the span, given or measured on the object (:func:`uv_span`: surface
+over UV area per axis, a 2 x 1 m plane with 0-1 UVs spans 2 x 1 m), and the material's
+``btf_size_mm``; :func:`real_world_size` reads the nodes back.
 
 Images: 8/16-bit base colour is sRGB, every other map is data (``colorspace_settings.is_data``,
 robust to renamed OCIO colour spaces); normal maps are OpenGL (+Y), as ``btf fit`` writes them and
@@ -49,8 +63,8 @@ import numpy as np
 from ._core import core
 
 __all__ = ["TEXTURESET_FORMAT", "load_textureset", "build_material", "uv_unwrap_cylinder", "ensure_metric_uvs",
-           "uv_box_metric", "set_metric_uvs", "UV_MODES",
-           "principled_input"]
+           "uv_box_metric", "set_metric_uvs", "UV_MODES", "SPAN_MODES", "mapping_scale", "real_world_size",
+           "set_real_world_size", "span_of_triangles", "uv_span", "principled_input"]
 
 TEXTURESET_FORMAT = "btf-textureset"
 _KEY_TO_SOCKET = {"basecolor": "Base Color", "normal": "Normal", "roughness": "Roughness",
@@ -231,7 +245,7 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
     f_surf = frame("Surface", (0, 0))
 
     uv = nodes.new("ShaderNodeUVMap")
-    uv.location = (-1100, 0)
+    uv.location = (-1100, 120)
     uv.parent = f_coord
     if uv_map:
         uv.uv_map = uv_map
@@ -239,11 +253,11 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
     mapping.vector_type = "POINT"
     mapping.location = (-900, 0)
     mapping.parent = f_coord
-    w_mm, h_mm = ts["size_mm"]
-    mapping.inputs["Scale"].default_value = (1000.0 / w_mm, 1000.0 / h_mm, 1.0)
     mapping.inputs["Location"].default_value = (0.0, 1.0, 0.0)  # top-left corner at the UV origin
-    mapping.label = f"metric UV -> {w_mm:g} x {h_mm:g} mm"
+    mapping.label = "UV -> image"
     links.new(uv.outputs["UV"], mapping.inputs["Vector"])
+    _add_size_inputs(tree, mapping, f_coord)
+    _write_size_inputs(tree, ts["size_mm"], (1.0, 1.0))
 
     bsdf = nodes.new("ShaderNodeBsdfPrincipled")
     bsdf.location = (300, 0)
@@ -341,7 +355,152 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
 
     mat["btf_textureset"] = str(ts["json"] or Path(bpy.path.abspath(str(textureset))))
     mat["btf_size_mm"] = list(ts["size_mm"])
+    mat["btf_uv_span_m"] = [1.0, 1.0]
     return mat
+
+
+# ---- real-world size ---------------------------------------------------------------------
+
+# The editable inputs of the Mapping's Scale (node names and labels), in the "Texture coordinates" frame.
+SIZE_W, SIZE_H = "Texture width (mm)", "Texture height (mm)"
+SPAN_U, SPAN_V = "UV span u (m)", "UV span v (m)"
+
+#: how :func:`set_real_world_size` (the operator *Real-world Size*) sets the UV span
+SPAN_MODES = (("METRIC", "Metric UVs", "UV units are metres of surface (span 1 x 1 m): Set Metric UVs, "
+               "cylinder and box UVs"),
+              ("OBJECT", "Object's 0-1 UVs", "One UV unit spans the active object: its surface over its UV "
+               "area, per axis (a 2 x 1 m plane with 0-1 UVs: 2 x 1 m)"),
+              ("SPAN", "Given Span", "One UV unit spans the metres of surface given"))
+
+
+def mapping_scale(size_mm, uv_span_m=(1.0, 1.0)) -> tuple:
+    """The Mapping's Scale the size inputs make (bpy-free): image repeats per UV unit,
+    ``span * 1000 / size`` on each axis (``size_mm`` in mm, ``uv_span_m`` in metres of surface per UV
+    unit), and 1 on z.
+
+    >>> mapping_scale((400.0, 250.0), (2.0, 1.0))
+    (5.0, 4.0, 1.0)
+    """
+    return (uv_span_m[0] * 1000.0 / size_mm[0], uv_span_m[1] * 1000.0 / size_mm[1], 1.0)
+
+
+def _positive_pair(value, what: str, unit: str) -> tuple:
+    """``value`` as two finite positive floats, else a BTFValueError naming ``what`` (bpy-free)."""
+    try:
+        pair = tuple(float(x) for x in value)
+        ok = len(pair) == 2 and all(math.isfinite(x) and x > 0 for x in pair)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise _errors().BTFValueError(f"{what} {value!r}; expected two positive numbers in {unit}")
+    return pair
+
+
+def _add_size_inputs(tree, mapping, frame):
+    """Value nodes for the texture's size (mm) and the UV span (m), combined into the Mapping's Scale
+    as ``span * 1000 / size`` (one Math chain per axis, so the artist sees and edits each factor)."""
+    nodes, links = tree.nodes, tree.links
+
+    def node(kind, name, loc):
+        n = nodes.new(kind)
+        n.name = n.label = name
+        n.location = loc
+        n.parent = frame
+        return n
+
+    combine = node("ShaderNodeCombineXYZ", "Repeats per UV unit", (-1100, -280))
+    combine.inputs["Z"].default_value = 1.0
+    for axis, span_name, size_name, y in (("X", SPAN_U, SIZE_W, -160), ("Y", SPAN_V, SIZE_H, -400)):
+        span = node("ShaderNodeValue", span_name, (-1700, y))
+        size = node("ShaderNodeValue", size_name, (-1700, y - 110))
+        # span * 1000 first, then / size: for span 1 that is 1000 / size in one rounding, the constant
+        # Scale of materials built before these inputs existed
+        mul = node("ShaderNodeMath", f"{axis}: span (m) x 1000", (-1500, y))
+        mul.operation = "MULTIPLY"
+        mul.inputs[1].default_value = 1000.0
+        div = node("ShaderNodeMath", f"{axis}: / size (mm)", (-1300, y))
+        div.operation = "DIVIDE"
+        links.new(span.outputs[0], mul.inputs[0])
+        links.new(mul.outputs[0], div.inputs[0])
+        links.new(size.outputs[0], div.inputs[1])
+        links.new(div.outputs[0], combine.inputs[axis])
+    links.new(combine.outputs[0], mapping.inputs["Scale"])
+
+
+def _size_nodes(tree) -> dict | None:
+    """The four size inputs by name, or None when the tree lacks any."""
+    found = {name: tree.nodes.get(name) for name in (SIZE_W, SIZE_H, SPAN_U, SPAN_V)}
+    ok = all(n is not None and n.bl_idname == "ShaderNodeValue" for n in found.values())
+    return found if ok else None
+
+
+def _write_size_inputs(tree, size_mm, uv_span_m):
+    n = _size_nodes(tree)
+    n[SIZE_W].outputs[0].default_value, n[SIZE_H].outputs[0].default_value = size_mm
+    n[SPAN_U].outputs[0].default_value, n[SPAN_V].outputs[0].default_value = uv_span_m
+
+
+def _btf_tree(material):
+    """The node tree of a material of :func:`build_material`; raises for any other material."""
+    E = _errors()
+    tree = getattr(material, "node_tree", None)
+    if tree is None or "btf_size_mm" not in material:
+        raise E.BTFValueError(f"material {getattr(material, 'name', None)!r}: not built by the BTF add-on (no "
+                              "btf_size_mm); expected a material of Build Material (build_material)")
+    if _size_nodes(tree) is None:
+        mappings = [n for n in tree.nodes if n.bl_idname == "ShaderNodeMapping"]
+        if len(mappings) != 1 or mappings[0].inputs["Scale"].is_linked:
+            raise E.BTFValueError(f"material {material.name!r}: {len(mappings)} Mapping nodes and no size inputs; "
+                                  "expected the node setup of build_material (build it again)")
+    return tree
+
+
+def _upgrade(material, tree):
+    """Give a material built before the size inputs existed (a constant Scale) its size inputs."""
+    if _size_nodes(tree) is not None:
+        return
+    mapping = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeMapping")
+    frame = tree.nodes.get("Texture coordinates")
+    _add_size_inputs(tree, mapping, frame if frame is not None and frame.bl_idname == "NodeFrame" else None)
+    _write_size_inputs(tree, tuple(material["btf_size_mm"]), (1.0, 1.0))
+
+
+def real_world_size(material) -> dict | None:
+    """What a material's size inputs hold: ``{"size_mm": (w, h), "uv_span_m": (u, v)}``, read from
+    the nodes (what renders, edits in the Shader Editor included); None for a material without them."""
+    tree = getattr(material, "node_tree", None)
+    n = _size_nodes(tree) if tree is not None else None
+    if n is None:
+        return None
+    value = lambda name: float(n[name].outputs[0].default_value)
+    return {"size_mm": (value(SIZE_W), value(SIZE_H)), "uv_span_m": (value(SPAN_U), value(SPAN_V))}
+
+
+def set_real_world_size(material, size_mm=None, uv_span_m=None, obj=None, uv_map: str | None = None) -> str:
+    """Set the real-world size of a material of :func:`build_material` (the headless form of the
+    operator *Real-world Size*): the texture repeat's ``size_mm`` (w, h) in mm and/or the UV span, how
+    many metres of surface one UV unit covers on each axis. ``uv_span_m`` gives it; ``obj`` measures it
+    on an object's unwrap (:func:`uv_span`; ``uv_map`` or the material's UV map, else the active one):
+    for 0-1 UVs the object's size, for metric UVs 1 x 1. What is not given stays. Updates the
+    material's ``btf_size_mm`` and ``btf_uv_span_m``; returns a line saying what was done."""
+    E = _errors()
+    tree = _btf_tree(material)
+    if obj is not None and uv_span_m is not None:
+        raise E.BTFValueError(f"material {material.name!r}: a UV span and an object to measure it on; "
+                              "expected one of them")
+    size = None if size_mm is None else _positive_pair(size_mm, "size_mm", "mm")
+    span = None if uv_span_m is None else _positive_pair(uv_span_m, "uv_span_m", "metres")
+    if obj is not None:
+        uv_node = next((n for n in tree.nodes if n.bl_idname == "ShaderNodeUVMap"), None)
+        span = uv_span(obj, uv_map or (uv_node.uv_map if uv_node is not None else "") or None)
+    _upgrade(material, tree)  # only once every argument has passed: an error changes nothing
+    now = real_world_size(material)
+    size, span = size or now["size_mm"], span or now["uv_span_m"]
+    _write_size_inputs(tree, size, span)
+    material["btf_size_mm"] = list(size)
+    material["btf_uv_span_m"] = list(span)
+    return (f"{material.name}: texture {size[0]:g} x {size[1]:g} mm, one UV unit spans {span[0]:.4g} x "
+            f"{span[1]:.4g} m of surface")
 
 
 # ---- metric UVs --------------------------------------------------------------------------
@@ -395,14 +554,13 @@ def uv_unwrap_cylinder(obj, *, uv_map: str | None = "UVMap", texture_scale: floa
     return layer
 
 
-def ensure_metric_uvs(obj, uv_map: str | None = None) -> float:
-    """Rescale an object's existing UVs to metres of surface (uniformly: the square root of world
-    surface area over UV area) and move the top left of their bounds to the origin; returns the
-    scale applied. Assumes a roughly area-preserving unwrap (as Blender's unwrappers make)."""
+def _uv_triangles(obj, uv_map):
+    """An object's triangles on its surface, world coordinates in metres (t, 3, 3), and in its UV map
+    (t, 3, 2), with the UV layer and its UVs per loop (n, 2). Raises for a non-mesh or no UV map."""
     E = _errors()
-    me = obj.data
+    me = getattr(obj, "data", None)
     if not hasattr(me, "uv_layers") or len(me.polygons) == 0:
-        raise E.BTFValueError(f"object {obj.name!r}: not a mesh with faces")
+        raise E.BTFValueError(f"object {getattr(obj, 'name', None)!r}: not a mesh with faces; expected a mesh object")
     layer = me.uv_layers.get(uv_map) if uv_map else me.uv_layers.active
     if layer is None:
         raise E.BTFValueError(f"object {obj.name!r}: no UV map {uv_map!r}; unwrap it first (or use "
@@ -420,20 +578,68 @@ def ensure_metric_uvs(obj, uv_map: str | None = None) -> float:
     uv = np.empty(len(me.loops) * 2, np.float64)
     layer.data.foreach_get("uv", uv)
     uv = uv.reshape(-1, 2)
-    P = co[tv].reshape(-1, 3, 3)
-    Q = uv[tl].reshape(-1, 3, 2)
-    a3 = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1).sum()
+    return layer, uv, co[tv].reshape(-1, 3, 3), uv[tl].reshape(-1, 3, 2)
+
+
+def _triangle_areas(P, Q):
+    """Per triangle: surface area (m^2) of ``P`` (t, 3, 3) and UV area of ``Q`` (t, 3, 2) (bpy-free)."""
+    a3 = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
     d1, d2 = Q[:, 1] - Q[:, 0], Q[:, 2] - Q[:, 0]
-    a2 = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]).sum()
+    return a3, 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+
+
+def _area_ratio(obj, P, Q) -> float:
+    """Surface area over UV area (m^2 per UV unit^2); raises when either is zero (no real unwrap)."""
+    a3, a2 = (a.sum() for a in _triangle_areas(P, Q))
     if not (a2 > 0 and a3 > 0):
-        raise E.BTFValueError(f"object {obj.name!r}: UV area {a2:g} and surface area {a3:g} m^2; expected both "
-                              "positive (unwrap the mesh first)")
-    s = math.sqrt(a3 / a2)
+        raise _errors().BTFValueError(f"object {obj.name!r}: UV area {a2:g} and surface area {a3:g} m^2; expected "
+                                      "both positive (unwrap the mesh first)")
+    return float(a3 / a2)
+
+
+def ensure_metric_uvs(obj, uv_map: str | None = None) -> float:
+    """Rescale an object's existing UVs to metres of surface (uniformly: the square root of world
+    surface area over UV area) and move the top left of their bounds to the origin; returns the
+    scale applied. Assumes a roughly area-preserving unwrap (as Blender's unwrappers make)."""
+    layer, uv, P, Q = _uv_triangles(obj, uv_map)
+    s = math.sqrt(_area_ratio(obj, P, Q))
     uv = uv * s
     uv -= [uv[:, 0].min(), uv[:, 1].max()]
     layer.data.foreach_set("uv", uv.astype(np.float32).ravel())
-    me.update()
+    obj.data.update()
     return s
+
+
+def span_of_triangles(P, Q, area_ratio: float) -> tuple:
+    """Metres of surface one UV unit spans along u and along v (bpy-free), for triangles ``P`` (t, 3, 3)
+    in metres and their UVs ``Q`` (t, 3, 2): the product is ``area_ratio`` (surface over UV area, as
+    :func:`ensure_metric_uvs` uses), the ratio the surface-weighted mean stretch of u over v (the
+    lengths of the unwrap's Jacobian columns), so a 2 x 1 m rectangle with 0-1 UVs spans (2, 1).
+
+    >>> P = np.array([[[0, 0, 0], [2, 0, 0], [2, 1, 0]], [[0, 0, 0], [2, 1, 0], [0, 1, 0]]], float)
+    >>> Q = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
+    >>> [round(x, 9) for x in span_of_triangles(P, Q, 2.0)]
+    [2.0, 1.0]
+    """
+    a3, a2 = _triangle_areas(P, Q)
+    ok = a2 > 1e-12 * a2.max()  # triangles collapsed in UV have no stretch to measure
+    dP = np.stack([P[ok, 1] - P[ok, 0], P[ok, 2] - P[ok, 0]], axis=2)  # (t, 3, 2)
+    dQ = np.stack([Q[ok, 1] - Q[ok, 0], Q[ok, 2] - Q[ok, 0]], axis=2)  # (t, 2, 2)
+    J = dP @ np.linalg.inv(dQ)  # d(surface) / d(u, v): metres per UV unit along each UV axis
+    stretch = np.linalg.norm(J, axis=1)  # (t, 2)
+    aspect = float((a3[ok] @ stretch[:, 0]) / (a3[ok] @ stretch[:, 1]))
+    return math.sqrt(area_ratio * aspect), math.sqrt(area_ratio / aspect)
+
+
+def uv_span(obj, uv_map: str | None = None) -> tuple:
+    """Metres of surface one unit of ``obj``'s UVs spans along u and v (:func:`span_of_triangles`):
+    an object's size for 0-1 UVs, (1, 1) for metric UVs. World scale counts."""
+    _, _, P, Q = _uv_triangles(obj, uv_map)
+    span = span_of_triangles(P, Q, _area_ratio(obj, P, Q))
+    if not all(math.isfinite(x) and x > 0 for x in span):  # the unwrapped faces have no area on the surface
+        raise _errors().BTFValueError(f"object {obj.name!r}: UV span {span}; expected a positive span (unwrap the "
+                                      "mesh's visible faces)")
+    return span
 
 
 def box_uvs(points, normals) -> np.ndarray:

@@ -347,10 +347,69 @@ class BTF_OT_set_metric_uvs(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class BTF_OT_real_world_size(bpy.types.Operator):
+    """Set the real-world size of the active object's BTF material: its texture's size, the surface a UV unit spans"""
+    bl_idname = "btf.real_world_size"
+    bl_label = "Real-world Size"
+    bl_options = {"REGISTER", "UNDO"}
+
+    mode: bpy.props.EnumProperty(name="UV Span", items=[tuple(m) for m in material_mod.SPAN_MODES], default="METRIC")
+    width_mm: bpy.props.FloatProperty(name="Texture Width (mm)", min=0.0, soft_max=10000.0, default=0.0,
+                                      options={"SKIP_SAVE"},
+                                      description="Width of one texture repeat in mm (0: keep the material's)")
+    height_mm: bpy.props.FloatProperty(name="Texture Height (mm)", min=0.0, soft_max=10000.0, default=0.0,
+                                       options={"SKIP_SAVE"},
+                                       description="Height of one texture repeat in mm (0: keep the material's)")
+    span_u: bpy.props.FloatProperty(name="UV Span u (m)", min=1e-6, soft_max=100.0, default=1.0,
+                                    description="Metres of surface one UV unit spans along u (mode Given Span)")
+    span_v: bpy.props.FloatProperty(name="UV Span v (m)", min=1e-6, soft_max=100.0, default=1.0,
+                                    description="Metres of surface one UV unit spans along v (mode Given Span)")
+
+    @classmethod
+    def poll(cls, context):
+        ob = context.active_object
+        return ob is not None and ob.active_material is not None and context.mode == "OBJECT"
+
+    def invoke(self, context, event):
+        # the dialog opens on the material's current size (and span, to edit it), not on zeros
+        now = material_mod.real_world_size(context.active_object.active_material)
+        if now is not None:
+            self.width_mm, self.height_mm = now["size_mm"]
+            if self.mode == "SPAN":
+                self.span_u, self.span_v = now["uv_span_m"]
+        return context.window_manager.invoke_props_dialog(self)
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(self, "mode")
+        col = layout.column(align=True)
+        col.prop(self, "width_mm", text="Texture Width (mm)")
+        col.prop(self, "height_mm", text="Height (mm)")
+        if self.mode == "SPAN":
+            col = layout.column(align=True)
+            col.prop(self, "span_u", text="UV Span u (m)")
+            col.prop(self, "span_v", text="v (m)")
+
+    def execute(self, context):
+        ob = context.active_object
+        size = (self.width_mm, self.height_mm) if self.width_mm or self.height_mm else None
+        how = {"METRIC": {"uv_span_m": (1.0, 1.0)}, "OBJECT": {"obj": ob},
+               "SPAN": {"uv_span_m": (self.span_u, self.span_v)}}[self.mode]
+        try:
+            line = material_mod.set_real_world_size(ob.active_material, size, **how)
+        except core("errors").BTFError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, line)
+        return {"FINISHED"}
+
+
 classes = (BTF_OT_make_example, BTF_OT_prepare_scans, BTF_OT_extrapolate, BTF_OT_build_material,
            BTF_OT_create_scene, BTF_OT_render_preview, BTF_OT_find_scanners, BTF_OT_capture_scan, BTF_OT_capture_refresh,
            BTF_OT_build_library,
-           BTF_OT_use_default_parameters, BTF_OT_cancel, BTF_OT_set_metric_uvs)
+           BTF_OT_use_default_parameters, BTF_OT_cancel, BTF_OT_set_metric_uvs,
+           BTF_OT_real_world_size)
 
 
 register, unregister = bpy.utils.register_classes_factory(classes)

@@ -247,15 +247,38 @@ def _draw_metric_uvs(layout, context):
         col.operator("btf.set_metric_uvs", text=f"Set Metric UVs: {label}").mode = mode
 
 
+def _draw_real_world_size(layout, context):
+    """The active object's BTF material: its size inputs as they are, and the ways to set them (shared
+    by both sidebars)."""
+    ob = context.active_object
+    mat = ob.active_material if ob is not None else None
+    now = material_mod.real_world_size(mat) if mat is not None else None  # reads four nodes by name
+    col = layout.column(align=True)
+    if now is None:
+        col.label(text="No BTF material on the active object", icon="INFO")
+    else:
+        (w, h), (u, v) = now["size_mm"], now["uv_span_m"]
+        col.label(text=f"{mat.name}: {w:g} x {h:g} mm", icon="MATERIAL")
+        col.label(text=f"One UV unit: {u:.4g} x {v:.4g} m of surface")
+    for mode, label, _ in material_mod.SPAN_MODES:
+        col.operator("btf.real_world_size", text=f"Real-world Size: {label}").mode = mode
+
+
+def _draw_object(layout, context):
+    _draw_metric_uvs(layout, context)
+    layout.separator()
+    _draw_real_world_size(layout, context)
+
+
 class BTF_PT_object(SidebarPanel, bpy.types.Panel):
-    """The BTF material on any object: the UVs it expects (metres of surface)."""
+    """The BTF material on any object: the UVs it expects (metres of surface) and its real-world size."""
     bl_idname = "BTF_PT_object"
     bl_label = "Object"
     bl_parent_id = "BTF_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        _draw_metric_uvs(self.layout, context)
+        _draw_object(self.layout, context)
 
 
 class BTF_PT_node_editor(bpy.types.Panel):
@@ -271,7 +294,7 @@ class BTF_PT_node_editor(bpy.types.Panel):
         return getattr(context.space_data, "tree_type", "") == "ShaderNodeTree"
 
     def draw(self, context):
-        _draw_metric_uvs(self.layout, context)
+        _draw_object(self.layout, context)
 
 
 classes = (BTF_PT_main, BTF_PT_inputs, BTF_PT_parameters, BTF_PT_steps, BTF_PT_capture, BTF_PT_library,

@@ -13,7 +13,7 @@ from blender_addon import jobs, operators, panel, steps
 
 OPERATORS = ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview",
              "find_scanners", "capture_scan", "capture_refresh", "build_library", "use_default_parameters", "cancel",
-             "set_metric_uvs")
+             "set_metric_uvs", "real_world_size")
 
 
 PANELS = ("BTF_PT_main", "BTF_PT_inputs", "BTF_PT_parameters", "BTF_PT_steps", "BTF_PT_capture", "BTF_PT_library",
@@ -133,6 +133,8 @@ def test_panel_draws_with_every_call_valid(addon, example, tmp_path):
     ops = [kw["operator"] for name, kw in log if name == "operator"]
     assert ops[:1] == ["btf.make_example"] and "btf.prepare_scans" in ops and "btf.render_preview" in ops
     assert ops.count("btf.set_metric_uvs") == 6  # three ways, in the 3D view's and the Shader Editor's sidebars
+    assert ops.count("btf.real_world_size") == 6  # three UV spans, in both sidebars too
+    assert labels.count("No BTF material on the active object") == 2
     use_example(s, example, tmp_path)
     s.scan_source = "FILES"
     log.clear()
@@ -140,6 +142,27 @@ def test_panel_draws_with_every_call_valid(addon, example, tmp_path):
     drawn = [kw["property"] for name, kw in log if name == "prop"]
     assert {"scan_0", "scan_90", "scan_180", "scan_270", "ws", "wc", "R", "theta", "descriptor"} <= set(drawn)
     assert "scans_dir" not in drawn
+
+
+def test_panel_shows_the_real_world_size_of_the_active_material(addon, tmp_path):
+    import numpy as np
+    from blender_addon import material
+    from btf_core.imageio import write_image
+    (tmp_path / "maps").mkdir()
+    write_image(tmp_path / "maps" / "cloth_diff.png", np.full((4, 4, 3), 0.5), dtype="uint16")
+    mat = material.build_material(tmp_path / "maps", "cloth", size_mm=(40.0, 30.0))
+    me = bpy.data.meshes.new("plane")
+    me.from_pydata([(0, 0, 0), (1, 0, 0), (1, 1, 0)], [], [(0, 1, 2)])
+    me.materials.append(mat)
+    obj = bpy.data.objects.new("plane", me)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    material.set_real_world_size(mat, uv_span_m=(2.0, 1.0))
+    log = []
+    draw_all(bpy.context, log)
+    labels = [kw.get("text") for name, kw in log if name == "label"]
+    assert labels.count("cloth: 40 x 30 mm") == 2  # both sidebars
+    assert labels.count("One UV unit: 2 x 1 m of surface") == 2
 
 
 def test_panel_shows_progress_and_results(addon, example, tmp_path):

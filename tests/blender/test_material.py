@@ -76,6 +76,75 @@ def tex_nodes(mat):
     return {n.label: n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeTexImage"}
 
 
+def mapping_node(mat):
+    return next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeMapping")
+
+
+_MATH = {"MULTIPLY": lambda a, b: a * b, "DIVIDE": lambda a, b: a / b, "ADD": lambda a, b: a + b,
+         "SUBTRACT": lambda a, b: a - b}
+
+
+def evaluate(socket):
+    """What an input socket receives, following links through the node kinds a Mapping's Scale may
+    come from (Value, Math, Combine XYZ): the tree's own arithmetic, independent of material.py's."""
+    if not socket.is_linked:
+        v = socket.default_value
+        return tuple(v) if hasattr(v, "__len__") else float(v)
+    node = socket.links[0].from_node
+    if node.bl_idname == "ShaderNodeValue":
+        return float(node.outputs[0].default_value)
+    if node.bl_idname == "ShaderNodeMath":
+        return _MATH[node.operation](evaluate(node.inputs[0]), evaluate(node.inputs[1]))
+    if node.bl_idname == "ShaderNodeCombineXYZ":
+        return tuple(evaluate(node.inputs[k]) for k in "XYZ")
+    raise AssertionError(f"unexpected node {node.bl_idname} before the Mapping")
+
+
+def effective_scale(mat):
+    return evaluate(mapping_node(mat).inputs["Scale"])
+
+
+def srgb_to_linear(x):
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def bilinear_repeat(img, s, t):
+    """Blender's Linear, Repeat image lookup at image coordinates (s, t) (0..1 a repeat, t up); ``img``
+    (H, W, C) with row 0 at the bottom; texel centres at (i + 0.5) / W."""
+    h, w = img.shape[:2]
+    x, y = s * w - 0.5, t * h - 0.5
+    i, j = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - i)[..., None], (y - j)[..., None]
+    at = lambda jj, ii: img[jj % h, ii % w]
+    return (1 - fy) * ((1 - fx) * at(j, i) + fx * at(j, i + 1)) + fy * ((1 - fx) * at(j + 1, i) + fx * at(j + 1, i + 1))
+
+
+def bake_base_colour(obj, mat, w=40, h=20) -> np.ndarray:
+    """The material's base colour over the UV square 0..1 of ``obj``, baked by Cycles at each pixel's
+    centre ((h, w, 3), row 0 at v = 0): the base-colour map routed to an Emission shader, baked EMIT,
+    so nothing but the texture lookup (the Mapping) shapes it. Rewires ``mat``."""
+    tree = mat.node_tree
+    out = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+    em = tree.nodes.new("ShaderNodeEmission")
+    tree.links.new(tex_nodes(mat)["Base Color"].outputs["Color"], em.inputs["Color"])
+    tree.links.new(em.outputs["Emission"], out.inputs["Surface"])
+    img = bpy.data.images.new(f"bake {mat.name}", w, h, float_buffer=True)
+    target = tree.nodes.new("ShaderNodeTexImage")
+    target.image = img
+    tree.nodes.active = target  # the bake's target
+    obj.data.materials.clear()
+    obj.data.materials.append(mat)
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = 1  # one sample: at the pixel's centre
+    for ob in scene.objects:
+        ob.select_set(ob == obj)
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.object.bake(type="EMIT", margin=0) == {"FINISHED"}
+    return pixels(img)[::-1, :, :3]
+
+
 def test_material_from_a_fitted_texture_set(tmp_path):
     maps = texture_maps()
     path = make_texture_set(tmp_path / "set", maps=maps, sheen=True)
@@ -116,9 +185,15 @@ def test_material_from_a_fitted_texture_set(tmp_path):
     assert not texs["Ambient Occlusion"].outputs["Color"].is_linked  # loaded, unconnected (as Node Wrangler)
     assert bsdf.inputs["Sheen Roughness"].default_value == pytest.approx(0.4)
     # metric UVs -> image coordinates: one repeat per size_mm, top-left corner at the UV origin
-    mapping = next(n for n in nodes if n.bl_idname == "ShaderNodeMapping")
-    assert tuple(mapping.inputs["Scale"].default_value) == pytest.approx((1000 / (W * TEXEL_MM), 1000 / (H * TEXEL_MM), 1))
+    mapping = mapping_node(mat)
+    assert effective_scale(mat) == pytest.approx((1000 / (W * TEXEL_MM), 1000 / (H * TEXEL_MM), 1))
     assert tuple(mapping.inputs["Location"].default_value) == pytest.approx((0, 1, 0))
+    # the Scale's factors are inputs the artist can edit, in the coordinates' frame
+    assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((W * TEXEL_MM, H * TEXEL_MM)),
+                                         "uv_span_m": pytest.approx((1, 1))}
+    for name in (bmat.SIZE_W, bmat.SIZE_H, bmat.SPAN_U, bmat.SPAN_V):
+        assert nodes[name].bl_idname == "ShaderNodeValue" and nodes[name].label == name
+        assert nodes[name].parent == nodes["Texture coordinates"]
     for node in texs.values():
         assert linked(node.inputs["Vector"]) == mapping and node.interpolation == "Linear"
     frames = {n.label for n in nodes if n.bl_idname == "NodeFrame"}
@@ -163,8 +238,7 @@ def test_folder_of_node_wrangler_named_maps(tmp_path):
     assert inv.inputs["Color"].links[0].from_node == texs["Roughness"]
     out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
     assert not out.inputs["Displacement"].is_linked
-    mapping = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeMapping")
-    assert tuple(mapping.inputs["Scale"].default_value)[:2] == pytest.approx((25.0, 1000 / 30))
+    assert effective_scale(mat)[:2] == pytest.approx((25.0, 1000 / 30))
 
 
 def test_bad_texture_sets(tmp_path):
@@ -290,5 +364,142 @@ def test_set_metric_uvs_operator_and_its_errors(tmp_path):
         assert not bpy.ops.btf.set_metric_uvs.poll()  # a mesh only
         with pytest.raises(BTFValueError, match="UV mode 'SPHERE'"):
             bmat.set_metric_uvs(obj, "SPHERE")
+    finally:
+        blender_addon.unregister()
+
+
+# ---- real-world size -----------------------------------------------------------------------------
+
+def test_size_inputs_render_exactly_as_the_constant_scale_did(tmp_path):
+    """Metric UVs (span 1): the Cycles bake through the size inputs is the bake through the constant
+    Scale (1000 / w, 1000 / h, 1) materials had before the inputs, to the bit."""
+    mat = bmat.build_material(make_texture_set(tmp_path / "set"), size_mm=(300.0, 170.0))  # 1000 / size inexact
+    before = mat.copy()
+    tree = before.node_tree
+    scale = mapping_node(before).inputs["Scale"]
+    tree.links.remove(scale.links[0])
+    scale.default_value = (1000 / 300.0, 1000 / 170.0, 1.0)
+    obj = grid_plane(1.0, 1.0)  # 1 x 1 m with UVs 0..1: metric UVs
+    now = bake_base_colour(obj, mat)
+    assert np.array_equal(now, bake_base_colour(obj, before))
+    assert np.ptp(now) > 0.1  # the texture, not a constant
+
+
+def test_uv_span_of_a_plane_with_0_1_uvs():
+    obj = grid_plane(2.0, 1.0)  # a 2 m x 1 m plane, its UVs 0..1
+    assert bmat.uv_span(obj) == pytest.approx((2.0, 1.0), abs=1e-6)
+    obj.rotation_euler = (0.3, 0.2, 0.1)  # rigid motions change nothing
+    bpy.context.view_layer.update()
+    assert bmat.uv_span(obj) == pytest.approx((2.0, 1.0), abs=1e-6)
+    obj.rotation_euler = (0, 0, 0)
+    bpy.context.view_layer.update()
+    bmat.set_metric_uvs(obj, "BOX")  # metric UVs (a projection, isometric on a face along the axes)
+    assert bmat.uv_span(obj) == pytest.approx((1.0, 1.0), abs=1e-6)
+
+
+def test_real_world_size_on_0_1_uvs_puts_each_texel_where_its_size_says(tmp_path):
+    """A 2 x 1 m plane with UVs 0..1 and a 400 x 250 mm texture: the bake at UV (u, v), the surface
+    point (2u, v) m, shows the texture at (x / 0.4 m, 1 + y / 0.25 m) repeats (top left at the UV origin)."""
+    mat = bmat.build_material(make_texture_set(tmp_path / "set"))
+    obj = grid_plane(2.0, 1.0)
+    line = bmat.set_real_world_size(mat, (400.0, 250.0), obj=obj)
+    assert "400 x 250 mm" in line and "2 x 1 m" in line
+    assert effective_scale(mat) == pytest.approx((5.0, 4.0, 1.0))
+    assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((400, 250)), "uv_span_m": pytest.approx((2, 1))}
+    assert tuple(mat["btf_size_mm"]) == pytest.approx((400, 250))
+    assert tuple(mat["btf_uv_span_m"]) == pytest.approx((2, 1), abs=1e-6)
+    got = bake_base_colour(obj, mat)
+    h, w = got.shape[:2]
+    v, u = np.mgrid[0:h, 0:w]
+    x_m, y_m = 2.0 * (u + 0.5) / w, 1.0 * (v + 0.5) / h
+    written = np.round(srgb(texture_maps()["basecolor"]) * 65535) / 65535  # the PNG, row 0 at the top
+    # Cycles filters this 16-bit sRGB map in sRGB and converts the result to linear
+    expect = srgb_to_linear(bilinear_repeat(written[::-1], x_m / 0.4, 1 + y_m / 0.25))
+    assert np.abs(got - expect).max() < 2e-3
+    wrong = srgb_to_linear(bilinear_repeat(written[::-1], x_m / 0.4 * 1.01, 1 + y_m / 0.25))
+    assert np.abs(got - wrong).max() > 0.05  # the check sees a 1 % error in the span
+
+
+def test_real_world_size_keeps_what_is_not_given_and_updates_the_size(tmp_path):
+    mat = bmat.build_material(make_texture_set(tmp_path / "set"))
+    bmat.set_real_world_size(mat, uv_span_m=(3.0, 0.5))
+    assert bmat.real_world_size(mat)["size_mm"] == pytest.approx((W * TEXEL_MM, H * TEXEL_MM))
+    bmat.set_real_world_size(mat, size_mm=(120.0, 80.0))
+    assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((120, 80)), "uv_span_m": pytest.approx((3, 0.5))}
+    nodes = mat.node_tree.nodes
+    assert nodes[bmat.SIZE_W].outputs[0].default_value == pytest.approx(120.0)
+    assert nodes[bmat.SIZE_H].outputs[0].default_value == pytest.approx(80.0)
+    assert tuple(mat["btf_size_mm"]) == pytest.approx((120, 80))
+    assert effective_scale(mat) == pytest.approx((3 * 1000 / 120, 0.5 * 1000 / 80, 1))
+    assert effective_scale(mat)[:2] == pytest.approx(bmat.mapping_scale((120, 80), (3, 0.5))[:2])
+    # an artist's edit in the Shader Editor is what the material holds, and what a later call keeps
+    nodes[bmat.SPAN_U].outputs[0].default_value = 1.5
+    bmat.set_real_world_size(mat, size_mm=(60.0, 80.0))
+    assert bmat.real_world_size(mat)["uv_span_m"] == pytest.approx((1.5, 0.5))
+
+
+def test_real_world_size_on_a_material_built_before_the_inputs(tmp_path):
+    """A .blend of an earlier version: a constant Scale. It gets the inputs, its size kept."""
+    mat = bmat.build_material(make_texture_set(tmp_path / "set"), size_mm=(40.0, 30.0))
+    nodes = mat.node_tree.nodes
+    for n in [n for n in nodes if n.bl_idname in ("ShaderNodeValue", "ShaderNodeMath", "ShaderNodeCombineXYZ")]:
+        nodes.remove(n)
+    mapping_node(mat).inputs["Scale"].default_value = (25.0, 1000 / 30, 1.0)
+    assert bmat.real_world_size(mat) is None
+    bmat.set_real_world_size(mat, uv_span_m=(2.0, 2.0))
+    assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((40, 30)), "uv_span_m": pytest.approx((2, 2))}
+    assert effective_scale(mat) == pytest.approx((50.0, 2000 / 30, 1.0))
+    assert nodes[bmat.SIZE_W].parent == nodes["Texture coordinates"]
+
+
+def test_real_world_size_errors_change_nothing(tmp_path):
+    mat = bmat.build_material(make_texture_set(tmp_path / "set"))
+    before = bmat.real_world_size(mat)
+    plain = bpy.data.materials.new("plain")
+    with pytest.raises(BTFValueError, match="material 'plain': not built by the BTF add-on"):
+        bmat.set_real_world_size(plain, (100.0, 100.0))
+    for bad in ((0.0, 10.0), (-5.0, 10.0), (float("nan"), 10.0), (10.0,), "wide"):
+        with pytest.raises(BTFValueError, match=r"size_mm .*; expected two positive numbers in mm"):
+            bmat.set_real_world_size(mat, bad)
+    with pytest.raises(BTFValueError, match=r"uv_span_m \(1.0, 0.0\); expected two positive numbers in metres"):
+        bmat.set_real_world_size(mat, uv_span_m=(1.0, 0.0))
+    me = bpy.data.meshes.new("bare")
+    me.from_pydata([(0, 0, 0), (1, 0, 0), (1, 1, 0)], [], [(0, 1, 2)])
+    bare = bpy.data.objects.new("bare", me)
+    with pytest.raises(BTFValueError, match="object 'bare': no UV map; unwrap it first"):
+        bmat.set_real_world_size(mat, (100.0, 100.0), obj=bare)
+    empty = bpy.data.objects.new("empty", None)
+    with pytest.raises(BTFValueError, match="object 'empty': not a mesh with faces"):
+        bmat.set_real_world_size(mat, obj=empty)
+    with pytest.raises(BTFValueError, match="expected one of them"):
+        bmat.set_real_world_size(mat, uv_span_m=(1.0, 1.0), obj=grid_plane(1.0, 1.0))
+    assert bmat.real_world_size(mat) == before
+    assert tuple(mat["btf_size_mm"]) == pytest.approx(before["size_mm"])
+
+
+def test_real_world_size_operator_on_the_active_object(tmp_path):
+    import blender_addon
+    blender_addon.register()
+    try:
+        mat = bmat.build_material(make_texture_set(tmp_path / "set"))
+        obj = grid_plane(2.0, 1.0)
+        obj.data.materials.append(mat)
+        bpy.context.view_layer.objects.active = obj
+        assert bpy.ops.btf.real_world_size(mode="OBJECT", width_mm=400.0, height_mm=250.0) == {"FINISHED"}
+        assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((400, 250)), "uv_span_m": pytest.approx((2, 1))}
+        assert bpy.ops.btf.real_world_size(mode="METRIC") == {"FINISHED"}  # size 0 x 0: kept
+        assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((400, 250)), "uv_span_m": pytest.approx((1, 1))}
+        assert bpy.ops.btf.real_world_size(mode="SPAN", span_u=0.5, span_v=0.25, width_mm=100.0,
+                                           height_mm=50.0) == {"FINISHED"}
+        assert bmat.real_world_size(mat) == {"size_mm": pytest.approx((100, 50)),
+                                             "uv_span_m": pytest.approx((0.5, 0.25))}
+        assert tuple(mat["btf_size_mm"]) == pytest.approx((100, 50))
+        with pytest.raises(RuntimeError, match="size_mm"):  # one of the two given: the other is not a size
+            bpy.ops.btf.real_world_size(mode="METRIC", width_mm=100.0)
+        obj.data.materials[0] = bpy.data.materials.new("plain")
+        with pytest.raises(RuntimeError, match="not built by the BTF add-on"):
+            bpy.ops.btf.real_world_size(mode="METRIC")
+        obj.data.materials.clear()
+        assert not bpy.ops.btf.real_world_size.poll()  # no material to size
     finally:
         blender_addon.unregister()
