@@ -114,6 +114,11 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         layout.prop(s, "auto")
         layout.prop(s, "blend")
         col = layout.column(align=True)
+        col.prop(s, "tileable")
+        row = col.row()
+        row.active = s.tileable
+        row.prop(s, "tile_overlap")
+        col = layout.column(align=True)
         col.active = not s.auto  # only the fallback when the parameters are chosen automatically
         for name in PARAMETERS:
             col.prop(s, name)

@@ -101,6 +101,8 @@ class BTFSettings(bpy.types.PropertyGroup):
     R: declared(EXTRAPOLATE["R"])
     theta: declared(EXTRAPOLATE["theta"])
     descriptor: declared(EXTRAPOLATE["descriptor"])
+    tileable: declared(EXTRAPOLATE["tileable"])
+    tile_overlap: declared(EXTRAPOLATE["tile_overlap"])
     lamp_azimuth: declared(PREPARE["lamp_azimuth"])
     lamp_angle: declared(PREPARE["lamp_angle"])
     nonrigid: declared(PREPARE["nonrigid"])

@@ -223,7 +223,7 @@ def check_ranges(obj) -> None:
 
 #: the parameters that the Blender panel (and scenes/run_flow.py, which drives it) sets, by step
 PANEL_KEYS = {"prepare": ("lamp_azimuth", "lamp_angle", "nonrigid", "flow_spacing", "max_residual", "region"),
-              "extrapolate": ("ws", "wc", "R", "theta", "descriptor", "blend"),
+              "extrapolate": ("ws", "wc", "R", "theta", "descriptor", "blend", "tileable", "tile_overlap"),
               "fit": ("sheen",), "cluster": ("scheduler", "workers")}
 
 
@@ -245,6 +245,9 @@ class ExtrapolationParams:
         distance (:mod:`.extrapolate.blend`); the output then holds materialised eigentextures.
         K = 1 equals plain copying bit for bit.
     blend_bandwidth : the relative kernel width beta of :func:`.extrapolate.blend.blend_weights`.
+    tileable : join the output's opposite edges (:mod:`.extrapolate.tiling`); the output is smaller by
+        the overlap on each axis.
+    tile_overlap_mm : the overlap band's width in mm; None or 0: :func:`.extrapolate.tiling.default_overlap`.
     """
 
     ws: float = param(1.0, key="ws", label="w_s", minimum=0.0, soft_maximum=20.0,
@@ -274,6 +277,13 @@ class ExtrapolationParams:
     blend_bandwidth: float = param(1.0, key="blend_bandwidth", label="Blend bandwidth", metavar="BETA",
                                    help="relative kernel width of --blend, weights exp(-(d_j^2/d_1^2 - 1)/BETA); "
                                         "--auto chooses it")
+    tileable: bool = param(False, key="tileable", label="Tileable",
+                           help="make the output tile seamlessly: minimum-error cuts join its opposite edges "
+                                "through an overlap band, which the output is smaller by")
+    tile_overlap_mm: float | None = param(None, key="tile_overlap", label="Tile overlap", unit="mm", minimum=0.0,
+                                          metavar="MM", ui_default=0.0,
+                                          help="width of the band where --tileable joins the edges (default, or 0 "
+                                               "in the panel: an eighth of the shorter side)")
 
     def validate(self) -> None:
         for name in ("ws", "wc"):
@@ -297,6 +307,8 @@ class ExtrapolationParams:
             raise BTFValueError(f"blend K = {self.blend}; expected an integer >= 1 (or None: copy one texel)")
         if not (math.isfinite(self.blend_bandwidth) and self.blend_bandwidth > 0):
             raise BTFValueError(f"blend bandwidth {self.blend_bandwidth}; expected a finite value > 0")
+        if self.tile_overlap_mm is not None and not (math.isfinite(self.tile_overlap_mm) and self.tile_overlap_mm >= 0):
+            raise BTFValueError(f"tile overlap {self.tile_overlap_mm} mm; expected a finite width >= 0 (0: the default)")
         check_ranges(self)
 
 

@@ -379,6 +379,15 @@ def scanset_geometry(btf_path, scans=None) -> dict:
     return out
 
 
+def _tiling_of(btf_path) -> dict | None:
+    """The ``tiling`` of the record beside ``btf_path`` (``btf extrapolate --tileable``), or None."""
+    from .extrapolate.engine import side_paths
+    from .jsonfile import read_json
+    path = side_paths(btf_path)["record"]
+    rec = read_json(path, what="the record of btf extrapolate") if path.is_file() else None
+    return rec.get("tiling") if isinstance(rec, dict) and isinstance(rec.get("tiling"), dict) else None
+
+
 def _params_of(btf_path) -> dict:
     """The extrapolation parameters recorded beside ``btf_path`` (defaults when there is no record)."""
     from .extrapolate.engine import ExtrapolationParams, side_paths
@@ -414,6 +423,16 @@ def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: 
     sample_btf = read(sample or Path(truth) / t.record["sample"]["file"])
     geometry = scanset_geometry(file, scans)
     u, v = t.target_positions_mm(geometry)
+    tiling = _tiling_of(file)
+    if tiling is not None:  # a tile: only its interior is the extrapolation's texels in place
+        from .extrapolate.tiling import interior
+        x0, y0, x1, y1 = interior(tiling)
+        if u.shape != tuple(tiling["from_size_texels"][::-1]) or (full.width, full.height) != (x1, y1):
+            raise BTFValueError(f"{file}: a tile of {full.width} x {full.height} texels from "
+                                f"{tiling['from_size_texels']} but the scan set has {u.shape[1]} x {u.shape[0]}; "
+                                "expected the BTF extrapolated from that scan set")
+        full = full.crop(x0, y0, x1 - x0, y1 - y0)
+        u, v = u[y0:y1, x0:x1], v[y0:y1, x0:x1]
     if u.shape != (full.height, full.width):
         raise BTFValueError(f"{file}: {full.width} x {full.height} texels but the scan set has "
                             f"{u.shape[1]} x {u.shape[0]}; expected the BTF extrapolated from that scan set")
@@ -426,9 +445,12 @@ def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: 
         params = _params_of(file)
         with open_scanset(scans_dir) as s:
             for name, change in (("colour only", {"ws": 0.0}), ("surface only", {"wc": 0.0})):
-                p = ExtrapolationParams(**{**params, **change})
+                p = ExtrapolationParams(**{**params, **change, "tileable": False})
                 if p.ws or p.wc:
-                    methods[name] = run(sample_btf, s, p).index_map.reshape(-1)
+                    im = run(sample_btf, s, p).index_map
+                    if tiling is not None:
+                        im = im[y0:y1, x0:x1]
+                    methods[name] = np.ascontiguousarray(im).reshape(-1)
     r = measure(sample_btf, methods, t, u, v, n_texels=texels, seed=seed, progress=progress)
     if render_size:
         from .evaluate import rendering_metrics
@@ -438,6 +460,10 @@ def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: 
     m = r["methods"]["extrapolated"]
     lines = [f"{r['texels']} texels x {r['pairs']} light-view pairs: log RMSE {m['log_rmse']:.3f} "
              f"({r['log_ratio_to_oracle']['extrapolated']:.2f} x the oracle's)"]
+    if tiling is not None:
+        r["tiling_interior"] = {"x0": x0, "y0": y0, "x1": x1, "y1": y1}
+        lines.append(f"a tile: the interior x {x0}-{x1}, y {y0}-{y1} was compared (the joined bands hold "
+                     "texels from the opposite edges)")
     return StepResult(figures={"rmse": m["rmse"], "log_rmse": m["log_rmse"],
                                "log_ratio_to_oracle": r["log_ratio_to_oracle"]["extrapolated"]},
                       lines=lines, seconds=time.perf_counter() - t0, data={"report": r})

@@ -300,3 +300,14 @@ def test_cli_needs_a_blender_only_when_there_is_work(tmp_path, monkeypatch, caps
     shutil.copy(fake, blender)
     cmd = blender_command(str(blender), ["LIB"])
     assert cmd[:2] == [str(blender), "--background"] and "--python-expr" in cmd and cmd[-2:] == ["--", "LIB"]
+
+
+def test_catalog_takes_the_tileable_options(inputs):
+    text = ('[[material]]\nname = "Tiles"\nbtf = "captures/brown/sample.btf"\nscanset = "prepared"\n'
+            '[material.extrapolate]\ntileable = true\ntile_overlap = 1.5\n')
+    cat = L.load_catalog(catalog(inputs, text))
+    assert cat.problems == [] and cat.entries[0].extrapolate == {"tileable": True, "tile_overlap_mm": 1.5}
+    cat = L.load_catalog(catalog(inputs, text.replace("1.5", "-2.0")))
+    assert len(cat.problems) == 1 and "tile overlap -2.0 mm" in str(cat.problems[0])
+    cat = L.load_catalog(catalog(inputs, text.replace("true", '"yes"')))
+    assert len(cat.problems) == 1 and "tileable" in str(cat.problems[0])

@@ -24,6 +24,8 @@ def cmd_evaluate(args) -> int:
     for name, m, ratio, lratio in rows:
         print(f"  {name:<14} {m['rmse']:8.4f} {ratio:9.2f} {m['log_rmse']:9.3f} {lratio:9.2f} "
               f"{m['rmse_specular']:9.4f} {m['rmse_diffuse']:9.4f}")
+    if "tiling_interior" in r:
+        print("  " + res.lines[-1])
     for name, m in r.get("rendering", {}).items():
         print(f"  cylinder rendering, {name}: PSNR {m['psnr_db']:.1f} dB, SSIM {m['ssim']:.3f} against the truth's")
     if args.json:

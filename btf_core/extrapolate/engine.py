@@ -202,6 +202,15 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         tick(y1 - y0)
     timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
 
+    tiling = None
+    if p.tileable:
+        t0 = time.perf_counter()
+        index_map, distance, blended, tiling = _make_tileable(btf, index_map, distance, blended if K else None,
+                                                              p.tile_overlap_mm, scans.pitch_mm, p.seed)
+        H, W = index_map.shape
+        timings["tiling_s"] = time.perf_counter() - t0
+        tick(0, f"tileable: {W} x {H} texels, edges joined through {tiling['overlap_texels']} texels")
+
     if K is None:
         out = btf.with_index_map(index_map.reshape(-1), W, H)
     else:
@@ -240,6 +249,8 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         "distinct_sample_texels_used": used,
         "timing_s": {k: round(v, 3) for k, v in timings.items()},
     }
+    if tiling is not None:
+        record["tiling"] = tiling
     if K is not None:
         record["blend"] = {"K": K, "bandwidth": p.blend_bandwidth,
                            "weights": "w_j = exp(-(d_j^2 / d_1^2 - 1) / bandwidth), normalised; d: constraint distance",
@@ -249,6 +260,33 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     if calibration is not None:
         record["calibration"] = calibration.to_json()
     return Extrapolation(out, index_map, distance, record)
+
+
+def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed):
+    """The tile of the extrapolation (:mod:`.tiling`): index map, distance, blended rows (or None)
+    and the record's ``tiling``. The cut's features are those of the texels' own coefficient rows:
+    the sample's rows through the index map, or the blended rows."""
+    from . import tiling as tl
+    H, W = index_map.shape
+    m = tl.default_overlap(W, H) if not overlap_mm else max(2, int(round(overlap_mm / pitch_mm)))
+    if blended is None:
+        feat = lambda idx: tl.texel_features(btf.factors, index_map.reshape(-1)[idx])  # noqa: E731
+    else:
+        from ..model import Factor
+        factors = [Factor(f.U, rows, f.S) for f, rows in zip(btf.factors, blended)]
+        feat = lambda idx: tl.texel_features(factors, idx)  # noqa: E731
+    plan = tl.tile_plan(lambda idx: feat(idx.reshape(-1)).reshape(*idx.shape, -1), m, width=W, height=H,
+                        seed=seed)
+    src = plan.source.reshape(-1)
+    Ht, Wt = plan.shape
+    index_map = index_map.reshape(-1)[src].reshape(Ht, Wt)
+    distance = distance.reshape(-1)[src].reshape(Ht, Wt)
+    if blended is not None:
+        blended = [rows[src] for rows in blended]
+    rec = plan.to_json()
+    rec["overlap_mm"] = float(m * pitch_mm)
+    rec["from_size_texels"] = [W, H]
+    return index_map, distance, blended, rec
 
 
 @dataclass

@@ -455,5 +455,10 @@ def test_panel_and_preferences_take_the_declared_parameters(addon):
     assert p.theta_deg == 30.0 and p.blend is None
     s.blend = 4
     assert props.values(s, props.EXTRAPOLATE, ("blend",)) == {"blend": 4}
+    # tileable off by default; its overlap of 0 is the core's default (None or 0)
+    assert p.tileable is False and p.tile_overlap_mm == 0.0
+    s.tileable, s.tile_overlap = True, 1.5
+    assert props.values(s, props.EXTRAPOLATE, ("tileable", "tile_overlap")) == {"tileable": True,
+                                                                                "tile_overlap_mm": 1.5}
     # the fit's sheen default is the CLI's
     assert s.sheen == params.FitOptions().sheen == "auto"

@@ -1,0 +1,280 @@
+"""Seamless output (``btf extrapolate --tileable``): join the target's opposite edges with minimum-error cuts.
+
+The extrapolated BTF covers the scanned piece, whose left and right (top and bottom) edges are
+different parts of the material: repeated, it shows a seam. As in image quilting (Efros and Freeman
+2001), the last ``m`` columns are laid over the first ``m`` and a cut runs through that overlap where
+the two agree best; left of the cut the texels come from the last columns, right of it from the
+first. The last ``m`` columns are then dropped, so the tile's right edge continues into its left
+edge through texels that were neighbours in the extrapolation. The same is done for the rows, with a
+cut that is itself periodic across the columns, so the corners tile too.
+
+The output is ``(W - m) x (H - m)`` texels. Outside the two bands ``[0, m)`` (columns and rows) every
+texel is the extrapolation's texel at the same position, bit for bit; inside them texels come from the
+opposite edge, so a ground truth matches only the interior (:func:`interior`). Nothing is averaged: a
+cut chooses between two texels, so the material keeps its contrast.
+
+A cut's cost is every step it adds: between the texels it puts side by side and, where it moves by a
+column from one row to the next, between the texels it puts one above the other; a step is the
+squared ABRDF difference of two texels from their eigentexture rows (``|U (a - b)|^2`` through U's QR
+factor, exact whatever U's scaling), summed over the colour factors.
+
+Example
+-------
+>>> import numpy as np
+>>> plan = tile_plan(np.zeros((6, 10, 1), np.float32), 3)
+>>> plan.shape, plan.overlap
+((3, 7), 3)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import BTFValueError
+
+__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "interior", "wrap_ratio",
+           "seam_ratio"]
+
+#: the overlap when none is given: an eighth of the shorter side, at least this many texels
+MIN_OVERLAP = 4
+
+
+def default_overlap(width: int, height: int) -> int:
+    """Overlap (texels) for a ``width x height`` target: an eighth of the shorter side, at least 4."""
+    return max(MIN_OVERLAP, int(round(min(width, height) / 8)))
+
+
+@dataclass
+class TilePlan:
+    """Where every texel of the tile comes from.
+
+    source : (H', W') int, the flat (row-major) index into the ``W x H`` extrapolation of each tile texel.
+    overlap : m, texels; the tile is ``(W - m) x (H - m)``.
+    column_cut : (H,) int, per row of the extrapolation, the first column taken from the left edge.
+    row_cut : (W',) int, per column of the tile, the first row taken from the top edge.
+    cost : mean squared ABRDF step across the cuts (side by side) and, for scale, between horizontal
+        and vertical neighbours in the extrapolation (same units).
+    """
+
+    source: np.ndarray
+    overlap: int
+    column_cut: np.ndarray
+    row_cut: np.ndarray
+    cost: dict
+
+    @property
+    def shape(self) -> tuple:
+        return tuple(self.source.shape)
+
+    def to_json(self) -> dict:
+        h, w = self.shape
+        return {"overlap_texels": self.overlap, "size_texels": [w, h],
+                "interior": {"x0": self.overlap, "y0": self.overlap, "x1": w, "y1": h},
+                "method": "minimum-error cuts through an overlap of the opposite edges (image quilting); "
+                          "texels chosen, never averaged",
+                "cut_cost": {k: float(v) for k, v in self.cost.items()}}
+
+
+def texel_features(factors, texels) -> np.ndarray:
+    """Per texel, a vector whose squared distances are squared ABRDF differences.
+
+    factors : the BTF's :class:`~btf_core.model.Factor` list; texels : (n,) flat SxV row indices.
+    Returns (n, sum of k) float32: each factor's rows times the R of U's QR factorisation.
+    """
+    out = []
+    for f in factors:
+        r = np.linalg.qr(np.asarray(f.U, np.float64), mode="r")
+        rows = np.asarray(f.SxV[np.asarray(texels, np.int64)], np.float64)
+        out.append((rows @ r.T).astype(np.float32))
+    return np.concatenate(out, axis=1)
+
+
+def _cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None) -> np.ndarray:
+    """Minimum-cost path down ``cost`` (n, m): one column in [lo, hi) per row, moving at most one
+    column between rows. ``up`` (n - 1, m): the extra cost of moving from column j in row i to j + 1
+    in row i + 1 (at [i, j]); ``down`` likewise from j to j - 1 (at [i, j]). Returns (n,) int."""
+    n, m = cost.shape
+    big = np.inf
+    c = np.full((n, m), big)
+    c[:, lo:hi] = cost[:, lo:hi]
+    up = np.zeros((max(n - 1, 0), m)) if up is None else up
+    down = np.zeros((max(n - 1, 0), m)) if down is None else down
+    acc = c[0].copy()
+    back = np.zeros((n, m), np.int8)
+    for i in range(1, n):
+        from_left = np.concatenate(([big], acc[:-1] + up[i - 1, :-1]))  # j - 1 -> j
+        from_right = np.concatenate((acc[1:] + down[i - 1, 1:], [big]))  # j + 1 -> j
+        stack = np.stack([from_left, acc, from_right])
+        k = np.argmin(stack, axis=0)
+        back[i] = k - 1
+        acc = c[i] + stack[k, np.arange(m)]
+    path = np.empty(n, np.int64)
+    path[-1] = int(np.argmin(acc))
+    for i in range(n - 1, 0, -1):
+        path[i - 1] = path[i] + back[i, path[i]]
+    return path
+
+
+def _periodic_cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None) -> np.ndarray:
+    """As :func:`_cut`, but the last row's column is within one of the first's: the path closes on
+    itself, so a cut across a periodic image is periodic too. One pass per starting column, all at
+    once: (m starts) x (m columns) accumulators. (The closing move itself is not charged.)"""
+    n, m = cost.shape
+    big = np.inf
+    c = np.full((n, m), big)
+    c[:, lo:hi] = cost[:, lo:hi]
+    up = np.zeros((max(n - 1, 0), m)) if up is None else up
+    down = np.zeros((max(n - 1, 0), m)) if down is None else down
+    starts = np.arange(m)
+    acc = np.full((m, m), big)
+    acc[starts, starts] = c[0]
+    back = np.zeros((n, m, m), np.int8)
+    for i in range(1, n):
+        from_left = np.concatenate((np.full((m, 1), big), acc[:, :-1] + up[i - 1, :-1]), axis=1)
+        from_right = np.concatenate((acc[:, 1:] + down[i - 1, 1:], np.full((m, 1), big)), axis=1)
+        stack = np.stack([from_left, acc, from_right])
+        k = np.argmin(stack, axis=0)
+        back[i] = k - 1
+        acc = c[i][None, :] + np.take_along_axis(stack, k[None], 0)[0]
+    close = np.abs(starts[:, None] - starts[None, :]) <= 1  # end within one column of the start
+    total = np.where(close, acc, big)
+    s, e = np.unravel_index(int(np.argmin(total)), total.shape)
+    if not np.isfinite(total[s, e]):
+        return _cut(cost, lo, hi, up, down)
+    path = np.empty(n, np.int64)
+    path[-1] = e
+    for i in range(n - 1, 0, -1):
+        path[i - 1] = path[i] + back[i, s, path[i]]
+    return path
+
+
+def _sq(a, b):
+    return np.sum((a - b) ** 2, axis=-1, dtype=np.float64)
+
+
+def _cost(A, B):
+    """The steps a cut through an overlap makes, A the strip taken from the cut on and B the one taken
+    before it, both (n, m, d): ``step`` (n, m), B's column j - 1 beside A's column j where the cut is at
+    j; ``up`` and ``down`` (n - 1, m), the vertical step where the cut moves from j to j + 1 (column j:
+    A above, B below) or to j - 1 (column j - 1: B above, A below). Their sum along a path is every
+    step the seam adds (measured: the overlap's own difference |A - B|, image quilting's cost, left
+    seams 1.3 times a neighbour's step on a leather; these, 0.8)."""
+    step = np.full(A.shape[:2], np.inf)
+    step[:, 1:] = _sq(B[:, :-1], A[:, 1:])
+    up = _sq(A[:-1], B[1:])
+    down = np.zeros_like(up)
+    down[:, 1:] = _sq(B[:-1, :-1], A[1:, :-1])
+    return step, up, down
+
+
+def tile_plan(features, overlap: int, *, width: int | None = None, height: int | None = None,
+              n_neighbours: int = 1 << 16, seed: int = 0) -> TilePlan:
+    """The tile of a ``width x height`` extrapolation.
+
+    features : (H, W, d) array of the texels' features (:func:`texel_features`), or a function of an
+        int array of flat texel indices returning their features (``idx.shape + (d,)``), so that only
+        the overlap bands are ever computed (with ``width`` and ``height`` given).
+    overlap : m >= 2 texels, less than half of each side.
+    n_neighbours : neighbouring pairs drawn (seeded) for the cost's scale.
+    """
+    if callable(features):
+        feat, W, H = features, int(width), int(height)
+    else:
+        arr = np.asarray(features)
+        H, W = arr.shape[:2]
+        flat = arr.reshape(H * W, -1)
+        feat = lambda idx: flat[idx]  # noqa: E731
+    m = int(overlap)
+    if m < 2 or 2 * m >= min(W, H):
+        raise BTFValueError(f"tile overlap {m} texels for a {W} x {H} target; expected 2 <= overlap < half "
+                            f"the shorter side ({max(2, (min(W, H) - 1) // 2)} at most)")
+    Wt, Ht = W - m, H - m
+    rows = np.arange(H)[:, None]
+    x = np.arange(m)[None, :]
+    # columns: the last m columns over the first m; cut >= 1 so that column 0 of the tile comes from
+    # column W - m, the neighbour of the tile's last column W - m - 1
+    cost_c, up, down = _cost(feat(rows * W + x), feat(rows * W + Wt + x))
+    col_cut = _cut(cost_c, 1, m, up, down)
+    xt = np.arange(Wt)
+    col_src = np.where(xt[None, :] < col_cut[:, None], Wt + xt[None, :], xt[None, :])  # (H, Wt) column in E
+    comp = rows * W + col_src  # (H, Wt): flat index into E of the column-joined image
+    # rows: the last m rows of the column-joined image over its first m, with a periodic cut
+    cost_r, up, down = _cost(np.swapaxes(feat(comp[:m]), 0, 1), np.swapaxes(feat(comp[Ht:]), 0, 1))  # (Wt, m)
+    row_cut = _periodic_cut(cost_r, 1, m, up, down)
+    y = np.arange(Ht)
+    row_src = np.where(y[:, None] < row_cut[None, :], Ht + y[:, None], y[:, None])  # (Ht, Wt)
+    source = np.take_along_axis(comp, row_src, axis=0)
+    rng = np.random.default_rng(seed)
+    n = int(min(n_neighbours, H * (W - 1)))
+    py, px = rng.integers(0, H, n), rng.integers(0, W - 1, n)
+    scale_x = np.mean(np.sum((feat(py * W + px + 1) - feat(py * W + px)) ** 2, axis=1, dtype=np.float64))
+    py, px = rng.integers(0, H - 1, n), rng.integers(0, W, n)
+    scale_y = np.mean(np.sum((feat((py + 1) * W + px) - feat(py * W + px)) ** 2, axis=1, dtype=np.float64))
+    dtype = np.int32 if H * W < 2 ** 31 else np.int64
+    return TilePlan(source.astype(dtype), m, col_cut, row_cut,
+                    {"column_cut": float(cost_c[np.arange(H), col_cut].mean()),
+                     "row_cut": float(cost_r[np.arange(Wt), row_cut].mean()),
+                     "neighbours_x": float(scale_x), "neighbours_y": float(scale_y)})
+
+
+def interior(plan_or_record) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of the tile's texels that are the extrapolation's own (a record's
+    ``tiling`` or a :class:`TilePlan`)."""
+    rec = plan_or_record.to_json() if isinstance(plan_or_record, TilePlan) else plan_or_record
+    i = rec["interior"]
+    return int(i["x0"]), int(i["y0"]), int(i["x1"]), int(i["y1"])
+
+
+def wrap_ratio(image) -> dict:
+    """How a map's wrap-around steps compare with its steps inside.
+
+    image : (H, W) or (H, W, c). Returns ``columns`` (``rows``): the mean squared difference across the
+    right/left (bottom/top) edge over the mean between neighbouring columns (rows), 1.0 when the edges
+    join like any two neighbours; and ``columns_rank`` (``rows_rank``): the fraction of neighbouring
+    column (row) pairs inside whose step is smaller, so a seam is within the interior's own spread
+    when that is below 1; ``columns_max`` (``rows_max``): the largest step inside, same units. One
+    pair of edges is one sample: on a 128-texel map a joined edge's ratio varies by about +-30 %, hence
+    the rank, and :func:`seam_ratio` for every seam of a tile at once.
+    """
+    a = np.asarray(image, np.float64)
+    a = a.reshape(a.shape[0], a.shape[1], -1)
+    inner_y = np.mean((a[1:] - a[:-1]) ** 2, axis=(1, 2))
+    inner_x = np.mean((a[:, 1:] - a[:, :-1]) ** 2, axis=(0, 2))
+    wrap_y = np.mean((a[0] - a[-1]) ** 2)
+    wrap_x = np.mean((a[:, 0] - a[:, -1]) ** 2)
+
+    def ratio(w, inner):
+        return float(w / inner.mean()) if inner.mean() > 0 else float("nan")
+    return {"columns": ratio(wrap_x, inner_x), "rows": ratio(wrap_y, inner_y),
+            "columns_rank": float(np.mean(inner_x < wrap_x)), "rows_rank": float(np.mean(inner_y < wrap_y)),
+            "columns_max": ratio(inner_x.max(), inner_x), "rows_max": ratio(inner_y.max(), inner_y)}
+
+
+def seam_ratio(image, source, width: int) -> dict:
+    """The steps a repeat of the tile shows where its texels were not neighbours in the extrapolation
+    (along the cuts, the wrap-around included), over the steps between texels that were.
+
+    image : (H', W') or (H', W', c), a map of the tile; source : :attr:`TilePlan.source` (H', W');
+    width : W, the extrapolation's width. Pairs are taken periodically (the tile repeated). Returns
+    ``ratio`` (mean squared step over seam pairs / over the others), ``pairs`` (how many seam pairs),
+    and the same per axis.
+    """
+    a = np.asarray(image, np.float64)
+    a = a.reshape(a.shape[0], a.shape[1], -1)
+    src = np.asarray(source, np.int64)
+    out = {"pairs": 0}
+    seam_sum = seam_n = rest_sum = rest_n = 0.0
+    for axis, step, name in ((1, 1, "columns"), (0, int(width), "rows")):
+        nxt = np.roll(src, -1, axis=axis)
+        d = np.mean((np.roll(a, -1, axis=axis) - a) ** 2, axis=2)
+        seam = nxt != src + step
+        out[name] = float(d[seam].mean() / d[~seam].mean()) if seam.any() and (~seam).any() else float("nan")
+        seam_sum += d[seam].sum()
+        seam_n += seam.sum()
+        rest_sum += d[~seam].sum()
+        rest_n += (~seam).sum()
+        out["pairs"] += int(seam.sum())
+    out["ratio"] = float((seam_sum / seam_n) / (rest_sum / rest_n)) if seam_n and rest_n else float("nan")
+    return out

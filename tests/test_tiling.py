@@ -1,0 +1,231 @@
+"""Seamless output (``btf extrapolate --tileable``): the cuts, the tile's edges, the untouched interior,
+the engine, the CLI and evaluation."""
+
+import itertools
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from btf_core.errors import BTFValueError
+from btf_core.extrapolate import tiling as tl
+from btf_core.extrapolate.engine import ExtrapolationParams, extrapolate, side_paths
+from btf_core.files import read
+from btf_core.prepare.pipeline import read_scanset
+
+
+def smooth_field(h, w, d=3, seed=0):
+    return ndimage.gaussian_filter(np.random.default_rng(seed).standard_normal((h, w, d)), (2, 2, 0))
+
+
+def brute_cut(cost, lo, hi, up=None, down=None, closed=False):
+    n, m = cost.shape
+    best = None
+    for start in range(lo, hi):
+        for steps in itertools.product((-1, 0, 1), repeat=n - 1):
+            path = np.cumsum([start, *steps])
+            if path.min() < lo or path.max() >= hi or (closed and abs(path[0] - path[-1]) > 1):
+                continue
+            c = cost[np.arange(n), path].sum()
+            for i, d in enumerate(steps):
+                if d == 1 and up is not None:
+                    c += up[i, path[i]]
+                elif d == -1 and down is not None:
+                    c += down[i, path[i]]
+            if best is None or c < best[0] - 1e-12:
+                best = (c, path)
+    return best
+
+
+def path_cost(cost, path, up, down):
+    c = cost[np.arange(len(path)), path].sum()
+    for i, d in enumerate(np.diff(path)):
+        c += up[i, path[i]] if d == 1 else down[i, path[i]] if d == -1 else 0.0
+    return c
+
+
+@pytest.mark.parametrize("moves", [False, True])
+def test_cut_is_the_cheapest_connected_path(moves):
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        cost = rng.random((6, 5))
+        up, down = (rng.random((5, 5)), rng.random((5, 5))) if moves else (np.zeros((5, 5)),) * 2
+        path = tl._cut(cost, 1, 5, up, down)
+        assert np.all(np.abs(np.diff(path)) <= 1) and path.min() >= 1
+        assert path_cost(cost, path, up, down) == pytest.approx(brute_cut(cost, 1, 5, up, down)[0])
+
+
+@pytest.mark.parametrize("moves", [False, True])
+def test_periodic_cut_closes_on_itself_and_is_the_cheapest_that_does(moves):
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        cost = rng.random((6, 5))
+        up, down = (rng.random((5, 5)), rng.random((5, 5))) if moves else (np.zeros((5, 5)),) * 2
+        path = tl._periodic_cut(cost, 1, 5, up, down)
+        assert abs(path[0] - path[-1]) <= 1 and np.all(np.abs(np.diff(path)) <= 1)
+        assert path_cost(cost, path, up, down) == pytest.approx(brute_cut(cost, 1, 5, up, down, closed=True)[0])
+
+
+def test_cut_costs_are_the_steps_the_seam_adds():
+    """A tile whose strips are two different fields: the DP's total equals the squared steps across
+    every seam pair it creates in the column pass (measured on the joined image directly)."""
+    H, W, m = 30, 40, 6
+    f = smooth_field(H, W, seed=5)
+    step, up, down = tl._cost(f[:, :m], f[:, W - m:])
+    cut = tl._cut(step, 1, m, up, down)
+    x = np.arange(W - m)
+    src = np.where(x[None] < cut[:, None], W - m + x[None], x[None])
+    joined = f[np.arange(H)[:, None], src]
+    seams = 0.0
+    for y in range(H):
+        seams += np.sum((joined[y, cut[y]] - joined[y, cut[y] - 1]) ** 2)
+        if y + 1 < H and cut[y + 1] != cut[y]:
+            j = min(cut[y], cut[y + 1])
+            seams += np.sum((joined[y + 1, j] - joined[y, j]) ** 2)
+    assert path_cost(step, cut, up, down) == pytest.approx(seams)
+
+
+def test_tile_keeps_the_interior_and_its_edges_continue_each_other():
+    H, W, m = 60, 90, 12
+    f = smooth_field(H, W)
+    plan = tl.tile_plan(f, m)
+    assert plan.shape == (H - m, W - m)
+    src = plan.source
+    flat = f.reshape(H * W, -1)
+    tile = flat[src]
+    # outside the bands, bit for bit the extrapolation's texel at the same place
+    assert np.array_equal(tile[m:, m:], f[m:H - m, m:W - m])
+    # the right edge continues into the left through neighbours in the extrapolation (rows below
+    # the row band come straight from the column-joined image)
+    ys = np.arange(m, H - m)
+    assert np.all(src[ys, 0] == src[ys, -1] + 1)
+    # the bottom edge into the top: the next row of the extrapolation, except where the two rows'
+    # column cuts differ
+    below = src[0] == src[-1] + W
+    assert below.mean() > 0.9
+    # what a repeat shows: the wrap-around steps are like any neighbours' (a smooth field's raw
+    # edges are many times that)
+    raw, joined = tl.wrap_ratio(f), tl.wrap_ratio(tile)
+    assert raw["columns"] > 10 and raw["rows"] > 10
+    assert joined["columns"] < 1.5 and joined["rows"] < 1.5
+    # texels are chosen, never made: every tile texel is one of the extrapolation's
+    assert src.min() >= 0 and src.max() < H * W
+    assert tl.seam_ratio(f, np.arange(H * W).reshape(H, W), W)["ratio"] > 10  # the raw field's edges
+    # a texture (structure of a few texels, as a material's): every seam of the repeat, cuts and
+    # wrap-around together, steps like the neighbours' inside; the raw edges twice those
+    g = ndimage.gaussian_filter(np.random.default_rng(1).standard_normal((H, W, 3)), (0.5, 0.5, 0))
+    plan = tl.tile_plan(g, m)
+    assert tl.seam_ratio(g.reshape(H * W, -1)[plan.source], plan.source, W)["ratio"] < 1.2
+    assert tl.seam_ratio(g, np.arange(H * W).reshape(H, W), W)["ratio"] > 1.4
+
+
+def test_features_as_a_function_give_the_same_plan():
+    f = smooth_field(40, 50)
+    flat = f.reshape(-1, 3)
+    a = tl.tile_plan(f, 8)
+    b = tl.tile_plan(lambda idx: flat[idx], 8, width=50, height=40)
+    assert np.array_equal(a.source, b.source)
+
+
+def test_texel_features_measure_the_abrdf_difference(rbtf):
+    t = np.array([0, 5, 17])
+    feat = tl.texel_features(rbtf.factors, t)
+    dec = [np.concatenate([np.asarray(f.U, np.float64) @ np.asarray(f.SxV[i], np.float64) for f in rbtf.factors])
+           for i in t]
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        assert np.sum((feat[i] - feat[j]) ** 2) == pytest.approx(np.sum((dec[i] - dec[j]) ** 2), rel=1e-4)
+
+
+def test_overlap_bounds():
+    f = smooth_field(20, 30)
+    with pytest.raises(BTFValueError, match="tile overlap 10 texels for a 30 x 20 target; expected"):
+        tl.tile_plan(f, 10)
+    with pytest.raises(BTFValueError, match="tile overlap 1 texels"):
+        tl.tile_plan(f, 1)
+    assert tl.default_overlap(160, 120) == 15 and tl.default_overlap(16, 16) == tl.MIN_OVERLAP
+    with pytest.raises(BTFValueError, match="tile overlap -1"):
+        ExtrapolationParams(tileable=True, tile_overlap_mm=-1.0).validate()
+
+
+@pytest.fixture(scope="module")
+def parts(capture):
+    return read(capture / "sample.btf"), read_scanset(capture / "prepared")
+
+
+@pytest.mark.parametrize("blend", [None, 2])
+def test_engine_tile(parts, blend):
+    btf, ss = parts
+    plain = extrapolate(btf, ss, ExtrapolationParams(blend=blend))
+    tile = extrapolate(btf, ss, ExtrapolationParams(blend=blend, tileable=True, tile_overlap_mm=1.6))
+    H, W = plain.index_map.shape
+    m = 16  # 1.6 mm at 0.1 mm
+    rec = tile.record["tiling"]
+    assert rec["overlap_texels"] == m and tile.index_map.shape == (H - m, W - m)
+    assert tile.record["target"]["size_texels"] == [W - m, H - m] and rec["from_size_texels"] == [W, H]
+    assert (tile.btf.width, tile.btf.height) == (W - m, H - m)
+    assert np.array_equal(tile.index_map[m:, m:], plain.index_map[m:H - m, m:W - m])
+    assert np.array_equal(tile.distance[m:, m:], plain.distance[m:H - m, m:W - m])
+    if blend:
+        a = np.asarray(tile.btf.factors[0].SxV).reshape(H - m, W - m, -1)
+        b = np.asarray(plain.btf.factors[0].SxV).reshape(H, W, -1)
+        assert np.array_equal(a[m:, m:], b[m:H - m, m:W - m])
+    # the top view under the scanner-like lights: seams at the wrap-around no larger than inside
+    lights = tile.record["matching_lights"]["lights"]
+    view = tile.record["matching_lights"]["view"]
+    for name, res in (("plain", plain), ("tile", tile)):
+        img = np.stack([np.asarray(res.btf.decode_image(li, view), np.float64) for li in lights], -1)
+        r = tl.wrap_ratio(img.reshape(*img.shape[:2], -1))
+        if name == "tile":  # every seam of the repeat, the cuts included, like any neighbours' step
+            H2, W2 = res.index_map.shape
+            assert tl.seam_ratio(img, _source_of(res, plain), W)["ratio"] < 1.2
+        for axis in ("columns", "rows"):
+            if name == "tile":  # a step like those between neighbours inside (one pair: a sample of them)
+                assert r[axis] <= 1.2 * r[axis + "_max"] and r[axis] < 2.0, r
+            else:  # the untreated edges do show: a step larger than any inside
+                assert r[axis] > 1.2 * r[axis + "_max"], r
+
+
+def _source_of(tile, plain):
+    """Where each tile texel sits in the plain extrapolation: its position where it is the same
+    texel there (all of the interior), recovered by matching index and distance along the bands."""
+    H, W = plain.index_map.shape
+    m = tile.record["tiling"]["overlap_texels"]
+    Ht, Wt = tile.index_map.shape
+    feat = lambda idx: tl.texel_features(plain.btf.factors, plain.btf.index_map.reshape(-1)[idx.reshape(-1)]  # noqa
+                                         if plain.btf.index_map is not None else idx.reshape(-1)).reshape(*idx.shape, -1)
+    plan = tl.tile_plan(feat, m, width=W, height=H, seed=0)
+    assert np.array_equal(plain.index_map.reshape(-1)[plan.source], tile.index_map)  # the engine used this plan
+    return plan.source
+
+
+def test_cli_and_evaluate(capture, tmp_path):
+    out = tmp_path / "tile.btf"
+    cmd = [sys.executable, "-m", "btf_core", "extrapolate", "--btf", str(capture / "sample.btf"),
+           "--scans", str(capture / "prepared"), "--tileable", "--tile-overlap", "2", "-o", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rec = json.loads(side_paths(out)["record"].read_text())
+    assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == 20
+    full = read(out)
+    assert [full.width, full.height] == rec["tiling"]["size_texels"]
+    r = subprocess.run([sys.executable, "-m", "btf_core", "evaluate", str(out), "--truth", str(capture),
+                        "--texels", "64", "--json", str(tmp_path / "e.json")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "e.json").read_text())
+    assert rep["tiling_interior"] == {"x0": 20, "y0": 20, "x1": full.width, "y1": full.height}
+    assert "a tile: the interior" in r.stdout
+    r = subprocess.run([*cmd[:-4], "--tile-overlap", "9", "-o", str(tmp_path / "big.btf")], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "tile overlap 90 texels" in r.stderr and not (tmp_path / "big.btf").exists()
+
+
+def test_auto_keeps_tileable(parts):
+    from btf_core.extrapolate.autoparams import auto_extrapolate
+    btf, ss = parts
+    res = auto_extrapolate(btf, ss, ExtrapolationParams(tileable=True, tile_overlap_mm=1.2))
+    H, W = ss.shape
+    assert res.record["tiling"]["overlap_texels"] == 12 and res.index_map.shape == (H - 12, W - 12)
+    assert res.record["auto"]["params"]["tileable"] is True
