@@ -5,7 +5,8 @@ Node setup (one Principled BSDF, Cycles and EEVEE, Blender 4.2 to 5.x)::
     UV Map ------> Mapping -> Image Textures -> Principled BSDF -> Material Output
     size inputs --/                         \\-> Normal Map --/           /
                                              \\-> Displacement ----------/
-                                              (AO loaded, not connected, as Node Wrangler does)
+                                              (AO loaded, not connected, as Node Wrangler does;
+                                               presets: linked to a glTF Material Output node)
 
 with frames "Texture coordinates", "Texture maps" and "Surface".
 
@@ -44,10 +45,24 @@ are copied to ``//textures/<name>/`` beside it and referenced relatively, so the
 the file; an unsaved .blend gets absolute paths (as Node Wrangler and Import Images as Planes do);
 ``pack=True`` packs them into the .blend instead.
 
-Height: the Displacement node scales the height map from mm to metres (``Scale 0.001``, midlevel
-0). The material's displacement method is *Displacement only*: the normal map already holds the
-fitted slopes, and the default *Bump* would apply them a second time. True displacement needs
-geometry (subdivision); on a plain mesh it has no visible effect.
+Height: the Displacement node turns the height map into metres, ``(value - Midlevel) * Scale``,
+with the Midlevel and Scale of the record's ``height_encoding``: for the default mm map 0 and
+0.001; for ``btf fit --height-encoding node-wrangler-5`` / ``-4`` 0.5 and 0.01 / 1, the values
+Node Wrangler's own Principled setup leaves on its Displacement node in Blender 5 / 4 (the node's
+defaults), so both give the same displacement. Node Wrangler on the default mm map does not: it
+displaces by ``(h_mm - 0.5) * Scale`` (docs/fit.md). The material's displacement method is
+*Displacement only*: the normal map already holds the fitted slopes, and the default *Bump* would
+apply them a second time. True displacement needs geometry (subdivision); on a plain mesh it has
+no visible effect.
+
+Presets (``btf fit --preset gltf|unreal|unity``): a packed map (ORM, HDRP's mask map) is one Image
+Texture and a Separate Color node whose channels feed Roughness (through ``1 - x`` for smoothness),
+Metallic and the AO; DirectX normals get their green flipped back before the Normal Map node. For
+these presets the material is also ready for Blender's glTF exporter: the AO goes to the Occlusion
+input of a "glTF Material Output" node group (where io_scene_gltf2 looks for it; it renders
+nothing), and Specular IOR Level passes a Math node x 1 that makes the exporter write
+KHR_materials_specular's factor right (:func:`_gltf_specular`). The blender preset's material is
+unchanged.
 """
 
 from __future__ import annotations
@@ -70,7 +85,9 @@ TEXTURESET_FORMAT = "btf-textureset"
 _KEY_TO_SOCKET = {"basecolor": "Base Color", "normal": "Normal", "roughness": "Roughness",
                   "specular": "Specular IOR Level", "height": "Displacement", "ao": "Ambient Occlusion",
                   "sheen": "Sheen Weight", "metallic": "Metallic"}
-_REQUIRED_MAPS = ("basecolor", "normal", "roughness", "specular", "height", "ao")
+#: the Displacement node's (Midlevel, Scale) for a folder of maps without a record: a 0..1 height map
+#: centred on 0.5, 10 cm from black to white (a guess; the map's own unit is unknown)
+_FOLDER_DISPLACEMENT = (0.5, 0.1)
 # Colour spaces a texture set may name -> Blender colour-space names to try (4.2 and 5.x configs).
 _SPACES = {"sRGB": ("sRGB",), "Linear Rec.709": ("Linear Rec.709", "Linear"), "Linear": ("Linear Rec.709", "Linear"),
            "Non-Color": ()}
@@ -89,7 +106,11 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
     Returns a dict with ``name``, ``maps`` (socket name -> absolute Path), ``data`` (socket ->
     True for Non-Color maps, else the colour-space name: "sRGB" or "Linear Rec.709"), ``size_mm`` (w, h) of one texture repeat, ``constants`` (dict) and
     ``json`` (the json path or None). ``size_mm`` overrides the json's; a folder without a json
-    gets ``size_mm`` or 1000 x 1000 (one repeat per metre).
+    gets ``size_mm`` or 1000 x 1000 (one repeat per metre). Also ``packed`` (record key -> ``{"path",
+    "data", "channels": {index: (socket, inverted)}}``: the ORM or mask map of a preset, its channels
+    wired through a Separate Color node), ``normal_convention`` ("OpenGL" or "DirectX"),
+    ``displacement`` ``(midlevel, scale)``: the Displacement node's inputs that turn the height map
+    into metres (the record's ``height_encoding``) and ``preset``.
     """
     E = _errors()
     path = Path(bpy.path.abspath(str(textureset)))
@@ -107,7 +128,8 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
             gloss = {s for s, p in maps.items() if s == "Roughness" and names.is_gloss_map(p.name)}
             return {"name": path.name, "maps": maps, "data": data, "gloss": gloss,
                     "size_mm": tuple(float(x) for x in (size_mm or (1000.0, 1000.0))), "constants": {},
-                    "json": None, "normal_convention": "OpenGL", "height_unit": None}
+                    "json": None, "normal_convention": "OpenGL", "height_unit": None, "packed": {},
+                    "displacement": _FOLDER_DISPLACEMENT, "preset": None}
     if not path.is_file():
         raise E.BTFFormatError("no such file or folder; expected a *_textureset.json or a folder of maps", path)
     try:
@@ -122,16 +144,13 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
     maps_doc = doc.get("maps")
     if not isinstance(maps_doc, dict):
         raise E.BTFFormatError("expected an object of map files", path, "maps")
-    missing = [k for k in _REQUIRED_MAPS if k not in maps_doc]
-    if missing:
-        raise E.BTFFormatError(f"missing maps {missing}; expected {list(_REQUIRED_MAPS)} (and optionally sheen)",
-                               path, "maps")
-    unknown = sorted(set(maps_doc) - set(_KEY_TO_SOCKET))
-    if unknown:
-        raise E.BTFFormatError(f"unknown maps {unknown}; expected {sorted(_KEY_TO_SOCKET)}", path, "maps")
-    if doc.get("normal_convention", "OpenGL") != "OpenGL":
-        raise E.BTFFormatError(f"normal convention {doc.get('normal_convention')!r}; expected 'OpenGL' (+Y up)",
+    ts_core = core("fit.textureset")
+    sources = ts_core.texture_sources(doc, path)  # which file (and channel) holds each map, checked
+    convention = doc.get("normal_convention", "OpenGL")
+    if convention not in ts_core.NORMAL_CONVENTIONS:
+        raise E.BTFFormatError(f"normal convention {convention!r}; expected 'OpenGL' (+Y up) or 'DirectX' (-Y)",
                                path, "normal_convention")
+    displacement = ts_core.height_encoding_of(doc, path)
     size = size_mm or doc.get("size_mm")
     try:
         size = tuple(float(x) for x in size)
@@ -141,21 +160,30 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
     if not ok:
         raise E.BTFFormatError(f"size_mm {doc.get('size_mm')!r}; expected two positive sizes in mm", path, "size_mm")
     spaces = doc.get("colour_space") or {}
-    maps, data = {}, {}
+    files, maps, data, packed = {}, {}, {}, {}
     for key, fn in maps_doc.items():
         p = (path.parent / str(fn)).resolve()
         if not p.is_file():
             raise E.BTFFormatError(f"map {key!r}: file {fn!r} is missing", path, "maps")
-        sock = _KEY_TO_SOCKET[key]
-        maps[sock] = p
+        files[key] = p
         space = spaces.get(key, "sRGB" if key == "basecolor" else "Non-Color")
         if space not in _SPACES:
             raise E.BTFFormatError(f"colour space {space!r} of map {key!r}; expected one of {sorted(_SPACES)}",
                                    path, "colour_space")
-        data[sock] = space if space != "Non-Color" else True
+        data[key] = space if space != "Non-Color" else True
+    for logical, (key, channel, inverted) in sources.items():
+        sock = _KEY_TO_SOCKET[logical]
+        if channel is None:
+            maps[sock] = files[key]
+            data[sock] = data[key]
+        else:  # a channel of a packed map (ORM, HDRP's mask map)
+            packed.setdefault(key, {"path": files[key], "data": data[key], "channels": {}})
+            packed[key]["channels"][channel] = (sock, inverted)
+    data = {sock: data[sock] for sock in maps}
     return {"name": str(doc.get("name") or path.stem.replace("_textureset", "")), "maps": maps, "data": data,
             "gloss": set(), "size_mm": size, "constants": dict(doc.get("constants") or {}), "json": path,
-            "normal_convention": "OpenGL", "height_unit": doc.get("height_unit", "mm")}
+            "normal_convention": convention, "height_unit": doc.get("height_unit", "mm"),
+            "packed": packed, "displacement": displacement, "preset": str(doc.get("preset", "blender"))}
 
 
 # ---- images ------------------------------------------------------------------------------
@@ -215,7 +243,7 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
     name : material name (default: the texture set's name).
     pack : pack the images into the .blend.
     relative : relative image paths (maps copied beside a saved .blend; absolute when unsaved).
-    displacement : add the Displacement node (height mm -> m) and connect it to the output.
+    displacement : add the Displacement node (the height map -> m) and connect it to the output.
     uv_map : UV map of the metric UVs (default: the object's active one).
     size_mm : (w, h) of one texture repeat in mm, overriding the json's ``size_mm`` (a folder without
         a json defaults to 1 m).
@@ -271,50 +299,74 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
              "Displacement", "Transmission Weight", "Emission Color", "Alpha", "Ambient Occlusion"]
     y = 300
     texs = {}
+    src = {}  # Principled socket (or "Ambient Occlusion", "Normal", ...) -> the output that carries it
     for sock in [s for s in order if s in ts["maps"]]:
         img = _image(ts["maps"][sock], is_data=ts["data"][sock], pack=pack, relative=relative,
                      folder_name=ts["name"])
-        tex = nodes.new("ShaderNodeTexImage")
-        tex.image = img
-        tex.label = sock
-        tex.name = f"map: {sock}"
-        tex.interpolation = "Linear"
-        tex.extension = "REPEAT"
-        tex.location = (-600, y)
-        tex.parent = f_maps
-        tex.hide = False
-        links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
-        texs[sock] = tex
+        texs[sock] = tex = _tex_node(nodes, links, mapping, img, sock, f"map: {sock}", (-600, y), f_maps)
+        src[sock] = tex.outputs["Color"]
         y -= 280
+    for key, pk in ts.get("packed", {}).items():
+        img = _image(pk["path"], is_data=pk["data"], pack=pack, relative=relative, folder_name=ts["name"])
+        if img.channels == 4 or any(i == 3 for i in pk["channels"]):
+            img.alpha_mode = "CHANNEL_PACKED"  # the alpha is a map of its own (HDRP's smoothness)
+        label = f"{key}: " + ", ".join(f"{'RGBA'[i]} {_PACKED_LABEL.get(s, s)}{' (1 - x)' if inv else ''}"
+                                       for i, (s, inv) in sorted(pk["channels"].items()))
+        tex = _tex_node(nodes, links, mapping, img, label, f"map: {key}", (-600, y), f_maps)
+        sep = nodes.new("ShaderNodeSeparateColor")
+        sep.mode = "RGB"
+        sep.name = sep.label = f"{key}: channels"
+        sep.location = (-300, y)
+        sep.parent = f_maps
+        links.new(tex.outputs["Color"], sep.inputs["Color"])
+        for i, (sock, inverted) in sorted(pk["channels"].items()):
+            out_sock = tex.outputs["Alpha"] if i == 3 else sep.outputs[i]
+            if inverted:  # smoothness -> roughness
+                inv = nodes.new("ShaderNodeMath")
+                inv.operation = "SUBTRACT"
+                inv.inputs[0].default_value = 1.0
+                inv.name = inv.label = f"{sock} = 1 - {key}.{'RGBA'[i]}"
+                inv.location = (-120, y - 60 * i)
+                inv.parent = f_maps
+                links.new(out_sock, inv.inputs[1])
+                out_sock = inv.outputs[0]
+            src[sock] = out_sock
+        y -= 280
+    gltf_ready = ts.get("preset") not in (None, "blender")  # presets for other tools: what glTF export keeps
 
-    for sock, tex in texs.items():
+    for sock, out_sock in src.items():
         if sock in ("Normal", "Bump", "Displacement", "Ambient Occlusion"):
             continue
         target = principled_input(bsdf, sock)
         if target is None:
             continue
-        src = tex.outputs["Color"]
+        tex = texs.get(sock)
         if sock == "Roughness" and sock in ts["gloss"]:
             inv = nodes.new("ShaderNodeInvert")
             inv.location = (0, tex.location.y)
             inv.parent = f_surf
-            links.new(src, inv.inputs["Color"])
-            src = inv.outputs["Color"]
-        if sock == "Alpha":
-            src = tex.outputs["Color"]
-        links.new(src, target)
+            links.new(out_sock, inv.inputs["Color"])
+            out_sock = inv.outputs["Color"]
+        if sock == "Specular IOR Level" and gltf_ready:
+            out_sock = _gltf_specular(nodes, links, tex, out_sock, f_surf)
+        links.new(out_sock, target)
         if sock == "Emission Color" and principled_input(bsdf, "Emission Strength") is not None:
             bsdf.inputs["Emission Strength"].default_value = 1.0
+    if gltf_ready and "Ambient Occlusion" in src:
+        _gltf_occlusion(nodes, links, src["Ambient Occlusion"], f_surf)
 
     normal_out = None
-    if "Normal" in texs:
+    if "Normal" in src:
         nm = nodes.new("ShaderNodeNormalMap")
         nm.space = "TANGENT"
         if uv_map:
             nm.uv_map = uv_map
         nm.location = (0, texs["Normal"].location.y)
         nm.parent = f_surf
-        links.new(texs["Normal"].outputs["Color"], nm.inputs["Color"])
+        colour = src["Normal"]
+        if ts.get("normal_convention") == "DirectX":
+            colour = _flip_green(nodes, links, colour, texs["Normal"].location.y, f_surf)
+        links.new(colour, nm.inputs["Color"])
         normal_out = nm.outputs["Normal"]
     if "Bump" in texs:
         bump = nodes.new("ShaderNodeBump")
@@ -330,9 +382,10 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
         disp = nodes.new("ShaderNodeDisplacement")
         disp.location = (300, -650)
         disp.parent = f_surf
-        mm = ts["height_unit"] == "mm"
-        disp.inputs["Scale"].default_value = 0.001 if mm else 0.1
-        disp.inputs["Midlevel"].default_value = 0.0 if mm else 0.5
+        # height in metres = (value - Midlevel) * Scale: the record's height encoding (mm: 0 and 0.001)
+        midlevel, scale = ts.get("displacement") or _FOLDER_DISPLACEMENT
+        disp.inputs["Scale"].default_value = scale
+        disp.inputs["Midlevel"].default_value = midlevel
         links.new(texs["Displacement"].outputs["Color"], disp.inputs["Height"])
         links.new(disp.outputs["Displacement"], out.inputs["Displacement"])
         # The normal map carries the slopes already; bump from the height would double them.
@@ -357,6 +410,110 @@ def build_material(textureset, name=None, *, pack: bool = False, relative: bool 
     mat["btf_size_mm"] = list(ts["size_mm"])
     mat["btf_uv_span_m"] = [1.0, 1.0]
     return mat
+
+
+# ---- node helpers ------------------------------------------------------------------------
+
+_PACKED_LABEL = {"Ambient Occlusion": "AO", "Specular IOR Level": "Specular"}
+#: the node group Blender's glTF exporter takes the occlusion from (io_scene_gltf2's
+#: get_gltf_node_name(); its importer and the Shader Editor's Add > Output make the same)
+GLTF_OUTPUT_GROUP = "glTF Material Output"
+#: the factor on Specular IOR Level in a material for glTF export: the float32 after 1 (see _gltf_specular)
+GLTF_SPECULAR_FACTOR = 1.0 + 2.0 ** -23
+
+
+def _tex_node(nodes, links, mapping, img, label, name, location, frame):
+    """An Image Texture node of ``img`` (Linear, Repeat) fed by the Mapping."""
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image = img
+    tex.label = label
+    tex.name = name
+    tex.interpolation = "Linear"
+    tex.extension = "REPEAT"
+    tex.location = location
+    tex.parent = frame
+    tex.hide = False
+    links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+    return tex
+
+
+def _gltf_output_group():
+    """The "glTF Material Output" node group, made as the glTF add-on makes it (inputs Occlusion and
+    Thickness, no nodes inside: it renders nothing, the exporter reads what is linked to it)."""
+    group = bpy.data.node_groups.get(GLTF_OUTPUT_GROUP)
+    if group is not None and group.bl_idname == "ShaderNodeTree" and "Occlusion" in [
+            i.name for i in group.interface.items_tree if getattr(i, "in_out", None) == "INPUT"]:
+        return group
+    group = bpy.data.node_groups.new(GLTF_OUTPUT_GROUP, "ShaderNodeTree")
+    group.interface.new_socket("Occlusion", in_out="INPUT", socket_type="NodeSocketFloat")
+    thickness = group.interface.new_socket("Thickness", in_out="INPUT", socket_type="NodeSocketFloat")
+    thickness.default_value = 0.0
+    group.nodes.new("NodeGroupOutput")
+    group.nodes.new("NodeGroupInput").location = (-200, 0)
+    return group
+
+
+def _gltf_occlusion(nodes, links, ao, frame):
+    """Link the AO channel to a glTF Material Output node: Blender's glTF exporter writes it as the
+    material's occlusionTexture (the R channel of the ORM image it comes from), Cycles and EEVEE
+    ignore it (as Node Wrangler leaves AO unconnected)."""
+    node = nodes.new("ShaderNodeGroup")
+    node.node_tree = _gltf_output_group()
+    node.name = node.label = GLTF_OUTPUT_GROUP
+    node.location = (700, -300)
+    node.parent = frame
+    links.new(ao, node.inputs["Occlusion"])
+    return node
+
+
+def _gltf_specular(nodes, links, tex, level, frame):
+    """``level`` times :data:`GLTF_SPECULAR_FACTOR` (1 + 2^-23, a Math node): Blender renders the
+    same (to 1e-7), and its glTF exporter, seeing a constant factor, writes KHR_materials_specular
+    with specularTexture = the level and specularColorFactor 2 x that factor, so that glTF's F0 is
+    0.04 x 2 x level at IOR 1.5, as Blender's (F0 x 2 x Specular IOR Level). A factor of exactly 1
+    the exporter drops without doubling it (io_scene_gltf2 4.2 and 5.0, extensions/specular.py), and
+    glTF would reflect half. A grey map goes through its Separate Color's Red: linked straight, the
+    exporter takes the image's Alpha (1 in a grey PNG)."""
+    y = tex.location.y if tex is not None else 0
+    if tex is not None and level == tex.outputs["Color"]:
+        sep = nodes.new("ShaderNodeSeparateColor")
+        sep.mode = "RGB"
+        sep.name = sep.label = "Specular: channels"
+        sep.location = (-300, y)
+        sep.parent = tex.parent
+        links.new(level, sep.inputs["Color"])
+        level = sep.outputs["Red"]
+    mul = nodes.new("ShaderNodeMath")
+    mul.operation = "MULTIPLY"
+    mul.inputs[1].default_value = GLTF_SPECULAR_FACTOR
+    mul.name = mul.label = "Specular IOR Level x 1 (for glTF export: specularColorFactor 2)"
+    mul.location = (0, y)
+    mul.parent = frame
+    links.new(level, mul.inputs[0])
+    return mul.outputs[0]
+
+
+def _flip_green(nodes, links, colour, y, frame):
+    """A DirectX normal map's colour (green = -y) as OpenGL's, for the Normal Map node: G -> 1 - G."""
+    sep = nodes.new("ShaderNodeSeparateColor")
+    sep.mode = "RGB"
+    sep.name = sep.label = "Normal: DirectX channels"
+    flip = nodes.new("ShaderNodeMath")
+    flip.operation = "SUBTRACT"
+    flip.inputs[0].default_value = 1.0
+    flip.name = flip.label = "Normal: G = 1 - G (DirectX to OpenGL)"
+    comb = nodes.new("ShaderNodeCombineColor")
+    comb.mode = "RGB"
+    comb.name = comb.label = "Normal: OpenGL"
+    for i, n in enumerate((sep, flip, comb)):
+        n.location = (-300 + 100 * i, y - 120)
+        n.parent = frame
+    links.new(colour, sep.inputs["Color"])
+    links.new(sep.outputs["Red"], comb.inputs["Red"])
+    links.new(sep.outputs["Green"], flip.inputs[1])
+    links.new(flip.outputs[0], comb.inputs["Green"])
+    links.new(sep.outputs["Blue"], comb.inputs["Blue"])
+    return comb.outputs["Color"]
 
 
 # ---- real-world size ---------------------------------------------------------------------

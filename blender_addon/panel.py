@@ -134,6 +134,12 @@ class BTF_PT_parameters(SidebarPanel, bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(s, "fit_quality")
         col.prop(s, "sheen")
+        col.prop(s, "preset")
+        col.prop(s, "power_of_two")
+        if s.preset == "blender":  # Build Material sets this; Node Wrangler's own setup keeps the node's defaults
+            box = col.box().column(align=True)
+            box.label(text="Heights are mm, mean zero: with Node", icon="INFO")
+            box.label(text="Wrangler, set Displacement Midlevel 0, Scale 0.001")
         col = layout.column(align=True)  # where Extrapolate and Build library run
         col.prop(s, "scheduler")
         row = col.row()

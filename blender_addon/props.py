@@ -15,6 +15,7 @@ params = core("params")
 EXTRAPOLATE = params.by_key(params.ExtrapolationParams)
 PREPARE = params.by_key(params.PrepareOptions)
 FIT = params.by_key(params.FitOptions)
+TEXTURES = params.by_key(params.TextureSetOptions)
 CAPTURE = params.by_key(params.CaptureOptions)
 CLUSTER = params.by_key(params.ClusterOptions)
 
@@ -110,6 +111,8 @@ class BTFSettings(bpy.types.PropertyGroup):
     max_residual: declared(PREPARE["max_residual"])
     region: declared(PREPARE["region"])
     sheen: declared(FIT["sheen"])
+    preset: declared(TEXTURES["preset"])
+    power_of_two: declared(TEXTURES["power_of_two"])
     # where Extrapolate and Build library run: here, a running Dask cluster, or N local workers
     scheduler: declared(CLUSTER["scheduler"])
     workers: declared(CLUSTER["workers"])

@@ -27,8 +27,8 @@ from . import prefs, props
 from ._core import core
 
 #: the declared parameters (btf_core.params) that the panel sets, by step
-PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS, CLUSTER_KEYS = (props.params.PANEL_KEYS[k] for k in
-                                                          ("prepare", "extrapolate", "fit", "cluster"))
+PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS, TEXTURE_KEYS, CLUSTER_KEYS = (
+    props.params.PANEL_KEYS[k] for k in ("prepare", "extrapolate", "fit", "textures", "cluster"))
 
 
 def abspath(path: str) -> str:
@@ -203,6 +203,7 @@ def _material_inputs(context):
     if s.fit_quality == "PREVIEW":
         fit.update(pairs=128, holdout=64, iterations=6)
     kwargs["options"] = core("params").FitOptions(**fit)
+    kwargs["textures"] = core("params").TextureSetOptions(**props.values(s, props.TEXTURES, TEXTURE_KEYS))
     return kwargs
 
 

@@ -72,9 +72,8 @@ META_KEYS = ("author", "licence", "copyright", "description")
 #: the keys are the parameters' declared ones (btf_core.params), the same as the CLI's options
 PREPARE_KEYS = params.catalog_keys(params.PrepareOptions)
 EXTRAPOLATE_KEYS = params.catalog_keys(params.ExtrapolationParams)
-#: "format" is the texture set's image format
-FIT_KEYS = {**params.catalog_keys(params.FitOptions), "format": ("format", str)}
-FIT_FORMATS = ("png", "exr")
+#: the fit's options and how its texture set is written (format, preset, ...), in one [material.fit] table
+FIT_KEYS = {**params.catalog_keys(params.FitOptions), **params.catalog_keys(params.TextureSetOptions)}
 
 
 class EntryError(BTFValueError):
@@ -258,13 +257,13 @@ def parse_entry(raw: dict, catalog, defaults: dict | None = None) -> Entry:
     # the steps' own checks, so that a bad value is reported now and not halfway through a build
     from .extrapolate.engine import ExtrapolationParams
     from .fit.fit import FitOptions
+    tex = {f.name for f in dataclasses.fields(params.TextureSetOptions)}
     try:
         ExtrapolationParams(**extra).validate()
-        FitOptions(**{k: v for k, v in fit.items() if k != "format"}).validate()
+        FitOptions(**{k: v for k, v in fit.items() if k not in tex}).validate()
+        params.TextureSetOptions(**{k: v for k, v in fit.items() if k in tex}).validate()
     except BTFValueError as e:
         raise EntryError(catalog, name, f"invalid parameter: {e}") from None
-    if fit.get("format", "png") not in FIT_FORMATS:
-        raise EntryError(catalog, name, f"fit.format {fit['format']!r}; expected one of {', '.join(FIT_FORMATS)}")
     if prep.get("crop", "material") not in ("material", "full") or (prep.get("dpi") is not None and prep["dpi"] <= 0):
         raise EntryError(catalog, name, f"invalid parameter in [prepare] {prep}; crop is material or full, dpi > 0")
     return Entry(name=name.strip(), slug=slugify(name), kind=kind, inputs=inputs, category=category,

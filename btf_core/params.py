@@ -224,7 +224,7 @@ def check_ranges(obj) -> None:
 #: the parameters that the Blender panel (and scenes/run_flow.py, which drives it) sets, by step
 PANEL_KEYS = {"prepare": ("lamp_azimuth", "lamp_angle", "nonrigid", "flow_spacing", "max_residual", "region"),
               "extrapolate": ("ws", "wc", "R", "theta", "descriptor", "blend", "tileable", "tile_overlap"),
-              "fit": ("sheen",), "cluster": ("scheduler", "workers")}
+              "fit": ("sheen",), "textures": ("preset", "power_of_two"), "cluster": ("scheduler", "workers")}
 
 
 # ---- the engine ---------------------------------------------------------------------------------
@@ -367,6 +367,60 @@ class FitOptions:
         if self.ao_radius_mm is not None and not (self.ao_radius_mm > 0):
             raise BTFValueError(f"AO radius {self.ao_radius_mm} mm; expected > 0")
         check_ranges(self)
+
+
+# ---- the texture set's files --------------------------------------------------------------------
+
+TEXTURE_FORMATS = (("png", "PNG", "16-bit PNG maps (the height: float EXR)"),
+                   ("exr", "EXR", "half-float EXR maps"))
+TEXTURE_PRESETS = (("blender", "Blender", "the add-on's Build Material and Node Wrangler's Principled setup"),
+                   ("gltf", "glTF", "glTF 2.0: baseColor, normal, occlusionRoughnessMetallic, 8-bit"),
+                   ("unreal", "Unreal", "T_<name>_BC, _N (DirectX), _ORM, 8-bit"),
+                   ("unity", "Unity HDRP", "HDRP Lit: BaseColorMap, MaskMap, NormalMap, HeightMap, 8-bit"))
+HEIGHT_ENCODINGS = (("mm", "mm", "float EXR, millimetres, mean zero"),
+                    ("node-wrangler-5", "Node Wrangler, Blender 5", "float EXR, 0.5-centred for the Displacement "
+                                                                    "node's Blender 5 defaults (Scale 0.01)"),
+                    ("node-wrangler-4", "Node Wrangler, Blender 4", "float EXR, 0.5-centred for the Displacement "
+                                                                    "node's Blender 4 defaults (Scale 1)"),
+                    ("normalised", "Normalised", "16-bit PNG from the minimum to the maximum, range in the JSON"))
+
+
+@dataclass
+class TextureSetOptions:
+    """How ``btf fit`` writes the texture set (:mod:`btf_core.fit.textureset`).
+
+    format : the blender preset's map files, ``png`` or ``exr``.
+    preset : the target's layout: names, packing, bit depth, normal convention.
+    height_encoding : how the height map is stored; None: the preset's own.
+    power_of_two : resample every map to the nearest power of two on each axis.
+    """
+
+    format: str = param("png", key="format", label="Format", choices=TEXTURE_FORMATS,
+                        help="map files of the blender preset: 16-bit PNG or half-float EXR (the height is float "
+                             "EXR; the other presets write 8-bit PNG)")
+    preset: str = param("blender", key="preset", label="Preset", choices=TEXTURE_PRESETS,
+                        help="the target the maps are laid out for: blender, gltf, unreal or unity (docs/fit.md)")
+    height_encoding: str | None = param(None, key="height_encoding", label="Height encoding",
+                                        choices=HEIGHT_ENCODINGS,
+                                        help="how the height map is stored (default: the preset's; mm for blender "
+                                             "and gltf, normalised for unreal and unity)")
+    power_of_two: bool = param(False, key="power_of_two", label="Power of two",
+                               help="resample every map to the nearest power of two on each axis (the texel size "
+                                    "recorded changes; the set covers the same mm)")
+
+    def validate(self) -> None:
+        for key in ("format", "preset"):
+            v = getattr(self, key)
+            if v not in by_key(TextureSetOptions)[key].values:
+                raise BTFValueError(f"texture-set {key} {v!r}; expected one of "
+                                    f"{', '.join(by_key(TextureSetOptions)[key].values)}")
+        if self.height_encoding is not None and self.height_encoding not in by_key(TextureSetOptions)[
+                "height_encoding"].values:
+            raise BTFValueError(f"height encoding {self.height_encoding!r}; expected one of "
+                                f"{', '.join(v for v, _, _ in HEIGHT_ENCODINGS)}")
+        if self.preset != "blender" and self.format != "png":
+            raise BTFValueError(f"texture format {self.format!r} with preset {self.preset!r}; expected png (the "
+                                f"{self.preset} preset writes 8-bit PNGs)")
 
 
 # ---- scan preparation ---------------------------------------------------------------------------

@@ -18,6 +18,7 @@ in a worker thread and keep only the result.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import time
@@ -316,7 +317,7 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
 
 
 def fit(btf, output, name: str | None = None, *, sheen: str | None = None, format: str = "png", options=None,
-        progress=None, cancel=None, log=None) -> StepResult:
+        textures=None, progress=None, cancel=None, log=None) -> StepResult:
     """``btf fit`` on files: a Principled-BSDF texture set fitted to a BTF, written into ``output``.
 
     btf : the BTF file (an extrapolation is fitted on its sample's texels and gathered through its
@@ -324,12 +325,17 @@ def fit(btf, output, name: str | None = None, *, sheen: str | None = None, forma
     name : the texture set's name (file prefix; default: the BTF's file name).
     sheen : "off", "on" or "auto" (cloth); None: the declared default (:class:`~btf_core.params.FitOptions`).
     options : a :class:`~btf_core.params.FitOptions` (overrides ``sheen``).
+    textures : a :class:`~btf_core.params.TextureSetOptions`: preset, height encoding, power of two and
+        the file format (overrides ``format``).
     """
     from .files import read
     from .fit.fit import FitOptions, fit_btf
-    from .fit.textureset import write_texture_set
+    from .fit.textureset import SetFormat, write_texture_set
     t0 = time.perf_counter()
     path = Path(btf)
+    if textures is not None:
+        textures.validate()  # before the fit, which takes minutes
+        format = SetFormat.of(textures)
     opts = options or (FitOptions() if sheen is None else FitOptions(sheen=sheen))
     settle_inputs(path)
     result = fit_btf(read(path), opts, path=path, progress=progress, cancel=cancel, log=log)
@@ -629,8 +635,10 @@ def library_material(entry, library_dir, *, progress=None, cancel=None, log=None
     from .publish import output_set
     lib = Path(library_dir)
     t0 = time.perf_counter()
+    from .params import TextureSetOptions
     fit_kw = dict(entry.fit)
-    fmt = fit_kw.pop("format", "png")
+    tex_fields = {f.name for f in dataclasses.fields(TextureSetOptions)}
+    textures = TextureSetOptions(**{k: fit_kw.pop(k) for k in list(fit_kw) if k in tex_fields})
     steps = {}
     folder = lib / entry.slug
     check_material_folder(entry, folder)
@@ -649,7 +657,7 @@ def library_material(entry, library_dir, *, progress=None, cancel=None, log=None
                             progress=progress, cancel=cancel, log=log)
             steps["extrapolate"] = r.figures
             btf = r.outputs["btf"]
-        r = fit(btf, tmp / "textures", entry.slug, format=fmt, options=FitOptions(**fit_kw),
+        r = fit(btf, tmp / "textures", entry.slug, textures=textures, options=FitOptions(**fit_kw),
                 progress=progress, cancel=cancel, log=log)
         steps["fit"] = r.figures
         ts_name = Path(r.outputs["textureset"]).name

@@ -36,6 +36,7 @@ def parse(argv):
     ap.add_argument("--auto", action="store_true", help="choose w_s, w_c, R and the descriptor automatically")
     params.add_arguments(ap, params.PrepareOptions, keys=PREPARE_KEYS)
     params.add_arguments(ap, params.FitOptions, keys=FIT_KEYS)
+    params.add_arguments(ap, params.TextureSetOptions, keys=TEXTURE_KEYS)
     params.add_arguments(ap, params.ClusterOptions, keys=CLUSTER_KEYS)
     ap.add_argument("--fit", choices=("full", "preview"), default="full",
                     help="texture-set fit: full (btf fit's defaults) or a quick preview fit")
@@ -48,8 +49,8 @@ def parse(argv):
 EXTENSION = "bl_ext.user_default.btf_extrapolation"
 sys.path.insert(0, str(ROOT))  # the checkout's btf_core.params: the options, declared once
 from btf_core import params  # noqa: E402
-PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS, CLUSTER_KEYS = (params.PANEL_KEYS[k] for k in
-                                                          ("prepare", "extrapolate", "fit", "cluster"))
+PREPARE_KEYS, EXTRAPOLATE_KEYS, FIT_KEYS, TEXTURE_KEYS, CLUSTER_KEYS = (
+    params.PANEL_KEYS[k] for k in ("prepare", "extrapolate", "fit", "textures", "cluster"))
 
 
 def load_addon(installed: bool):
@@ -89,7 +90,8 @@ def run(a) -> int:
     s.output_dir = str(out)
     s.auto = a.auto
     for cls, keys in ((params.ExtrapolationParams, EXTRAPOLATE_KEYS), (params.PrepareOptions, PREPARE_KEYS),
-                      (params.FitOptions, FIT_KEYS), (params.ClusterOptions, CLUSTER_KEYS)):
+                      (params.FitOptions, FIT_KEYS), (params.TextureSetOptions, TEXTURE_KEYS),
+                      (params.ClusterOptions, CLUSTER_KEYS)):
         table = params.by_key(cls)
         for key in keys:
             v = getattr(a, table[key].field)

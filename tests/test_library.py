@@ -311,3 +311,12 @@ def test_catalog_takes_the_tileable_options(inputs):
     assert len(cat.problems) == 1 and "tile overlap -2.0 mm" in str(cat.problems[0])
     cat = L.load_catalog(catalog(inputs, text.replace("true", '"yes"')))
     assert len(cat.problems) == 1 and "tileable" in str(cat.problems[0])
+
+
+def test_catalog_takes_the_texture_set_options(inputs):
+    text = ('[[material]]\nname = "Game"\nbtf = "captures/brown/sample.btf"\nscanset = "prepared"\n'
+            '[material.fit]\npreset = "gltf"\npower_of_two = true\npairs = 96\n')
+    cat = L.load_catalog(catalog(inputs, text))
+    assert cat.problems == [] and cat.entries[0].fit == {"preset": "gltf", "power_of_two": True, "pairs": 96}
+    cat = L.load_catalog(catalog(inputs, text.replace('pairs = 96', 'format = "exr"')))
+    assert len(cat.problems) == 1 and "texture format 'exr' with preset 'gltf'" in str(cat.problems[0])

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TABLES = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions,
           "synth": SynthOptions, "capture": params.CaptureOptions}
 #: the panel's tables: the commands' and where the heavy steps run
-PANEL_TABLES = {**TABLES, "cluster": params.ClusterOptions}
+PANEL_TABLES = {**TABLES, "cluster": params.ClusterOptions, "textures": params.TextureSetOptions}
 REQUIRED = {"prepare": ["a", "--btf", "b", "-o", "c"], "extrapolate": ["--btf", "a", "--scans", "b", "-o", "c"],
             "fit": ["a", "-o", "b"], "synth": ["leather", "-o", "a"], "capture": ["-d", "test:0", "-o", "a"]}
 
@@ -57,7 +57,8 @@ def test_an_option_given_reaches_the_dataclass():
 def test_the_catalog_takes_the_declared_keys():
     assert set(library.PREPARE_KEYS) == {p.key for p in params.declared(params.PrepareOptions)}
     assert set(library.EXTRAPOLATE_KEYS) == {p.key for p in params.declared(params.ExtrapolationParams)}
-    assert set(library.FIT_KEYS) == {p.key for p in params.declared(params.FitOptions)} | {"format"}
+    assert set(library.FIT_KEYS) == {p.key for p in params.declared(params.FitOptions)} | {
+        p.key for p in params.declared(params.TextureSetOptions)}
     assert library.EXTRAPOLATE_KEYS["theta"] == ("theta_deg", float)
 
 
@@ -151,7 +152,7 @@ def test_every_declared_parameter_has_help_and_a_known_unit():
 
 def test_the_parameter_tables_in_the_docs_are_current():
     text = (ROOT / "docs" / "parameters.md").read_text()
-    for step, cls in TABLES.items():
+    for step, cls in PANEL_TABLES.items():
         m = re.search(rf"<!-- {step} -->\n(.*?)<!-- /{step} -->", text, re.S)
         assert m, step
         assert m.group(1) == params.markdown_table(cls), \
@@ -163,3 +164,15 @@ def test_a_bad_number_on_the_command_line_is_named():
     with pytest.raises(SystemExit) as e:
         main(["extrapolate"] + REQUIRED["extrapolate"] + ["-R", "one"])
     assert e.value.code == 2
+
+
+def test_the_texture_set_choices_are_the_writers():
+    from btf_core.fit import textureset
+    table = params.by_key(params.TextureSetOptions)
+    assert set(table["preset"].values) == set(textureset.PRESETS)
+    assert set(table["height_encoding"].values) == set(textureset.HEIGHT_ENCODINGS)
+    assert set(table["format"].values) == set(textureset.FORMATS)
+    with pytest.raises(BTFValueError, match="texture format 'exr' with preset 'gltf'; expected png"):
+        params.TextureSetOptions(format="exr", preset="gltf").validate()
+    with pytest.raises(BTFValueError, match="texture-set preset 'maya'; expected one of"):
+        params.TextureSetOptions(preset="maya").validate()

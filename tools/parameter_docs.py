@@ -14,7 +14,8 @@ from btf_core import params  # noqa: E402
 from btf_core.synth.generate import SynthOptions  # noqa: E402
 
 TABLES = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions,
-          "synth": SynthOptions, "capture": params.CaptureOptions, "cluster": params.ClusterOptions}
+          "synth": SynthOptions, "capture": params.CaptureOptions, "cluster": params.ClusterOptions,
+          "textures": params.TextureSetOptions}
 
 
 def main() -> int:

@@ -17,12 +17,13 @@ def add_parsers(sub):
                     "sample texels its index map uses are fitted. Writes <name>_basecolor/_normal/_roughness/"
                     "_specular/_ao (16-bit PNG or EXR), <name>_height.exr, optionally <name>_sheen, the fit-error map "
                     "<name>_fiterror.exr (and _fiterror_view.png), a contact sheet <name>_contactsheet.png and "
-                    "<name>_textureset.json (names Node Wrangler matches).")
+                    "<name>_textureset.json (names Node Wrangler matches); --preset gltf, unreal or unity writes the "
+                    "maps as that target expects them instead (8-bit, packed ORM or HDRP mask map, its names and "
+                    "normal convention; docs/fit.md).")
     s.add_argument("file", help="the BTF (Bonn .btf or native .btfn)")
     s.add_argument("-o", "--output", required=True, metavar="TEXTURE_DIR", help="folder for the texture set")
     s.add_argument("--name", default=None, help="texture set name (default: the BTF's file stem)")
-    s.add_argument("--format", choices=("png", "exr"), default="png",
-                   help="map files: 16-bit PNG (default) or half-float EXR; the height is always float EXR")
+    params.add_arguments(s, params.TextureSetOptions)
     params.add_arguments(s, params.FitOptions)
     s.set_defaults(func=cmd_fit)
 
@@ -31,8 +32,10 @@ def cmd_fit(args) -> int:
     from ..util import Progress, info
     from ..workflow import fit
     opts = params.from_namespace(params.FitOptions, args)
+    textures = params.from_namespace(params.TextureSetOptions, args)
+    textures.validate()  # before the fit
     with Progress("fit") as bar:
-        res = fit(args.file, args.output, args.name, format=args.format, options=opts, progress=bar, log=info)
+        res = fit(args.file, args.output, args.name, options=opts, textures=textures, progress=bar, log=info)
     f = res.figures
     print(f"{res.outputs['textureset']}: {f['size_texels']} texels ({f['texels_fitted']} fitted, "
           f"{f['per_texel_ms']:.2f} ms each), sheen {'on' if f['sheen'] else 'off'}; "

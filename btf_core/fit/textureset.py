@@ -54,6 +54,36 @@ the ``fit_error`` entries are absent for a result without a fit-error map.
 
 Every file goes to a temporary name first and all are renamed at the end, the JSON last, so a
 failure never leaves a half-written set that looks complete.
+
+Presets (``preset=``, ``btf fit --preset``): the files above are the ``blender`` preset, the
+default. ``gltf``, ``unreal`` and ``unity`` (Unity's HDRP Lit) write the same maps in the layout,
+names, bit depth and normal convention each target expects (:data:`PRESETS`; docs/fit.md has the
+table): 8-bit PNGs, a packed map (``orm``: R ambient occlusion, G roughness, B metallic; HDRP's
+``mask``: R metallic, G AO, B detail mask, A smoothness = 1 - roughness), DirectX normals (green
+flipped) for Unreal. The record says which preset, the normal convention, every packed map's
+channels (``"packed": {key: [channel, ...]}``) and their meaning (``"channel_meanings"``), each
+map's sample format, and how the height is stored (``"height_encoding"``)::
+
+    "preset": "gltf", "packed": {"orm": ["ao", "roughness", "metallic"]},
+    "channel_meanings": {"ao": ..., "roughness": ..., "metallic": ...},
+    "sample_format": {"basecolor": "uint8", ...}, "normal_convention": "OpenGL" or "DirectX",
+    "height_encoding": {"name": "mm", "midlevel": 0.0, "scale_m": 0.001, "range_mm": [lo, hi]}
+
+so that :func:`read_texture_set` reads every preset back into the same maps (packed channels
+unpacked, smoothness inverted, DirectX normals flipped back, the height decoded to mm), within the
+files' quantisation. The height is ``height_m = (value - midlevel) * scale_m``: the Displacement
+node's Midlevel and Scale. Encodings (:data:`HEIGHT_ENCODINGS`, ``btf fit --height-encoding``):
+``mm`` (float EXR in mm, mean zero; the blender and gltf presets), ``node-wrangler-5`` and
+``node-wrangler-4`` (float EXR, 0.5-centred, so that the Displacement node Node Wrangler's
+Ctrl+Shift+T adds, with its defaults Midlevel 0.5 and Scale 0.01 in Blender 5 and 1 in Blender 4,
+displaces by the fitted height in metres) and ``normalised`` (16-bit PNG from the minimum to the
+maximum, the midlevel where the height is 0; the unreal and unity presets: Nanite's Displacement
+Center and Magnitude, HDRP's Base and Amplitude).
+
+``power_of_two=True`` (``--power-of-two``) resamples every map to the nearest power of two on each
+axis first (:func:`periodic_resize`: the maps tile, so the filter wraps round; normals renormalised,
+the height resampled as heights in mm and re-centred), records the new ``texel_mm`` (``size_mm``
+stays) and the size it came from under ``"resampled"``.
 """
 
 from __future__ import annotations
@@ -70,7 +100,9 @@ from ..errors import BTFFormatError, BTFValueError
 
 __all__ = ["MAP_SUFFIXES", "DIAGNOSTIC_SUFFIXES", "SHEET_ORDER", "SHEET_TILE", "FORMAT", "VERSION",
            "TextureSet", "map_files", "diagnostic_files", "write_texture_set", "read_texture_set",
-           "srgb_to_linear", "viridis", "fit_error_view", "area_resize", "sheet_tile_size", "contact_sheet"]
+           "srgb_to_linear", "viridis", "fit_error_view", "area_resize", "sheet_tile_size", "contact_sheet",
+           "Preset", "PRESETS", "SetFormat", "HEIGHT_ENCODINGS", "NORMAL_CONVENTIONS", "CHANNEL_MEANINGS",
+           "preset_files", "texture_sources", "height_encoding_of", "periodic_resize", "nearest_power_of_two", "to_power_of_two"]
 
 FORMAT = "btf-textureset"
 VERSION = 1
@@ -94,6 +126,311 @@ _SHEET_FONT = ("DroidSans", 12)   # OpenImageIO's own font (its wheel ships it)
 _SHEET_BACKGROUND = 0.18
 FORMATS = ("png", "exr")
 _NAME_BAD = set('/\\:*?"<>|')
+
+
+# ---- presets: the layouts other targets expect ----------------------------------------------
+
+#: packed channel name -> what it holds (recorded in a set's ``channel_meanings``)
+CHANNEL_MEANINGS = {
+    "ao": "ambient occlusion in [0, 1], 1 unoccluded (the ao map)",
+    "roughness": "Principled Roughness, perceptual (GGX alpha = roughness^2; glTF's and Unreal's roughness)",
+    "metallic": "Metallic: 0 everywhere (the fit is a dielectric Principled BSDF)",
+    "smoothness": "1 - Principled Roughness (Unity's perceptual smoothness)",
+    "detail_mask": "HDRP detail mask: 1 everywhere (a detail map, if one is added, applies everywhere)",
+}
+#: packed channel name -> (the map it carries, stored inverted as 1 - x); detail_mask carries none
+_CHANNEL_SOURCE = {"ao": ("ao", False), "roughness": ("roughness", False), "smoothness": ("roughness", True),
+                   "metallic": ("metallic", False)}
+#: what btf fit writes into the channels that hold no fitted map
+_CHANNEL_CONSTANT = {"metallic": 0.0, "detail_mask": 1.0}
+#: maps a record may hold besides the fitted ones (read by the add-on, not by read_texture_set)
+_EXTRA = ("metallic",)
+#: the logical maps of a set, in the order of MAP_SUFFIXES; sheen is optional
+_LOGICAL = tuple(MAP_SUFFIXES)
+NORMAL_CONVENTIONS = ("OpenGL", "DirectX")
+_RGBA = "RGBA"
+
+
+@dataclass(frozen=True)
+class Preset:
+    """How a texture set is laid out for one target.
+
+    name : the preset's name. target : one line on what reads it.
+    prefix : before the set's name in every map's file name (Unreal's ``T_``).
+    suffixes : record key -> file-name suffix, for the maps (``basecolor``, ...) and packed maps.
+    packed : packed record key -> channel names, R G B [A] (:data:`CHANNEL_MEANINGS`).
+    normal : the normal map's convention, "OpenGL" (+Y up) or "DirectX" (-Y, green flipped).
+    height : the default height encoding (:data:`HEIGHT_ENCODINGS`).
+    bits : 8 for every PNG map of the preset; None: the ``fmt`` of the set (16-bit PNG or half EXR).
+    """
+
+    name: str
+    target: str
+    prefix: str
+    suffixes: dict
+    packed: dict
+    normal: str
+    height: str
+    bits: int | None
+
+
+_ORM = ("ao", "roughness", "metallic")
+#: preset name -> :class:`Preset`; ``blender`` is the default and writes what btf fit always wrote
+PRESETS = {
+    "blender": Preset("blender", "Blender: the add-on's Build Material and Node Wrangler's Principled setup",
+                      "", dict(MAP_SUFFIXES), {}, "OpenGL", "mm", None),
+    "gltf": Preset("gltf", "glTF 2.0 (Blender's glTF exporter, three.js, Babylon.js, ...): the Khronos "
+                   "sample models' names", "",
+                   {"basecolor": "baseColor", "normal": "normal", "orm": "occlusionRoughnessMetallic",
+                    "specular": "specular", "height": "height", "sheen": "sheen"},
+                   {"orm": _ORM}, "OpenGL", "mm", 8),
+    "unreal": Preset("unreal", "Unreal Engine 5: T_ textures, DirectX normals, ORM packed", "T_",
+                     {"basecolor": "BC", "normal": "N", "orm": "ORM", "specular": "S", "height": "H",
+                      "sheen": "Sheen"}, {"orm": _ORM}, "DirectX", "normalised", 8),
+    "unity": Preset("unity", "Unity HDRP Lit shader: Base Color Map, Mask Map, Normal Map, Height Map", "",
+                    {"basecolor": "BaseColorMap", "normal": "NormalMap", "mask": "MaskMap", "specular": "Specular",
+                     "height": "HeightMap", "sheen": "Sheen"},
+                    {"mask": ("metallic", "ao", "detail_mask", "smoothness")}, "OpenGL", "normalised", 8),
+}
+#: height encoding -> (midlevel, metres per unit of the stored value, sample format); ``normalised``
+#: derives its midlevel and scale from the map's range
+HEIGHT_ENCODINGS = {
+    "mm": (0.0, 0.001, "float"),
+    "node-wrangler-5": (0.5, 0.01, "float"),   # Blender 5.0's Displacement node defaults
+    "node-wrangler-4": (0.5, 1.0, "float"),    # Blender 4.2's
+    "normalised": (None, None, "uint16"),
+}
+_HEIGHT_UNIT = {"mm": "mm"}  # the record's height_unit; "encoded" for the rest (see height_encoding)
+
+
+@dataclass(frozen=True)
+class SetFormat:
+    """How a texture set is written, as one value: the file format of the blender preset's maps
+    (``png`` or ``exr``), the preset, the height encoding (None: the preset's) and whether every map
+    is resampled to a power of two. :func:`write_texture_set` takes one as its ``fmt``, so a caller
+    that passes a format through (``workflow.fit(format=...)``) passes all of it."""
+
+    fmt: str = "png"
+    preset: str = "blender"
+    height_encoding: str | None = None
+    power_of_two: bool = False
+
+    @classmethod
+    def of(cls, options) -> "SetFormat | str":
+        """From a :class:`~btf_core.params.TextureSetOptions`: the plain format string for the blender
+        preset as it always was (its files byte for byte), else a SetFormat."""
+        f = cls(options.format, options.preset, options.height_encoding, options.power_of_two).validate()
+        return options.format if f == cls(options.format) else f
+
+    def validate(self) -> "SetFormat":
+        """Check the combination before any work: raises BTFValueError naming what is wrong."""
+        if self.fmt not in FORMATS:
+            raise BTFValueError(f"texture format {self.fmt!r}; expected one of {', '.join(FORMATS)}")
+        P = _preset(self.preset)
+        if self.height_encoding is not None:
+            _height_encoding(self.height_encoding)
+        if P.bits is not None and self.fmt != "png":
+            raise BTFValueError(f"texture format {self.fmt!r} with preset {self.preset!r}; expected png (the "
+                                f"{self.preset} preset writes {P.bits}-bit PNGs)")
+        return self
+
+
+def _preset(preset: str) -> Preset:
+    if preset not in PRESETS:
+        raise BTFValueError(f"texture-set preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    return PRESETS[preset]
+
+
+def _height_encoding(encoding: str) -> str:
+    if encoding not in HEIGHT_ENCODINGS:
+        raise BTFValueError(f"height encoding {encoding!r}; expected one of {', '.join(HEIGHT_ENCODINGS)}")
+    return encoding
+
+
+def preset_files(name: str, preset: str = "blender", *, fmt: str = "png", sheen: bool = False,
+                 height_encoding: str | None = None) -> dict:
+    """File names of a texture set of ``preset``: record key -> file name (the packed maps under
+    their own keys, ``orm`` or ``mask``). For ``blender`` with its default height encoding these are
+    :func:`map_files`."""
+    P = _preset(preset)
+    enc = _height_encoding(height_encoding or P.height)
+    if P.bits is not None:
+        fmt = "png"
+    ext = ".exr" if fmt == "exr" else ".png"
+    height_ext = ".png" if HEIGHT_ENCODINGS[enc][2] == "uint16" else ".exr"
+    return {k: f"{P.prefix}{name}_{suffix}{height_ext if k == 'height' else ext}"
+            for k, suffix in P.suffixes.items() if k != "sheen" or sheen}
+
+
+def nearest_power_of_two(n: int) -> int:
+    """The power of two nearest ``n`` on a log scale (the least resampling): 300 -> 256, 400 -> 512.
+
+    >>> [nearest_power_of_two(n) for n in (1, 3, 96, 300, 362, 363, 1024)]
+    [1, 4, 128, 256, 256, 512, 1024]
+    """
+    n = int(n)
+    if n < 1:
+        raise BTFValueError(f"size {n}; expected a positive number of texels")
+    return 1 << int(np.floor(np.log2(n) + 0.5))
+
+
+def _periodic_matrix(m: int, n: int):
+    """(n, m) sparse matrix resampling ``m`` samples of a periodic signal to ``n``: a triangle filter
+    (linear interpolation when enlarging; as wide as an output texel when reducing, so each output
+    averages its footprint), wrapping round the ends; rows sum to 1. Identity when n == m."""
+    from scipy.sparse import csr_matrix
+    scale = m / n
+    support = max(1.0, scale)
+    centres = (np.arange(n) + 0.5) * scale - 0.5   # output texel centres in input texel coordinates
+    k = np.arange(-int(np.ceil(support)), int(np.ceil(support)) + 1)
+    j = np.floor(centres)[:, None].astype(np.int64) + k[None, :]
+    w = np.maximum(0.0, 1.0 - np.abs(j - centres[:, None]) / support)
+    w /= w.sum(axis=1, keepdims=True)
+    rows = np.repeat(np.arange(n), k.size)
+    return csr_matrix((w.ravel(), (rows, (j % m).ravel())), shape=(n, m))
+
+
+def periodic_resize(image, height: int, width: int) -> np.ndarray:
+    """``image`` (H, W[, C]) of a tiling texture resampled to (height, width[, C]), float64: separable,
+    :func:`_periodic_matrix` on each axis (wrapping round, as the texture repeats). The values are
+    averaged as they are: resample normals as vectors and renormalise them after."""
+    a = np.asarray(image, np.float64)
+    if a.ndim not in (2, 3) or min(a.shape[:2]) < 1 or int(height) < 1 or int(width) < 1:
+        raise BTFValueError(f"periodic_resize of shape {a.shape} to {width} x {height}; expected (H, W[, C]) and "
+                            "a positive size")
+    H, W = a.shape[:2]
+    rest = a.shape[2:]
+    out = _periodic_matrix(H, int(height)) @ a.reshape(H, -1)
+    out = out.reshape((int(height), W) + rest)
+    out = np.moveaxis(out, 1, 0).reshape(W, -1)
+    out = (_periodic_matrix(W, int(width)) @ out).reshape((int(width), int(height)) + rest)
+    return np.ascontiguousarray(np.moveaxis(out, 0, 1))
+
+
+def to_power_of_two(result):
+    """``result`` (a :class:`~btf_core.fit.fit.FitResult`) with every map resampled to the nearest
+    power of two on each axis (:func:`periodic_resize`), the normals renormalised, the height kept in
+    mm (heights, not slopes: the surface keeps its relief) and re-centred to mean zero, the texel
+    size scaled so that the set covers the same millimetres. Returns ``(result, record)``, the
+    record ``None`` when the size is already a power of two on both axes (the result unchanged)."""
+    from dataclasses import replace
+    W0, H0 = result.width, result.height
+    W, H = nearest_power_of_two(W0), nearest_power_of_two(H0)
+    if (W, H) == (W0, H0):
+        return result, None
+    rs = lambda a: None if a is None else periodic_resize(a, H, W)
+    n = rs(result.normal)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    h = rs(result.height_mm)
+    du, dv = (float(v) for v in result.texel_mm)
+    fit_error = getattr(result, "fit_error", None)
+    out = replace(result, base_color=np.clip(rs(result.base_color), 0.0, 1.0), normal=n,
+                  roughness=rs(result.roughness), specular=rs(result.specular), sheen=rs(result.sheen),
+                  height_mm=h - float(np.mean(h)), ao=rs(result.ao), texel_mm=(du * W0 / W, dv * H0 / H),
+                  fit_error=None if fit_error is None else np.maximum(rs(fit_error), 0.0))
+    return out, {"from_width": int(W0), "from_height": int(H0), "from_texel_mm": [du, dv],
+                 "filter": "periodic triangle (linear when enlarging, footprint-wide when reducing); normals "
+                           "renormalised, height in mm re-centred to mean zero"}
+
+
+def _encode_height(h_mm: np.ndarray, encoding: str) -> tuple[np.ndarray, dict]:
+    """The height map's stored values and its record: ``height_m = (value - midlevel) * scale_m``."""
+    mid, scale, fmt = HEIGHT_ENCODINGS[encoding]
+    lo, hi = float(np.min(h_mm)), float(np.max(h_mm))
+    if encoding == "mm":
+        value = h_mm  # as btf fit always wrote it, to the bit
+    elif encoding == "normalised":
+        if not hi - lo > 1e-9:  # flat: mid-grey over 1 mm
+            lo, hi = lo - 0.5, hi + 0.5
+        mid, scale = -lo / (hi - lo), (hi - lo) / 1000.0
+        value = (h_mm - lo) / (hi - lo)
+    else:
+        value = mid + h_mm / (scale * 1000.0)
+    rec = {"name": encoding, "midlevel": float(mid), "scale_m": float(scale), "sample_format": fmt,
+           "range_mm": [lo, hi], "formula": "height_m = (value - midlevel) * scale_m"}
+    return value, rec
+
+
+def height_encoding_of(record: dict, path=None) -> tuple[float, float]:
+    """``(midlevel, scale_m)`` of a texture set's height map from its record: its
+    ``height_encoding``, or for a record without one (written before it existed) the mm map."""
+    from ..jsonfile import Fields
+    F = Fields(path)
+    enc = record.get("height_encoding")
+    if enc is None:
+        F.str(record.get("height_unit", "mm"), "height_unit", ("mm",))
+        return 0.0, 0.001
+    F.dict(enc, "height_encoding")
+    mid = F.real(F.get(enc, "midlevel", "height_encoding.midlevel"), "height_encoding.midlevel", -1e9, 1e9)
+    scale = F.real(F.get(enc, "scale_m", "height_encoding.scale_m"), "height_encoding.scale_m", 1e-12, 1e9,
+                   "a positive number of metres per unit")
+    return mid, scale
+
+
+def texture_sources(record: dict, path=None) -> dict:
+    """Where each map of a texture set is: logical map (``basecolor``, ``normal``, ``roughness``,
+    ``specular``, ``height``, ``ao``, ``sheen``, ``metallic``) -> ``(record key, channel, inverted)``, the channel an
+    index into a packed map (None: the whole file) and ``inverted`` True where it stores ``1 - x``
+    (smoothness). Checks the record's ``maps`` and ``packed``; errors name the file and field."""
+    from ..jsonfile import Fields
+    F = Fields(path)
+    maps = F.dict(F.get(record, "maps", "maps"), "maps")
+    packed = F.dict(record.get("packed", {}), "packed")
+    for key in packed:
+        if key not in maps:
+            raise BTFFormatError(f"packed map {key!r} is not among the maps; expected a key of maps", path,
+                                 f"packed.{key}")
+    out = {}
+
+    def put(logical, where, field):
+        if logical in out:
+            raise BTFFormatError(f"{logical} a second time; expected one map or packed channel for each map",
+                                 path, field)
+        out[logical] = where
+
+    for key in maps:
+        if key in packed:
+            chans = F.list(packed[key], f"packed.{key}", 1, 4)
+            for i, c in enumerate(chans):
+                F.str(c, f"packed.{key}[{i}]", tuple(CHANNEL_MEANINGS))
+                if c in _CHANNEL_SOURCE:
+                    logical, inverted = _CHANNEL_SOURCE[c]
+                    put(logical, (key, i, inverted), f"packed.{key}[{i}]")
+        elif key in _LOGICAL or key in _EXTRA:
+            put(key, (key, None, False), f"maps.{key}")
+        else:
+            F.fail(f"maps.{key}", key, f"a map ({', '.join(_LOGICAL + _EXTRA)}) or a packed map named in packed")
+    for key in _LOGICAL:
+        if key not in out and key != "sheen":
+            raise BTFFormatError(f"no {key!r} map; expected basecolor, normal, roughness, specular, height, ao "
+                                 "(maps or packed channels)", path, "maps")
+    return out
+
+
+def _encode_maps(P: Preset, logical: dict, files: dict, png: bool) -> tuple[dict, dict]:
+    """The arrays to write for ``files`` of preset ``P`` and their sample formats, from the logical
+    maps (base colour sRGB-encoded for PNG, normal as ``(n + 1) / 2`` OpenGL, height encoded)."""
+    bits = {8: "uint8", 16: "uint16"}[P.bits or 16] if png else "half"
+    arrays, formats = {}, {}
+    for key in files:
+        if key == "height":
+            continue
+        if key in P.packed:
+            chans = []
+            for c in P.packed[key]:
+                if c in _CHANNEL_CONSTANT:
+                    chans.append(np.full(np.shape(logical["roughness"]), _CHANNEL_CONSTANT[c]))
+                else:
+                    src, inverted = _CHANNEL_SOURCE[c]
+                    v = np.asarray(logical[src], np.float64)
+                    chans.append(1.0 - v if inverted else v)
+            arrays[key] = np.stack(chans, axis=-1)
+        elif key == "normal" and P.normal == "DirectX":
+            arrays[key] = logical["normal"] * np.array([1.0, -1.0, 1.0]) + np.array([0.0, 1.0, 0.0])
+        else:
+            arrays[key] = logical[key]
+        formats[key] = bits
+    return arrays, formats
 
 
 def srgb_to_linear(x) -> np.ndarray:
@@ -269,9 +606,11 @@ def _check_name(name: str) -> str:
 
 
 def _write(path: Path, data: np.ndarray, dtype: str) -> None:
-    """Write (H, W) or (H, W, 3) ``data``; grey images get OpenImageIO's channel name 'Y'."""
+    """Write (H, W), (H, W, 3) or (H, W, 4) ``data``; grey images get OpenImageIO's channel name 'Y'.
+    A fourth channel is data of its own (HDRP's smoothness), not an alpha the others are multiplied by."""
     from ..imageio import write_image
-    write_image(path, data, dtype=dtype)
+    four = np.ndim(data) == 3 and np.shape(data)[2] == 4
+    write_image(path, data, dtype=dtype, attributes={"oiio:UnassociatedAlpha": 1} if four else None)
 
 
 def _source_record(path) -> dict | None:
@@ -328,9 +667,19 @@ def _diagnostics(result, name: str, data: dict, *, srgb: bool) -> tuple[dict, di
     return files, arrays, rec
 
 
-def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=None, inputs=()) -> dict:
+def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=None, inputs=(),
+                      preset: str = "blender", height_encoding: str | None = None,
+                      power_of_two: bool = False) -> dict:
     """Write a :class:`~btf_core.fit.fit.FitResult` as a texture set; returns the JSON record
     (with ``"json"``: the record file's path, not stored in it).
+
+    fmt : ``png`` or ``exr`` (the blender preset's maps), or a :class:`SetFormat` holding this and the
+        three below.
+    preset : the layout (:data:`PRESETS`): ``blender`` (the default: the files btf fit always wrote),
+        ``gltf``, ``unreal``, ``unity``. Presets other than blender fix their own encodings (8-bit
+        PNG), so ``fmt`` must be ``png`` for them.
+    height_encoding : how the height map is stored (:data:`HEIGHT_ENCODINGS`); default the preset's.
+    power_of_two : resample every map to the nearest power of two per axis first (:func:`to_power_of_two`).
 
     Besides the maps it writes the diagnostics: the fit-error map and its view (when
     ``result.fit_error`` is not None) and the contact sheet, recorded under ``"diagnostics"``.
@@ -340,11 +689,20 @@ def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=No
     tool did not write (``inputs`` among them) is never replaced."""
     from ..publish import output_set
     _check_name(name)
-    if fmt not in FORMATS:
-        raise BTFValueError(f"texture format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    if isinstance(fmt, SetFormat):
+        if (preset, height_encoding, power_of_two) != ("blender", None, False):
+            raise BTFValueError("a SetFormat and preset, height_encoding or power_of_two as well; expected one "
+                                "of the two")
+        fmt, preset, height_encoding, power_of_two = fmt.fmt, fmt.preset, fmt.height_encoding, fmt.power_of_two
+    SetFormat(fmt, preset, height_encoding, power_of_two).validate()
+    P = _preset(preset)
+    enc = _height_encoding(height_encoding or P.height)
+    resampled = None
+    if power_of_two:
+        result, resampled = to_power_of_two(result)
     out = Path(out_dir)
     sheen = result.sheen is not None
-    files = map_files(name, fmt=fmt, sheen=sheen)
+    files = preset_files(name, preset, fmt=fmt, sheen=sheen, height_encoding=enc)
     png = fmt == "png"
     data = {
         "basecolor": (linear_to_srgb(np.clip(result.base_color, 0, 1)) if png else result.base_color),
@@ -355,23 +713,32 @@ def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=No
     if sheen:
         data["sheen"] = result.sheen
     diag_files, diag_data, diagnostics = _diagnostics(result, name, data, srgb=png)
+    arrays, formats = _encode_maps(P, data, files, png)
+    arrays["height"], height_rec = _encode_height(data["height"], enc)
+    formats["height"] = height_rec["sample_format"]
     du, dv = (float(v) for v in result.texel_mm)
+    packed = {k: list(P.packed[k]) for k in files if k in P.packed}
     record = {
         "format": FORMAT, "version": VERSION, "name": name,
         "width": int(result.width), "height": int(result.height),
         "texel_mm": [du, dv], "size_mm": [result.width * du, result.height * dv],
         "maps": files,
         "colour_space": {k: ("sRGB" if png else "Linear Rec.709") if k == "basecolor" else "Non-Color" for k in files},
-        "normal_convention": "OpenGL", "height_unit": "mm",
+        "normal_convention": P.normal, "height_unit": _HEIGHT_UNIT.get(enc, "encoded"),
+        "preset": P.name, "packed": packed,
+        "channel_meanings": {c: CHANNEL_MEANINGS[c] for k in packed for c in packed[k]},
+        "sample_format": formats, "height_encoding": height_rec,
         "constants": dict(result.constants),
         "source": _source_record(source),
         "fit": dict(result.stats),
         "diagnostics": diagnostics,
     }
+    if resampled is not None:
+        record["resampled"] = resampled
     json_path = out / f"{name}_textureset.json"
     with output_set(out, f"{name}_textureset", inputs=inputs) as tmp:
         for key, fname in files.items():
-            _write(tmp / fname, data[key], "float" if key == "height" else ("uint16" if png else "half"))
+            _write(tmp / fname, arrays[key], formats[key])
         for key, fname in diag_files.items():
             _write(tmp / fname, diag_data[key], "float" if key == "fit_error" else "uint8")
         (tmp / json_path.name).write_text(json.dumps(record, indent=1))
@@ -383,8 +750,9 @@ class TextureSet:
     """A texture set read back: the record and the maps as float arrays (H, W[, 3]).
 
     base_color is linear RGB (the sRGB encoding undone for PNG sets), normal unit vectors
-    (OpenGL), height in mm; sheen is None when the set has none; fit_error the per-texel log RMSE
-    of the fit (H, W), None when the set has no fit-error map.
+    (OpenGL, whatever the file's convention), height in mm (decoded from its encoding); roughness
+    and ao are unpacked from a preset's packed map; sheen is None when the set has none; fit_error
+    the per-texel log RMSE of the fit (H, W), None when the set has no fit-error map.
     """
 
     record: dict
@@ -402,10 +770,35 @@ class TextureSet:
     def texel_mm(self) -> tuple:
         return tuple(self.record["texel_mm"])
 
+    @property
+    def preset(self) -> str:
+        return str(self.record.get("preset", "blender"))
+
+
+def _read_map(path: Path) -> np.ndarray:
+    """A map's pixels (H, W, C) float32; a fourth channel as stored (data, not an alpha that
+    OpenImageIO would multiply the others by)."""
+    import OpenImageIO as oiio
+    from ..imageio import read_image
+    img, _ = read_image(path)
+    if img.shape[2] != 4:
+        return img
+    cfg = oiio.ImageSpec()
+    cfg.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(str(path), cfg)
+    try:
+        data = inp.read_image(format=oiio.FLOAT) if inp is not None else None
+        if data is None:
+            raise BTFFormatError(f"reading pixels failed ({oiio.geterror()}); expected {img.shape[1]} x "
+                                 f"{img.shape[0]} pixels", path)
+    finally:
+        if inp is not None:
+            inp.close()
+    return np.asarray(data, np.float32).reshape(img.shape)
+
 
 def read_texture_set(json_path) -> TextureSet:
-    """Read ``<name>_textureset.json`` and its maps; errors name the file and the field."""
-    from ..imageio import read_image
+    """Read ``<name>_textureset.json`` and its maps, of any preset; errors name the file and the field."""
     from ..jsonfile import Fields, read_json
     p = Path(json_path)
     rec = read_json(p, what=f"a texture-set record ({FORMAT} version {VERSION})")
@@ -423,29 +816,47 @@ def read_texture_set(json_path) -> TextureSet:
     F.str(spaces.get("basecolor", "sRGB"), "colour_space.basecolor", ("sRGB", "Linear Rec.709", "Linear"))
     for i, v in enumerate(F.list(F.get(rec, "texel_mm", "texel_mm"), "texel_mm", 2, 2)):
         F.real(v, f"texel_mm[{i}]", 1e-9, 1e9, "a texel size in mm")
-    arrays = {}
-    for key in ("basecolor", "normal", "roughness", "specular", "height", "ao", "sheen"):
-        if key not in maps:
-            if key == "sheen":
-                continue
-            raise BTFFormatError(f"no {key!r} map; expected basecolor, normal, roughness, specular, height, ao",
-                                 p, "maps")
+    convention = F.str(rec.get("normal_convention", "OpenGL"), "normal_convention", NORMAL_CONVENTIONS)
+    midlevel, scale_m = height_encoding_of(rec, p)
+    sources = texture_sources(rec, p)
+    images = {}
+    for logical in _LOGICAL:
+        if logical not in sources:
+            continue
+        key = sources[logical][0]
+        if key in images:
+            continue
         f = p.parent / maps[key]
         if not f.is_file():
             raise BTFFormatError(f"map {key!r}: file {f.name} is missing", p, f"maps.{key}")
-        img, _ = read_image(f)
+        img = _read_map(f)
         if img.shape[:2] != (H, W):
             raise BTFFormatError(f"{img.shape[1]} x {img.shape[0]} pixels; expected {W} x {H} (the record's size)",
                                  f)
-        want = 3 if key in ("basecolor", "normal") else 1
-        if img.shape[2] < want:
-            raise BTFFormatError(f"{img.shape[2]} channels; expected {want}", f)
         if not np.all(np.isfinite(img)):
             raise BTFFormatError("non-finite pixel values; expected finite map values", f)
-        arrays[key] = img[:, :, :3] if want == 3 else img[:, :, 0]
+        images[key] = img
+    arrays = {}
+    for logical, (key, channel, inverted) in sources.items():
+        if logical not in _LOGICAL:
+            continue
+        img = images[key]
+        f = p.parent / maps[key]
+        if channel is not None:
+            if img.shape[2] <= channel:
+                raise BTFFormatError(f"{img.shape[2]} channels; expected {channel + 1} (packed.{key} names "
+                                     f"{_RGBA[channel]} {rec['packed'][key][channel]!r})", f)
+            v = img[:, :, channel].astype(np.float64)
+            arrays[logical] = 1.0 - v if inverted else v
+            continue
+        want = 3 if logical in ("basecolor", "normal") else 1
+        if img.shape[2] < want:
+            raise BTFFormatError(f"{img.shape[2]} channels; expected {want}", f)
+        arrays[logical] = (img[:, :, :3] if want == 3 else img[:, :, 0]).astype(np.float64)
     fit_error = None
     diag = F.dict(rec.get("diagnostics", {}), "diagnostics")
     if "fit_error" in diag:
+        from ..imageio import read_image
         f = p.parent / F.file_name(diag["fit_error"], "diagnostics.fit_error")
         if not f.is_file():
             raise BTFFormatError(f"fit-error map: file {f.name} is missing", p, "diagnostics.fit_error")
@@ -456,12 +867,15 @@ def read_texture_set(json_path) -> TextureSet:
         fit_error = img[:, :, 0].astype(np.float64)
         if not np.all(np.isfinite(fit_error) & (fit_error >= 0)):
             raise BTFFormatError("negative or non-finite values; expected log RMSEs >= 0", f)
-    base = arrays["basecolor"].astype(np.float64)
+    base = arrays["basecolor"]
     if spaces.get("basecolor") == "sRGB":
         base = srgb_to_linear(base)
-    n = 2.0 * arrays["normal"].astype(np.float64) - 1.0
+    n = 2.0 * arrays["normal"] - 1.0
+    if convention == "DirectX":
+        n[..., 1] = -n[..., 1]
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return TextureSet(rec, p.parent, base, n, arrays["roughness"].astype(np.float64),
-                      arrays["specular"].astype(np.float64), arrays["height"].astype(np.float64),
-                      arrays["ao"].astype(np.float64),
-                      arrays["sheen"].astype(np.float64) if "sheen" in arrays else None, fit_error)
+    height = arrays["height"]
+    if (midlevel, scale_m) != (0.0, 0.001):  # the mm map as it is, to the bit
+        height = (height - midlevel) * (scale_m * 1000.0)
+    return TextureSet(rec, p.parent, base, n, arrays["roughness"], arrays["specular"], height, arrays["ao"],
+                      arrays.get("sheen"), fit_error)

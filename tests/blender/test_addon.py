@@ -419,7 +419,7 @@ def test_panel_and_preferences_take_the_declared_parameters(addon):
     from btf_core import params
     from blender_addon import prefs, props
     tables = {"prepare": params.PrepareOptions, "extrapolate": params.ExtrapolationParams, "fit": params.FitOptions,
-              "cluster": params.ClusterOptions}
+              "textures": params.TextureSetOptions, "cluster": params.ClusterOptions}
 
     def check(rna, p):
         prop = rna[p.key]
