@@ -41,10 +41,22 @@ bpy.context.preferences.addons[module].preferences.wc = 20.0
 bpy.ops.btf.use_default_parameters()  # the preferences' defaults reach the scene
 out["wc_from_prefs"] = s.wc
 s.R = 0
+s.tileable, s.tile_overlap = True, 2.0  # this session's options through the installed extension too
+s.preset = "gltf"
 steps = []
 for op in ("make_example", "prepare_scans", "extrapolate", "build_material", "create_scene", "render_preview"):
     steps.append([op, sorted(getattr(bpy.ops.btf, op)())])
+obj = bpy.data.objects[s.object_name]
+bpy.context.view_layer.objects.active = obj
+steps.append(["real_world_size", sorted(bpy.ops.btf.real_world_size(mode="SPAN", width_mm=30.0, height_mm=20.0,
+                                                                     span_u=2.0, span_v=1.0))])
+mat = obj.active_material
+out["real_world"] = [list(mat["btf_size_mm"]), list(mat["btf_uv_span_m"])]
 out["steps"] = steps
+ext_rec = json.loads(Path(s.extrapolated_path).with_suffix(".json").read_text())
+out["tiling"] = ext_rec.get("tiling", {}).get("overlap_texels")
+ts = json.loads(Path(s.textureset_path).read_text())
+out["preset"] = ts.get("preset")
 out["extrapolated"] = s.extrapolated_path
 out["render"] = s.render_path
 out["material"] = s.material_name
