@@ -98,6 +98,36 @@ def is_temporary(name: str) -> bool:
     return bool(_TEMP.match(name) or _LEGACY.match(name))
 
 
+def recorded_path(path, record_dir) -> str:
+    """How a record written into ``record_dir`` names ``path``: relative to ``record_dir`` where both lie
+    inside one of this tool's staging folders (the set is renamed when it is published, so the
+    staging path would name a folder that no longer exists: a library's material whose texture set
+    names its BTF), else absolute. :func:`resolve_recorded` reads it back.
+
+    >>> recorded_path("/lib/.m.staging-h-1-ab/m.btf", "/lib/.m.staging-h-1-ab/textures")
+    '../m.btf'
+    >>> recorded_path("/data/sample.btf", "/lib/.m.staging-h-1-ab")
+    '/data/sample.btf'
+    """
+    p, d = Path(os.path.abspath(path)), Path(os.path.abspath(record_dir))
+    for anchor in (d, *d.parents):
+        if _TEMP.match(anchor.name) and ".staging-" in anchor.name:
+            if p.is_relative_to(anchor):
+                return os.path.relpath(p, d)
+            break
+    return str(p)
+
+
+def resolve_recorded(value, record_dir) -> Path:
+    """A path a record names (:func:`recorded_path`): relative ones against the record's folder (records
+    of earlier versions could name one relative to where the command ran: kept where only that exists)."""
+    p = Path(value)
+    if p.is_absolute():
+        return p
+    mine = Path(record_dir) / p
+    return mine if mine.exists() or not p.exists() else p
+
+
 def legacy_target(name: str) -> str:
     """The file an earlier version's temporary ``.<stem>.tmp<pid><suffix>`` was to become (nested ones
     too: ``..full_index.tmp12.tmp12.png`` -> ``full_index.png``)."""

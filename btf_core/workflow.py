@@ -443,7 +443,11 @@ def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: 
         raise BTFValueError(f"{file}: {full.width} x {full.height} texels but the scan set has "
                             f"{u.shape[1]} x {u.shape[0]}; expected the BTF extrapolated from that scan set")
     methods = {"extrapolated": full, **baseline_maps(sample_btf, full.width, full.height, seed)}
-    scans_dir = scans or geometry.get("folder")
+    scans_dir = scans
+    if not scans_dir and geometry.get("folder"):  # as the record names it: relative to its own folder
+        from .extrapolate.engine import side_paths
+        from .publish import resolve_recorded
+        scans_dir = resolve_recorded(geometry["folder"], side_paths(file)["record"].parent)
     if paper_baselines and scans_dir and (Path(scans_dir) / "scanset.json").exists():
         # the paper's method with colour only (w_s = 0) and surface only (w_c = 0), at FULL's other settings
         from .extrapolate.engine import ExtrapolationParams, extrapolate as run

@@ -261,8 +261,16 @@ extrapolated = "gone.btf"
     assert r.pending == ["leather-a"] and r.failed == 2
     m = L.read_manifest(lib)
     assert set(m["materials"]) == {"leather-a"}
-    ts = json.loads((lib / m["materials"]["leather-a"]["textureset"]).read_text())
+    ts_path = lib / m["materials"]["leather-a"]["textureset"]
+    ts = json.loads(ts_path.read_text())
     assert ts["name"] == "leather-a"
+    # the records name files that exist once the material is published, not its staging folder's
+    from btf_core.publish import resolve_recorded
+    src = resolve_recorded(ts["source"]["file"], ts_path.parent)
+    assert ".staging-" not in ts["source"]["file"] and src.resolve() == (lib / "leather-a" / "leather-a.btf").resolve()
+    ext = json.loads((lib / "leather-a" / "leather-a.json").read_text())
+    assert ".staging-" not in json.dumps(ext)
+    assert resolve_recorded(ext["output"]["file"], lib / "leather-a").resolve() == src.resolve()
     assert L.read_catalogs(lib / L.CATS_FILE)["Leather/Synthetic"] == m["materials"]["leather-a"]["asset"]["catalog_id"]
     table = L.summary_table(r)
     assert "Broken" in table and "built 1, assets only 0, skipped 0, failed 1, invalid 1" in table

@@ -455,7 +455,7 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
     blend, for inspection."""
     from .. import files
     from ..imageio import write_image_rows
-    from ..publish import output_set
+    from ..publish import output_set, recorded_path
     output = Path(output)
     paths = side_paths(output)
     sw = result.btf.sample_width or result.btf.width
@@ -492,12 +492,14 @@ def write_extrapolation(result: Extrapolation, output, *, format: str | None = N
                          dtype="uint8")
         staged = files.write(result.btf, tmp / output.name, format=format, progress=prog)
         written = output.parent / Path(staged).name
-        rec = dict(result.record, output={"file": str(written), "format": format or "default",
+        rec = dict(result.record, output={"file": recorded_path(written, output.parent), "format": format or "default",
                                           "index_map": paths["index"].name, "distance": paths["distance"].name,
                                           "index_view": paths["index_view"].name,
                                           "distance_view": paths["distance_view"].name,
                                           "distance_view_white": scale})
         rec["timing_s"] = dict(rec.get("timing_s", {}), write_s=round(time.perf_counter() - t0, 3))
+        if (rec.get("scanset") or {}).get("folder"):  # a library's prepared scans are in its staging folder too
+            rec["scanset"] = dict(rec["scanset"], folder=recorded_path(rec["scanset"]["folder"], output.parent))
         (tmp / paths["record"].name).write_text(json.dumps(rec, indent=1))
         if cancel is not None and cancel():
             raise BTFCancelled("writing cancelled")

@@ -613,11 +613,12 @@ def _write(path: Path, data: np.ndarray, dtype: str) -> None:
     write_image(path, data, dtype=dtype, attributes={"oiio:UnassociatedAlpha": 1} if four else None)
 
 
-def _source_record(path) -> dict | None:
+def _source_record(path, record_dir) -> dict | None:
+    from ..publish import recorded_path
     if path is None:
         return None
     p = Path(path)
-    rec = {"file": str(p)}
+    rec = {"file": recorded_path(p, record_dir)}
     try:
         size = p.stat().st_size
     except OSError:
@@ -729,7 +730,7 @@ def write_texture_set(result, out_dir, name: str, *, fmt: str = "png", source=No
         "channel_meanings": {c: CHANNEL_MEANINGS[c] for k in packed for c in packed[k]},
         "sample_format": formats, "height_encoding": height_rec,
         "constants": dict(result.constants),
-        "source": _source_record(source),
+        "source": _source_record(source, out_dir),
         "fit": dict(result.stats),
         "diagnostics": diagnostics,
     }
