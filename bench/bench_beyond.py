@@ -9,12 +9,16 @@ study's data stage, whose cache this shares: ``--dir``), cropped to the 512^2 ta
 * ``auto blend K``: ``btf extrapolate --auto --blend K``;
 
 each evaluated with ``btf_core.evaluate`` (1024 target texels x all 22,801 light-view pairs) as a
-ratio to the oracle's linear and log RMSE, with the wall time of each extrapolation (library calls,
-the same code as the command line; evaluation not included). Writes ``docs/beyond_table.md`` (and
+ratio to the oracle's linear and log RMSE, beside its contrast (the top view's high-passed luminance
+std / the truth's on the central 32^2 texels, ``btf evaluate``'s definition: averaging texels lowers
+the error and flattens the texture, so neither figure counts alone), with the sample tiled as a
+baseline and the wall time of each extrapolation (library calls, the same code as the command line;
+evaluation not included); and the cylinder renderings of each against the truth's (``btf evaluate
+--render``'s metrics: PSNR, SSIM, MS-SSIM, contrast). Writes ``docs/beyond_table.md`` (and
 ``beyond_results.json`` under --dir). Prints figures; never fails on a time.
 
 Usage: python bench/bench_beyond.py [--dir build/bench_beyond (the study's build/paper_study shares its data)] [--materials leather,...] [--blend 4]
-       [--texels 1024] [--table docs/beyond_table.md]
+       [--texels 1024] [--render 256 (0: none)] [--table docs/beyond_table.md]
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench" / "paper_study"))
 
-from btf_core.evaluate import evaluate  # noqa: E402
+from btf_core.evaluate import baseline_maps, evaluate, rendering_metrics  # noqa: E402
 from btf_core.extrapolate.autoparams import auto_extrapolate  # noqa: E402
 from btf_core.extrapolate.engine import ExtrapolationParams, extrapolate  # noqa: E402
 from btf_core.files import read  # noqa: E402
@@ -40,7 +44,7 @@ from study import MATERIALS, make_data, sample_size  # noqa: E402
 GOAL = 1.25
 
 
-def run(folder: Path, blend: int, texels: int) -> dict:
+def run(folder: Path, blend: int, texels: int, render: int = 256) -> dict:
     btf, ss, truth = read(folder / "sample.btf"), read_scanset(folder / "prepared"), load_truth(folder)
     u, v = truth.target_positions_mm(ss.record)
     methods, times, records = {}, {}, {}
@@ -64,26 +68,59 @@ def run(folder: Path, blend: int, texels: int) -> dict:
                                                       res.record["calibration"]["colour"]["residuals"]["models"].items()},
                              "descriptor_model": {k: d["model"] for k, d in
                                                   res.record["calibration"]["descriptors"].items()}}}
+    H, W = u.shape
+    tiled = baseline_maps(btf, W, H)["tiled"]
     t0 = time.perf_counter()
-    r = evaluate(btf, methods, truth, u, v, n_texels=texels)
-    return {"ratio_to_oracle": r["ratio_to_oracle"], "log_ratio_to_oracle": r["log_ratio_to_oracle"],
-            "oracle": r["oracle"], "methods": r["methods"], "time_s": times, "auto": records,
-            "evaluate_s": time.perf_counter() - t0, "sample_size": sample_size(folder.name)}
+    r = evaluate(btf, {**methods, "tiled": tiled}, truth, u, v, n_texels=texels)
+    out = {"ratio_to_oracle": r["ratio_to_oracle"], "log_ratio_to_oracle": r["log_ratio_to_oracle"],
+           "oracle": r["oracle"], "methods": r["methods"], "contrast": r["contrast"], "time_s": times,
+           "auto": records, "evaluate_s": time.perf_counter() - t0, "sample_size": sample_size(folder.name)}
+    if render:
+        t0 = time.perf_counter()
+        settings = {}
+        out["rendering"] = rendering_metrics({**methods, "tiled": btf.with_index_map(tiled, W, H)}, truth, u, v,
+                                             btf.pitch_mm, size=(render, render), settings=settings)
+        out["rendering_settings"] = settings
+        out["render_s"] = time.perf_counter() - t0
+    return out
+
+
+def _get(d: dict, *keys, fmt: str = ".2f") -> str:
+    """``d[k0][k1]...`` formatted, or "-" where an older results file lacks it."""
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return "-"
+        d = d[k]
+    return format(d, fmt)
 
 
 def table(results: dict, blend: int) -> str:
     names = ["paper", "auto", f"auto blend {blend}"]
-    lines = ["| material | oracle RMSE / log RMSE | " + " | ".join(f"{n}: ratio / log ratio" for n in names)
+    cols = names + ["tiled"]
+    lines = ["| material | oracle RMSE / log RMSE / contrast | "
+             + " | ".join(f"{n}: ratio / log ratio / contrast" for n in cols)
              + " | time (s): " + " / ".join(names) + " |",
-             "|" + "---|" * (len(names) + 3)]
+             "|" + "---|" * (len(cols) + 3)]
     for mat, r in results.items():
         def log_cell(x):
             return f"**{x:.2f}**" if x <= GOAL else f"{x:.2f}"
-        cells = [f"{r['ratio_to_oracle'][n]:.2f} / {log_cell(r['log_ratio_to_oracle'][n])}" for n in names]
+        cells = [f"{_get(r, 'ratio_to_oracle', n)} / "
+                 + (log_cell(r['log_ratio_to_oracle'][n]) if n in r["log_ratio_to_oracle"] else "-")
+                 + f" / {_get(r, 'methods', n, 'contrast')}" for n in cols]
         lines.append(f"| {mat} ({r['sample_size']}^2 sample) | {r['oracle']['rmse']:.4f} / "
-                     f"{r['oracle']['log_rmse']:.3f} | " + " | ".join(cells) + " | "
+                     f"{r['oracle']['log_rmse']:.3f} / {_get(r, 'oracle', 'contrast')} | " + " | ".join(cells) + " | "
                      + " / ".join(f"{r['time_s'][n]:.1f}" for n in names) + " |")
-    lines += ["", f"Log ratios at or below the goal ({GOAL}) in bold.", "",
+    lines += ["", f"Log ratios at or below the goal ({GOAL}) in bold. Contrast: the top view's high-passed "
+              "luminance std / the truth's (`btf evaluate`; 1: the truth's, below: flatter).", "",
+              "| material (cylinder rendering) | "
+              + " | ".join(f"{n}: PSNR / SSIM / MS-SSIM / contrast" for n in cols) + " |",
+              "|" + "---|" * (len(cols) + 1)]
+    for mat, r in results.items():
+        ren = r.get("rendering", {})
+        lines.append(f"| {mat} | " + " | ".join(
+            f"{_get(ren, n, 'psnr_db', fmt='.1f')} / {_get(ren, n, 'ssim', fmt='.3f')} / "
+            f"{_get(ren, n, 'ms_ssim', fmt='.3f')} / {_get(ren, n, 'contrast')}" for n in cols) + " |")
+    lines += ["",
               "| material | found (NCC, turn) | blur (texels) | colour model (held-out RMSE; paper's ratio) | "
               "descriptor calibration | auto: chosen (held-out log RMSE; paper's defaults) | auto blend: chosen |",
               "|---|---|---|---|---|---|---|"]
@@ -117,6 +154,7 @@ def main():
     ap.add_argument("--materials", default=",".join(MATERIALS))
     ap.add_argument("--blend", type=int, default=4)
     ap.add_argument("--texels", type=int, default=1024)
+    ap.add_argument("--render", type=int, default=256, help="cylinder renderings of N x N px (0: none)")
     ap.add_argument("--table", default=str(ROOT / "docs" / "beyond_table.md"))
     args = ap.parse_args()
     base = Path(args.dir)
@@ -126,14 +164,16 @@ def main():
         t0 = time.perf_counter()
         make_data(base / m, m)
         t_data = time.perf_counter() - t0
-        results[m] = run(base / m, args.blend, args.texels)
+        results[m] = run(base / m, args.blend, args.texels, args.render)
         results[m]["data_s"] = t_data
         base.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(results, indent=1))
         r = results[m]
         print(f"{m}: " + "; ".join(f"{n} {r['ratio_to_oracle'][n]:.2f} / log {r['log_ratio_to_oracle'][n]:.2f} "
-                                   f"({r['time_s'][n]:.1f} s)" for n in r["time_s"])
-              + f"  [data {t_data:.0f} s, evaluation {r['evaluate_s']:.0f} s]", flush=True)
+                                   f"/ contrast {r['methods'][n]['contrast']:.2f} ({r['time_s'][n]:.1f} s)"
+                                   for n in r["time_s"])
+              + f"  [data {t_data:.0f} s, evaluation {r['evaluate_s']:.0f} s, renderings {r.get('render_s', 0):.0f} s]",
+              flush=True)
     results = {m: results[m] for m in MATERIALS if m in results}
     text = table(results, args.blend)
     Path(args.table).write_text(text)

@@ -17,6 +17,19 @@ sample's eigen-space without decoding a single sample ABRDF: with ``x_c(s) = U_c
 quadratic form in ``SxV(s)`` with the Gram matrices ``U_c^T W U_c'`` (W: the cosine weights when the
 file stores the cosine) and ``p_c(t) = U_c^T W (M^T (t - m))_c``. For logarithmic models the search
 uses the factor space (nearest ``SxV`` to the projection of the true values), which the record says.
+
+**Contrast** (beside every error: a method that averages sample texels lowers the error and flattens
+the texture, which the error rewards): on the central ``contrast_window`` x ``contrast_window``
+target texels (default 32, so 1024 texels, the oracle's cost of the default error subset), the top
+view (the sampled view nearest the normal) under :func:`contrast_pairs`' lights (the sampled light
+nearest theta = 37.5 deg at azimuths 0, 90, 180, 270 deg, and the one nearest the normal; fewer
+where two coincide) is decoded for every method, the oracle and the truth; each image's linear
+luminance is high-passed (minus a Gaussian of ``highpass_sigma`` = 2 texels, edges reflected) and
+its standard deviation taken. ``contrast`` = the method's std / the truth's, per light, then the
+mean over the lights (each light counts the same; a sum of squares would let the bright light near
+the normal, with its highlight, decide alone). 1 is the truth's contrast; below 1, flatter.
+:func:`rendering_metrics` does the same on the cylinder renderings (inside the fully covered lit
+cylinder), next to PSNR, SSIM and MS-SSIM.
 """
 
 from __future__ import annotations
@@ -25,9 +38,16 @@ import numpy as np
 
 from . import colour
 from .errors import BTFValueError
-from .metrics import LOG_EPS, log_error
+from .metrics import LOG_EPS, highpass_std, log_error, luminance, ms_ssim
 
 SPECULAR_DEG = 15.0
+#: side of the central window of target texels whose top view gives the contrast (texels)
+CONTRAST_WINDOW = 32
+#: sigma of the Gaussian subtracted before the contrast's standard deviation (texels)
+HIGHPASS_SIGMA = 2.0
+#: polar angle (deg) and azimuths (deg) of the contrast's oblique lights; a light near the normal too
+CONTRAST_THETA_DEG = 37.5
+CONTRAST_AZIMUTHS_DEG = (0.0, 90.0, 180.0, 270.0)
 AFFINE_MODELS = (colour.RGB, colour.YUV, colour.PCA, colour.YCOCG)
 
 
@@ -45,6 +65,38 @@ def specular_mask(btf, specular_deg: float = SPECULAR_DEG) -> np.ndarray:
     mirror = L * np.array([-1.0, -1.0, 1.0])
     cos = np.clip(V @ mirror.T, -1, 1)  # (nv, nl)
     return (np.degrees(np.arccos(cos)) < specular_deg).reshape(-1)
+
+
+def contrast_pairs(btf, theta_deg: float = CONTRAST_THETA_DEG,
+                   azimuths_deg=CONTRAST_AZIMUTHS_DEG) -> tuple[np.ndarray, int]:
+    """The (light, view) pairs of the top-view contrast: the sampled lights (n,) nearest to
+    ``(theta_deg, azimuth)`` for each azimuth and then to the normal, duplicates dropped (first kept),
+    and the sampled view nearest the normal. Directions in the BTF frame, degrees."""
+    from .sampling import spherical_to_cartesian
+    t = np.radians(np.r_[np.full(len(azimuths_deg), float(theta_deg)), 0.0])
+    p = np.radians(np.r_[np.asarray(azimuths_deg, np.float64), 0.0])
+    near = btf.lights.nearest(spherical_to_cartesian(t, p))
+    lights = np.array([li for i, li in enumerate(near) if li not in near[:i]], np.int64)
+    return lights, int(btf.views.nearest(np.array([0.0, 0.0, 1.0])))
+
+
+def central_window(width: int, height: int, size: int) -> tuple[int, int, int]:
+    """(x0, y0, n): the central n x n texels of a W x H target, n = min(size, W, H)."""
+    n = int(min(size, width, height))
+    return (width - n) // 2, (height - n) // 2, n
+
+
+def decode_pairs(btf, sample_texels, rows) -> np.ndarray:
+    """Decoded linear values (n, len(rows), C) of the SxV rows ``sample_texels`` (n,) of ``btf`` (no
+    index map), at its (light, view) rows ``rows`` only (``view * n_lights + light``)."""
+    t = np.asarray(sample_texels, np.int64)
+    r = np.asarray(rows, np.int64)
+    raw = np.empty((t.size, r.size, btf.n_channels), np.float64)
+    for fi, chans in btf._distinct_factors():
+        sxv = np.asarray(btf.factors[fi].SxV[t], np.float32)
+        for c in chans:
+            raw[:, :, c] = sxv @ btf.channel_U(c)[r].T
+    return btf._finish(raw, (r % btf.n_lights)[None, :])
 
 
 def decode_rows(btf, sample_texels) -> np.ndarray:
@@ -141,8 +193,9 @@ class _Acc:
 
 
 def evaluate(sample, methods: dict, truth, u_mm, v_mm, *, n_texels: int | None = 1024, seed: int = 0,
-             specular_deg: float = SPECULAR_DEG, chunk: int = 32, progress=None) -> dict:
-    """ABRDF errors of several methods against the truth, with the oracle.
+             specular_deg: float = SPECULAR_DEG, chunk: int = 32, contrast_window: int | None = CONTRAST_WINDOW,
+             highpass_sigma: float = HIGHPASS_SIGMA, progress=None) -> dict:
+    """ABRDF errors and top-view contrast of several methods against the truth, with the oracle.
 
     Parameters
     ----------
@@ -153,11 +206,20 @@ def evaluate(sample, methods: dict, truth, u_mm, v_mm, *, n_texels: int | None =
         ``values_mm(u, v, lights, views) -> (m, n_views, n_lights, 3)``.
     u_mm, v_mm : (H, W) material positions of the target texels (``Truth.target_positions_mm``).
     n_texels, seed : the seeded subset of target texels (None: all).
+    contrast_window : side (texels) of the central window of the contrast; None or 0: no contrast.
+    highpass_sigma : the contrast's Gaussian (texels).
 
     Returns ``{"methods": {name: metrics, ...}, "oracle": metrics, "ratio_to_oracle": {name: rmse ratio},
-    "oracle_space": ..., "texels": n, "pairs": n_rows, ...}``; metrics as in the module docstring.
+    "oracle_space": ..., "texels": n, "pairs": n_rows, "contrast": {...}, ...}``; metrics as in the
+    module docstring, each with ``contrast`` (the ratio to the truth's) unless ``contrast_window`` is
+    0; ``contrast`` holds the window, the (light, view) pairs, sigma, the truth's stds and each
+    method's and the oracle's per-light ratios.
     """
     H, W = np.shape(u_mm)
+    if contrast_window is not None and contrast_window < 0:
+        raise BTFValueError(f"contrast window of {contrast_window} texels; expected 0 (none) or a positive size")
+    if not highpass_sigma > 0:
+        raise BTFValueError(f"high-pass sigma {highpass_sigma} texels; expected a positive value")
     tex = subset_texels(W, H, n_texels, seed)
     spec = specular_mask(sample, specular_deg)
     oracle = Oracle(sample)
@@ -173,6 +235,8 @@ def evaluate(sample, methods: dict, truth, u_mm, v_mm, *, n_texels: int | None =
     accs = {name: _Acc(spec) for name in methods}
     acc_oracle = _Acc(spec)
     oracle_idx = np.empty(tex.size, np.int64)
+    x0, y0, nw = central_window(W, H, contrast_window or 0)
+    total = tex.size + nw * nw
     for s in range(0, tex.size, chunk):
         sl = slice(s, s + chunk)
         tv = truth.values_mm(uu[sl], vv[sl], L, V).reshape(-1, sample.n_rows, 3)
@@ -186,15 +250,70 @@ def evaluate(sample, methods: dict, truth, u_mm, v_mm, *, n_texels: int | None =
                 dec = decode_rows(m, m.sample_texel(tex[sl]))
             accs[name].add(dec, tv)
         if progress is not None:
-            progress(min(s + chunk, tex.size), tex.size)
+            progress(min(s + chunk, tex.size), total)
     res_o = acc_oracle.result()
     out = {name: a.result() for name, a in accs.items()}
-    return {"methods": out, "oracle": res_o,
+    contrast = None
+    if nw:
+        contrast = _top_view_contrast(sample, methods, truth, u_mm, v_mm, oracle, (x0, y0, nw), highpass_sigma,
+                                      chunk, None if progress is None else (lambda d, t: progress(tex.size + d, total)))
+        for name, m in out.items():
+            m["contrast"] = contrast["per_method"][name]["contrast"]
+        res_o["contrast"] = contrast["oracle"]["contrast"]
+    return {"methods": out, "oracle": res_o, "contrast": contrast,
             "ratio_to_oracle": {n: _ratio(r["rmse"], res_o["rmse"]) for n, r in out.items()},
             "log_ratio_to_oracle": {n: _ratio(r["log_rmse"], res_o["log_rmse"]) for n, r in out.items()},
             "oracle_space": oracle.space, "texels": int(tex.size), "pairs": int(sample.n_rows), "seed": seed,
             "specular_deg": specular_deg, "specular_pairs": int(spec.sum()), "log_eps": LOG_EPS,
             "oracle_index": oracle_idx, "texel_subset": tex}
+
+
+def _top_view_contrast(sample, methods, truth, u_mm, v_mm, oracle, window, sigma, chunk, progress) -> dict:
+    """The contrast record of :func:`evaluate` (see the module docstring) on ``window`` (x0, y0, n)."""
+    H, W = np.shape(u_mm)
+    x0, y0, n = window
+    yy, xx = np.mgrid[y0:y0 + n, x0:x0 + n]
+    win = (yy * W + xx).reshape(-1)
+    lights, view = contrast_pairs(sample)
+    rows = sample.row(lights, np.full(lights.size, view))
+    L, V = sample.lights.vectors, sample.views.vectors
+    uu, vv = np.asarray(u_mm).reshape(-1)[win], np.asarray(v_mm).reshape(-1)[win]
+    tvals = np.empty((win.size, rows.size, 3))
+    o_idx = np.empty(win.size, np.int64)
+    for s in range(0, win.size, chunk):
+        sl = slice(s, s + chunk)
+        # the oracle needs each window texel's whole true ABRDF; the contrast only the pairs' rows
+        tv = truth.values_mm(uu[sl], vv[sl], L, V).reshape(-1, sample.n_rows, 3)
+        o_idx[sl] = oracle.nearest(tv)
+        tvals[sl] = tv[:, rows]
+        if progress is not None:
+            progress(min(s + chunk, win.size), win.size)
+
+    def images(vals):  # (n*n, pairs, 3) -> (pairs, n, n, 3)
+        return np.moveaxis(vals.reshape(n, n, rows.size, 3), 2, 0)
+
+    st = highpass_std(luminance(images(tvals)), sigma)  # (pairs,)
+
+    def record(vals):
+        sd = highpass_std(luminance(images(vals)), sigma)
+        per = [_ratio(float(a), float(b)) for a, b in zip(sd, st)]
+        return {"contrast": float(np.mean(per)), "per_light": per, "highpass_std": [float(x) for x in sd]}
+
+    per_method = {}
+    for name, m in methods.items():
+        if isinstance(m, np.ndarray):
+            per_method[name] = record(decode_pairs(sample, m[win], rows))
+        else:
+            per_method[name] = record(decode_pairs(m, m.sample_texel(win), rows))
+    th, ph = np.degrees(sample.lights.theta), np.degrees(sample.lights.phi)
+    return {"window": {"x0": x0, "y0": y0, "size": n}, "highpass_sigma_texels": float(sigma),
+            "view": {"index": view, "theta_deg": float(np.degrees(sample.views.theta[view])),
+                     "phi_deg": float(np.degrees(sample.views.phi[view]))},
+            "lights": [{"index": int(i), "theta_deg": round(float(th[i]), 4), "phi_deg": round(float(ph[i]), 4)}
+                       for i in lights],
+            "truth_highpass_std": [float(x) for x in st], "luminance": "Rec. 709, linear",
+            "ratio": "per light the method's std / the truth's, then the mean over the lights",
+            "oracle": record(decode_pairs(sample, o_idx, rows)), "per_method": per_method}
 
 
 class BTFTruth:
@@ -217,27 +336,62 @@ class BTFTruth:
         return dec.reshape(-1, b.n_views, b.n_lights, b.n_channels)
 
 
-def image_metrics(image, reference, exposure: float = 1.0) -> dict:
-    """PSNR (dB) and SSIM (scikit-image) of a rendering against the reference rendering, both (H, W, 3)
-    linear, compared as the previews show them: scaled by ``exposure``, clipped to [0, 1], sRGB-encoded."""
+def image_metrics(image, reference, exposure: float = 1.0, *, mask=None,
+                  highpass_sigma: float = HIGHPASS_SIGMA) -> dict:
+    """Metrics of a rendering against the reference rendering, both (H, W, 3) linear.
+
+    ``psnr_db``, ``ssim`` (scikit-image) and ``ms_ssim`` (:func:`~btf_core.metrics.ms_ssim`, which
+    penalises blur and lost contrast) compare them as the previews show them: scaled by ``exposure``,
+    clipped to [0, 1], sRGB-encoded. ``contrast``: the high-passed (``highpass_sigma`` px) linear
+    luminance's std of ``image`` / the reference's, within ``mask`` (H, W) bool (default: all).
+    """
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
     a = colour.linear_to_srgb(np.clip(np.asarray(image, np.float64) * exposure, 0, 1))
     b = colour.linear_to_srgb(np.clip(np.asarray(reference, np.float64) * exposure, 0, 1))
+    s_img = float(highpass_std(luminance(image), highpass_sigma, mask))
+    s_ref = float(highpass_std(luminance(reference), highpass_sigma, mask))
     return {"psnr_db": float(peak_signal_noise_ratio(b, a, data_range=1.0)),
-            "ssim": float(structural_similarity(b, a, data_range=1.0, channel_axis=2))}
+            "ssim": float(structural_similarity(b, a, data_range=1.0, channel_axis=2)),
+            "ms_ssim": ms_ssim(a, b, data_range=1.0), "contrast": _ratio(s_img, s_ref),
+            "highpass_std": s_img, "reference_highpass_std": s_ref}
 
 
-def rendering_metrics(btfs: dict, truth, u_mm, v_mm, pitch_mm: float, *, size=(256, 256)) -> dict:
-    """PSNR and SSIM of the reference renderer's cylinder images of each BTF in ``btfs`` (name ->
-    target-size CompressedBTF) against the same scene rendered from the truth, at the exposure of
-    the truth's preview."""
+def cylinder_px_per_texel(scene, pitch_mm: float) -> float:
+    """Pixels per texel at the front of the cylinder (the point nearest the camera), along its axis."""
+    cam = np.asarray(scene.camera_position_mm, np.float64)
+    d = float(np.hypot(cam[0], cam[1])) - scene.radius_mm  # the camera looks horizontally at the axis
+    px_mm = 2 * d * np.tan(np.radians(scene.fov_deg) / 2) / scene.height_px
+    return float(pitch_mm) * scene.texture_scale / px_mm
+
+
+def contrast_mask(scene, reference) -> np.ndarray:
+    """(H, W) bool: the pixels the cylinder covers fully and the light reaches in ``reference``
+    (the background and the self-shadowed side would only add the same flat pixels to both)."""
+    from .render import coverage
+    return (coverage(scene) >= 1.0) & (luminance(reference) > 0)
+
+
+def rendering_metrics(btfs: dict, truth, u_mm, v_mm, pitch_mm: float, *, size=(256, 256),
+                      highpass_sigma: float = HIGHPASS_SIGMA, settings: dict | None = None) -> dict:
+    """:func:`image_metrics` of the reference renderer's cylinder images of each BTF in ``btfs``
+    (name -> target-size CompressedBTF) against the same scene rendered from the truth, at the
+    exposure of the truth's preview; the contrast within :func:`contrast_mask`, its Gaussian
+    ``highpass_sigma`` texels converted to pixels at the cylinder's front (at least 1 px).
+    ``settings``, a dict, receives the exposure, sigma in pixels and the mask's size."""
     from .render import Scene, grid_texel_to_mm, preview_exposure, render_btf, render_truth
     H, W = np.shape(u_mm)
     scene = Scene.default_for(W * pitch_mm, H * pitch_mm, size=tuple(size))
     ref = render_truth(truth, scene, texel_to_mm=grid_texel_to_mm(u_mm, v_mm), width_texels=W, height_texels=H,
                        pitch_mm=pitch_mm)
     exposure = preview_exposure(ref, scene)
-    return {name: image_metrics(render_btf(b, scene), ref, exposure) for name, b in btfs.items()}
+    mask = contrast_mask(scene, ref)
+    sigma_px = max(1.0, highpass_sigma * cylinder_px_per_texel(scene, pitch_mm))
+    if settings is not None:
+        settings.update(exposure=exposure, highpass_sigma_texels=float(highpass_sigma), highpass_sigma_px=sigma_px,
+                        contrast_pixels=int(mask.sum()), size=[scene.width_px, scene.height_px],
+                        contrast_mask="fully covered, lit cylinder pixels")
+    return {name: image_metrics(render_btf(b, scene), ref, exposure, mask=mask, highpass_sigma=sigma_px)
+            for name, b in btfs.items()}
 
 
 def baseline_maps(sample, width: int, height: int, seed: int = 0) -> dict:

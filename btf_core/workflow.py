@@ -408,14 +408,18 @@ def _params_of(btf_path) -> dict:
 
 
 def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: int = 0,
-             paper_baselines: bool = True, render_size=None, progress=None) -> StepResult:
+             paper_baselines: bool = True, render_size=None, contrast_window: int = 32,
+             progress=None) -> StepResult:
     """``btf evaluate`` on files: the ABRDF error of an extrapolated BTF against the ground truth of
     ``btf synth`` data, next to the oracle and the baselines (the sample tiled, a random texel, and
     with ``paper_baselines`` the paper's method with colour only and surface only).
 
     scans : the scan set ``file`` was extrapolated from (default: the folder its record names).
     sample : the sample BTF (default: the truth folder's).
-    render_size : (W, H) to also render the cylinder scene of every method and compare with the truth's.
+    render_size : (W, H) to also render the cylinder scene of every method and compare with the truth's
+        (PSNR, SSIM, MS-SSIM, contrast; ``report["rendering_settings"]`` says how).
+    contrast_window : side (texels) of the central window whose top views give every method's
+        contrast (high-passed luminance std / the truth's); 0: none.
     Returns ``data["report"]``, the figures of :func:`btf_core.evaluate.evaluate`.
     """
     import numpy as np
@@ -461,21 +465,26 @@ def evaluate(file, truth, *, scans=None, sample=None, texels: int = 1024, seed: 
                     if tiling is not None:
                         im = im[y0:y1, x0:x1]
                     methods[name] = np.ascontiguousarray(im).reshape(-1)
-    r = measure(sample_btf, methods, t, u, v, n_texels=texels, seed=seed, progress=progress)
+    r = measure(sample_btf, methods, t, u, v, n_texels=texels, seed=seed, contrast_window=contrast_window,
+                progress=progress)
     if render_size:
         from .evaluate import rendering_metrics
         rb = {n: (m if not isinstance(m, np.ndarray) else sample_btf.with_index_map(m, full.width, full.height))
               for n, m in methods.items()}
-        r["rendering"] = rendering_metrics(rb, t, u, v, full.pitch_mm or sample_btf.pitch_mm, size=render_size)
+        r["rendering_settings"] = {}
+        r["rendering"] = rendering_metrics(rb, t, u, v, full.pitch_mm or sample_btf.pitch_mm, size=render_size,
+                                           settings=r["rendering_settings"])
     m = r["methods"]["extrapolated"]
     lines = [f"{r['texels']} texels x {r['pairs']} light-view pairs: log RMSE {m['log_rmse']:.3f} "
-             f"({r['log_ratio_to_oracle']['extrapolated']:.2f} x the oracle's)"]
+             f"({r['log_ratio_to_oracle']['extrapolated']:.2f} x the oracle's)"
+             + (f", contrast {m['contrast']:.2f} of the truth's" if "contrast" in m else "")]
     if tiling is not None:
         r["tiling_interior"] = {"x0": x0, "y0": y0, "x1": x1, "y1": y1}
         lines.append(f"a tile: the interior x {x0}-{x1}, y {y0}-{y1} was compared (the joined bands hold "
                      "texels from the opposite edges)")
     return StepResult(figures={"rmse": m["rmse"], "log_rmse": m["log_rmse"],
-                               "log_ratio_to_oracle": r["log_ratio_to_oracle"]["extrapolated"]},
+                               "log_ratio_to_oracle": r["log_ratio_to_oracle"]["extrapolated"],
+                               "contrast": m.get("contrast")},
                       lines=lines, seconds=time.perf_counter() - t0, data={"report": r})
 
 

@@ -1,6 +1,6 @@
 """Figures of the paper study: cylinder renderings per parameter set next to the reference (one grid
-per material, like the paper's figures 3-7), PSNR / SSIM of each rendering against the reference,
-and the error against w_c as an SVG plot."""
+per material, like the paper's figures 3-7), PSNR / SSIM / MS-SSIM / contrast of each rendering
+against the reference (``btf evaluate --render``'s metrics), and the error against w_c as an SVG plot."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from btf_core import colour
-from btf_core.evaluate import image_metrics
+from btf_core.evaluate import HIGHPASS_SIGMA, contrast_mask, cylinder_px_per_texel, image_metrics
 from btf_core.files import read
 from btf_core.imageio import write_image
 from btf_core.prepare.pipeline import read_scanset
@@ -88,7 +88,11 @@ def make_figures(base: Path, materials, sets, wc_sweep) -> None:
         for label, _ in sets:
             panels.append((label, render_btf(sample.with_index_map(maps[label.replace(" ", "_")].reshape(-1), W, H),
                                              scene)))
-        metrics = {label: image_metrics(img, ref, scale) for label, img in panels[1:]}
+        # the contrast as btf evaluate --render measures it: lit cylinder pixels, 2 texels' Gaussian
+        mask = contrast_mask(scene, ref)
+        sigma_px = max(1.0, HIGHPASS_SIGMA * cylinder_px_per_texel(scene, ss.pitch_mm))
+        metrics = {label: image_metrics(img, ref, scale, mask=mask, highpass_sigma=sigma_px)
+                   for label, img in panels[1:]}
         results[mat]["image_metrics"] = metrics
         cov = coverage(scene)[RENDER_PX // 2] >= 1.0
         c0, c1 = int(np.argmax(cov)), int(RENDER_PX - np.argmax(cov[::-1]))
@@ -104,11 +108,15 @@ def make_figures(base: Path, materials, sets, wc_sweep) -> None:
         print(f"{mat}: {base / f'grid_{mat}.png'}", flush=True)
     results_path.write_text(json.dumps(results, indent=1))
     plot_wc(base, results, materials, wc_sweep)
-    lines = ["| material | " + " | ".join(f"{label} PSNR / SSIM" for label in ["sample tiled"] + [s for s, _ in sets]) + " |",
+    labels = ["sample tiled"] + [s for s, _ in sets]
+    lines = ["| material | " + " | ".join(f"{label} PSNR / SSIM / MS-SSIM / contrast" for label in labels) + " |",
              "|" + "---|" * (len(sets) + 2)]
     for mat in materials:
         im = results[mat]["image_metrics"]
-        lines.append(f"| {mat} | " + " | ".join(f"{im[k]['psnr_db']:.1f} / {im[k]['ssim']:.2f}"
-                                               for k in ["sample tiled"] + [s for s, _ in sets]) + " |")
+        lines.append(f"| {mat} | " + " | ".join(f"{im[k]['psnr_db']:.1f} / {im[k]['ssim']:.2f} / "
+                                               f"{im[k]['ms_ssim']:.3f} / {im[k]['contrast']:.2f}" for k in labels)
+                     + " |")
+    lines += ["", "MS-SSIM: Wang, Simoncelli & Bovik 2003 (penalises blur and lost contrast); contrast: the "
+              "high-passed linear luminance std / the reference's over the lit cylinder (1: the truth's)."]
     (base / "image_metrics.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -8,8 +8,11 @@ paper's six parameter sets (R, w_s, w_c) = (0, 0, 1), (0, 1, 0), (0, 1, 1), (0, 
 Stages (each cached under --dir; rerun to refresh):
   data     btf synth + btf prepare per material (minutes; not timed)
   run      extrapolate every parameter set, evaluate against the truth -> results.json, table.md
+           (error ratios to the oracle and, beside them, every method's contrast: the top view's
+           high-passed luminance std / the truth's, btf evaluate's definition)
   figures  cylinder renderings (btf_core.render) per parameter set next to the reference, one grid
-           PNG per material laid out like the paper's figures 3-7, and error against w_c (SVG)
+           PNG per material laid out like the paper's figures 3-7, their PSNR / SSIM / MS-SSIM /
+           contrast against the reference (image_metrics.md), and error against w_c (SVG)
 
 Usage: python bench/paper_study/study.py [--stages data,run,figures] [--dir build/paper_study]
        [--materials leather,wallpaper,wood,cloth,fibre] [--texels 1024]
@@ -116,6 +119,14 @@ def table(results: dict) -> str:
     lines.append("|" + "---|" * (len(labels) + 1))
     for mat, r in results.items():
         lines.append(f"| {mat} | " + " | ".join(f"{r['log_ratio_to_oracle'][label]:.2f}" for label in labels) + " |")
+    lines.append("")
+    lines.append("| material | contrast (top view / truth's): oracle | " + " | ".join(labels) + " |")
+    lines.append("|" + "---|" * (len(labels) + 2))
+    for mat, r in results.items():
+        if "contrast" not in r.get("oracle", {}):  # results from before the contrast existed
+            continue
+        lines.append(f"| {mat} | {r['oracle']['contrast']:.2f} | "
+                     + " | ".join(f"{r['methods'][label]['contrast']:.2f}" for label in labels) + " |")
     lines.append("")
     lines.append("| material | time per parameter set (s): " + " | ".join(label for label, _ in SETS) + " |")
     lines.append("|" + "---|" * (len(SETS) + 1))
