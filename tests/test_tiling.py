@@ -64,7 +64,7 @@ def test_periodic_cut_closes_on_itself_and_is_the_cheapest_that_does(moves):
     for _ in range(10):
         cost = rng.random((6, 5))
         up, down = (rng.random((5, 5)), rng.random((5, 5))) if moves else (np.zeros((5, 5)),) * 2
-        path = tl._periodic_cut(cost, 1, 5, up, down)
+        path = tl._cut(cost, 1, 5, up, down, closed=True)
         assert abs(path[0] - path[-1]) <= 1 and np.all(np.abs(np.diff(path)) <= 1)
         assert path_cost(cost, path, up, down) == pytest.approx(brute_cut(cost, 1, 5, up, down, closed=True)[0])
 

@@ -91,36 +91,12 @@ def texel_features(factors, texels) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
-def _cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None) -> np.ndarray:
+def _cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None, *, closed: bool = False) -> np.ndarray:
     """Minimum-cost path down ``cost`` (n, m): one column in [lo, hi) per row, moving at most one
     column between rows. ``up`` (n - 1, m): the extra cost of moving from column j in row i to j + 1
-    in row i + 1 (at [i, j]); ``down`` likewise from j to j - 1 (at [i, j]). Returns (n,) int."""
-    n, m = cost.shape
-    big = np.inf
-    c = np.full((n, m), big)
-    c[:, lo:hi] = cost[:, lo:hi]
-    up = np.zeros((max(n - 1, 0), m)) if up is None else up
-    down = np.zeros((max(n - 1, 0), m)) if down is None else down
-    acc = c[0].copy()
-    back = np.zeros((n, m), np.int8)
-    for i in range(1, n):
-        from_left = np.concatenate(([big], acc[:-1] + up[i - 1, :-1]))  # j - 1 -> j
-        from_right = np.concatenate((acc[1:] + down[i - 1, 1:], [big]))  # j + 1 -> j
-        stack = np.stack([from_left, acc, from_right])
-        k = np.argmin(stack, axis=0)
-        back[i] = k - 1
-        acc = c[i] + stack[k, np.arange(m)]
-    path = np.empty(n, np.int64)
-    path[-1] = int(np.argmin(acc))
-    for i in range(n - 1, 0, -1):
-        path[i - 1] = path[i] + back[i, path[i]]
-    return path
-
-
-def _periodic_cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None) -> np.ndarray:
-    """As :func:`_cut`, but the last row's column is within one of the first's: the path closes on
-    itself, so a cut across a periodic image is periodic too. One pass per starting column, all at
-    once: (m starts) x (m columns) accumulators. (The closing move itself is not charged.)"""
+    in row i + 1 (at [i, j]); ``down`` likewise from j to j - 1. ``closed``: the last row's column is
+    within one of the first's, so a cut across a periodic image is periodic too (the closing move is
+    not charged); then one pass per starting column, all at once. Returns (n,) int."""
     n, m = cost.shape
     big = np.inf
     c = np.full((n, m), big)
@@ -128,21 +104,27 @@ def _periodic_cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None) -> np.
     up = np.zeros((max(n - 1, 0), m)) if up is None else up
     down = np.zeros((max(n - 1, 0), m)) if down is None else down
     starts = np.arange(m)
-    acc = np.full((m, m), big)
-    acc[starts, starts] = c[0]
-    back = np.zeros((n, m, m), np.int8)
+    if closed:  # one accumulator row per starting column
+        acc = np.full((m, m), big)
+        acc[starts, starts] = c[0]
+    else:
+        acc = c[:1].copy()
+    back = np.zeros((n, *acc.shape), np.int8)
     for i in range(1, n):
-        from_left = np.concatenate((np.full((m, 1), big), acc[:, :-1] + up[i - 1, :-1]), axis=1)
-        from_right = np.concatenate((acc[:, 1:] + down[i - 1, 1:], np.full((m, 1), big)), axis=1)
+        pad = np.full((acc.shape[0], 1), big)
+        from_left = np.concatenate((pad, acc[:, :-1] + up[i - 1, :-1]), axis=1)  # j - 1 -> j
+        from_right = np.concatenate((acc[:, 1:] + down[i - 1, 1:], pad), axis=1)  # j + 1 -> j
         stack = np.stack([from_left, acc, from_right])
         k = np.argmin(stack, axis=0)
         back[i] = k - 1
         acc = c[i][None, :] + np.take_along_axis(stack, k[None], 0)[0]
-    close = np.abs(starts[:, None] - starts[None, :]) <= 1  # end within one column of the start
-    total = np.where(close, acc, big)
-    s, e = np.unravel_index(int(np.argmin(total)), total.shape)
-    if not np.isfinite(total[s, e]):
-        return _cut(cost, lo, hi, up, down)
+    if closed:
+        total = np.where(np.abs(starts[:, None] - starts[None, :]) <= 1, acc, big)
+        s, e = np.unravel_index(int(np.argmin(total)), total.shape)
+        if not np.isfinite(total[s, e]):
+            return _cut(cost, lo, hi, up, down)
+    else:
+        s, e = 0, int(np.argmin(acc[0]))
     path = np.empty(n, np.int64)
     path[-1] = e
     for i in range(n - 1, 0, -1):
@@ -202,7 +184,7 @@ def tile_plan(features, overlap: int, *, width: int | None = None, height: int |
     comp = rows * W + col_src  # (H, Wt): flat index into E of the column-joined image
     # rows: the last m rows of the column-joined image over its first m, with a periodic cut
     cost_r, up, down = _cost(np.swapaxes(feat(comp[:m]), 0, 1), np.swapaxes(feat(comp[Ht:]), 0, 1))  # (Wt, m)
-    row_cut = _periodic_cut(cost_r, 1, m, up, down)
+    row_cut = _cut(cost_r, 1, m, up, down, closed=True)
     y = np.arange(Ht)
     row_src = np.where(y[:, None] < row_cut[None, :], Ht + y[:, None], y[:, None])  # (Ht, Wt)
     source = np.take_along_axis(comp, row_src, axis=0)
