@@ -151,13 +151,8 @@ def load_textureset(textureset, *, size_mm=None) -> dict:
         raise E.BTFFormatError(f"normal convention {convention!r}; expected 'OpenGL' (+Y up) or 'DirectX' (-Y)",
                                path, "normal_convention")
     displacement = ts_core.height_encoding_of(doc, path)
-    size = size_mm or doc.get("size_mm")
-    try:
-        size = tuple(float(x) for x in size)
-        ok = len(size) == 2 and all(math.isfinite(x) and x > 0 for x in size)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
+    size = _pair_or_none(size_mm or doc.get("size_mm"))
+    if size is None:
         raise E.BTFFormatError(f"size_mm {doc.get('size_mm')!r}; expected two positive sizes in mm", path, "size_mm")
     spaces = doc.get("colour_space") or {}
     files, maps, data, packed = {}, {}, {}, {}
@@ -541,14 +536,19 @@ def mapping_scale(size_mm, uv_span_m=(1.0, 1.0)) -> tuple:
     return (uv_span_m[0] * 1000.0 / size_mm[0], uv_span_m[1] * 1000.0 / size_mm[1], 1.0)
 
 
-def _positive_pair(value, what: str, unit: str) -> tuple:
-    """``value`` as two finite positive floats, else a BTFValueError naming ``what`` (bpy-free)."""
+def _pair_or_none(value) -> tuple | None:
+    """``value`` as two finite positive floats, or None (bpy-free)."""
     try:
         pair = tuple(float(x) for x in value)
-        ok = len(pair) == 2 and all(math.isfinite(x) and x > 0 for x in pair)
     except (TypeError, ValueError):
-        ok = False
-    if not ok:
+        return None
+    return pair if len(pair) == 2 and all(math.isfinite(x) and x > 0 for x in pair) else None
+
+
+def _positive_pair(value, what: str, unit: str) -> tuple:
+    """``value`` as two finite positive floats, else a BTFValueError naming ``what`` (bpy-free)."""
+    pair = _pair_or_none(value)
+    if pair is None:
         raise _errors().BTFValueError(f"{what} {value!r}; expected two positive numbers in {unit}")
     return pair
 
