@@ -84,7 +84,7 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
         feat = (lambda idx, res=plain: tl.texel_features(
             res.btf.factors, (np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)]
                               if res.btf.index_map is not None else idx.reshape(-1))).reshape(*idx.shape, -1))
-        plan = tl.tile_plan(feat, rec["overlap_texels"], width=W, height=H, seed=0)
+        plan = tl.tile_plan(feat, tl.requested_overlap(rec), width=W, height=H, seed=0)
         inner = {"tile": tile.btf.crop(x0, y0, x1 - x0, y1 - y0), "plain": plain.btf.crop(x0, y0, x1 - x0, y1 - y0)}
         ev = evaluate(btf, inner, truth, u[y0:y1, x0:x1], v[y0:y1, x0:x1], n_texels=texels)
         row = {"overlap_texels": rec["overlap_texels"], "size": rec["size_texels"],

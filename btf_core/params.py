@@ -247,7 +247,8 @@ class ExtrapolationParams:
     blend_bandwidth : the relative kernel width beta of :func:`.extrapolate.blend.blend_weights`.
     tileable : join the output's opposite edges (:mod:`.extrapolate.tiling`); the output is smaller by
         the overlap on each axis.
-    tile_overlap_mm : the overlap band's width in mm; None or 0: :func:`.extrapolate.tiling.default_overlap`.
+    tile_overlap_mm : the overlap band's width in mm; None or 0: searched per axis around
+        :func:`.extrapolate.tiling.default_overlap`.
     """
 
     ws: float = param(1.0, key="ws", label="w_s", minimum=0.0, soft_maximum=20.0,
@@ -283,7 +284,8 @@ class ExtrapolationParams:
     tile_overlap_mm: float | None = param(None, key="tile_overlap", label="Tile overlap", unit="mm", minimum=0.0,
                                           metavar="MM", ui_default=0.0,
                                           help="width of the band where --tileable joins the edges (default, or 0 "
-                                               "in the panel: an eighth of the shorter side)")
+                                               "in the panel: searched per axis from a sixteenth to a quarter of "
+                                               "the shorter side, for the cut that joins best)")
 
     def validate(self) -> None:
         for name in ("ws", "wc"):

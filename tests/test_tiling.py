@@ -69,23 +69,15 @@ def test_periodic_cut_closes_on_itself_and_is_the_cheapest_that_does(moves):
         assert path_cost(cost, path, up, down) == pytest.approx(brute_cut(cost, 1, 5, up, down, closed=True)[0])
 
 
-def test_cut_costs_are_the_steps_the_seam_adds():
-    """A tile whose strips are two different fields: the DP's total equals the squared steps across
-    every seam pair it creates in the column pass (measured on the joined image directly)."""
-    H, W, m = 30, 40, 6
-    f = smooth_field(H, W, seed=5)
-    step, up, down = tl._cost(f[:, :m], f[:, W - m:])
-    cut = tl._cut(step, 1, m, up, down)
-    x = np.arange(W - m)
-    src = np.where(x[None] < cut[:, None], W - m + x[None], x[None])
-    joined = f[np.arange(H)[:, None], src]
-    seams = 0.0
-    for y in range(H):
-        seams += np.sum((joined[y, cut[y]] - joined[y, cut[y] - 1]) ** 2)
-        if y + 1 < H and cut[y + 1] != cut[y]:
-            j = min(cut[y], cut[y + 1])
-            seams += np.sum((joined[y + 1, j] - joined[y, j]) ** 2)
-    assert path_cost(step, cut, up, down) == pytest.approx(seams)
+def test_the_cut_runs_where_the_strips_agree():
+    """Two strips that are the same texels on columns 3 and 4 only: the cut puts B's 3 beside A's 4,
+    where the seam changes nothing, in every row (Kwatra's cost: zero there, positive elsewhere)."""
+    rng = np.random.default_rng(5)
+    A, B = rng.standard_normal((30, 8, 3)), rng.standard_normal((30, 8, 3))
+    B[:, 3:5] = A[:, 3:5]
+    step, up, down = tl._cost(A, B)
+    assert np.all(step[:, 4] == 0) and np.all(np.delete(step[:, 1:], 3, axis=1) > 0)
+    assert np.all(tl._cut(step, 1, 8, up, down) == 4)
 
 
 def test_tile_keeps_the_interior_and_its_edges_continue_each_other():
@@ -163,7 +155,7 @@ def test_engine_tile(parts, blend):
     H, W = plain.index_map.shape
     m = 16  # 1.6 mm at 0.1 mm
     rec = tile.record["tiling"]
-    assert rec["overlap_texels"] == m and tile.index_map.shape == (H - m, W - m)
+    assert rec["overlap_texels"] == [m, m] and tile.index_map.shape == (H - m, W - m)
     assert tile.record["target"]["size_texels"] == [W - m, H - m] and rec["from_size_texels"] == [W, H]
     assert (tile.btf.width, tile.btf.height) == (W - m, H - m)
     assert np.array_equal(tile.index_map[m:, m:], plain.index_map[m:H - m, m:W - m])
@@ -192,11 +184,10 @@ def _source_of(tile, plain):
     """Where each tile texel sits in the plain extrapolation: its position where it is the same
     texel there (all of the interior), recovered by matching index and distance along the bands."""
     H, W = plain.index_map.shape
-    m = tile.record["tiling"]["overlap_texels"]
     Ht, Wt = tile.index_map.shape
     feat = lambda idx: tl.texel_features(plain.btf.factors, plain.btf.index_map.reshape(-1)[idx.reshape(-1)]  # noqa
                                          if plain.btf.index_map is not None else idx.reshape(-1)).reshape(*idx.shape, -1)
-    plan = tl.tile_plan(feat, m, width=W, height=H, seed=0)
+    plan = tl.tile_plan(feat, tl.requested_overlap(tile.record["tiling"]), width=W, height=H, seed=0)
     assert np.array_equal(plain.index_map.reshape(-1)[plan.source], tile.index_map)  # the engine used this plan
     return plan.source
 
@@ -208,7 +199,7 @@ def test_cli_and_evaluate(capture, tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     rec = json.loads(side_paths(out)["record"].read_text())
-    assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == 20
+    assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == [20, 20]
     full = read(out)
     assert [full.width, full.height] == rec["tiling"]["size_texels"]
     r = subprocess.run([sys.executable, "-m", "btf_core", "evaluate", str(out), "--truth", str(capture),
@@ -227,5 +218,26 @@ def test_auto_keeps_tileable(parts):
     btf, ss = parts
     res = auto_extrapolate(btf, ss, ExtrapolationParams(tileable=True, tile_overlap_mm=1.2))
     H, W = ss.shape
-    assert res.record["tiling"]["overlap_texels"] == 12 and res.index_map.shape == (H - 12, W - 12)
+    assert res.record["tiling"]["overlap_texels"] == [12, 12] and res.index_map.shape == (H - 12, W - 12)
     assert res.record["auto"]["params"]["tileable"] is True
+
+
+def test_a_searched_overlap_joins_a_periodic_texture_in_phase():
+    """A weave-like texture of period 10: the overlap searched makes the tile whole periods, so the
+    tile is the texture itself and a repeat continues it exactly; the overlap given (12) cannot."""
+    H, W = 64, 96
+    block = ndimage.gaussian_filter(np.random.default_rng(7).standard_normal((10, 10, 3)), (1.5, 1.5, 0),
+                                    mode="wrap")
+    f = np.tile(block, (7, 10, 1))[:H, :W]
+    plan = tl.tile_plan(f, (5, 20))
+    mx, my = plan.overlap
+    assert (W - mx) % 10 == 0 and (H - my) % 10 == 0 and mx <= 20 and my <= 20
+    Ht, Wt = plan.shape
+    tile = f.reshape(H * W, -1)[plan.source].reshape(Ht, Wt, -1)
+    assert np.array_equal(tile, f[:Ht, :Wt])  # in phase: a repeat of it continues the weave exactly
+    fixed = tl.tile_plan(f, 12)  # 84 x 52: no whole number of periods, so some seam must break the weave
+    h2, w2 = fixed.shape
+    assert not np.array_equal(f.reshape(H * W, -1)[fixed.source].reshape(h2, w2, -1), f[:h2, :w2])
+    rec = plan.to_json()
+    assert rec["overlap_texels"] == [mx, my] and tl.requested_overlap(rec) == (5, 20)
+    assert tl.requested_overlap(fixed.to_json()) == 12

@@ -209,7 +209,7 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
                                                               p.tile_overlap_mm, scans.pitch_mm, p.seed)
         H, W = index_map.shape
         timings["tiling_s"] = time.perf_counter() - t0
-        tick(0, f"tileable: {W} x {H} texels, edges joined through {tiling['overlap_texels']} texels")
+        tick(0, f"tileable: {W} x {H} texels, edges joined through {tiling['overlap_texels']} texels (x, y)")
 
     if K is None:
         out = btf.with_index_map(index_map.reshape(-1), W, H)
@@ -268,7 +268,11 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     the sample's rows through the index map, or the blended rows."""
     from . import tiling as tl
     H, W = index_map.shape
-    m = tl.default_overlap(W, H) if not overlap_mm else max(2, int(round(overlap_mm / pitch_mm)))
+    if overlap_mm:
+        m = max(2, int(round(overlap_mm / pitch_mm)))
+    else:  # searched: half to twice the default, so that a weave or a print can join in phase
+        d = tl.default_overlap(W, H)
+        m = (max(2, d // 2), max(2, min(2 * d, tl.MAX_SEARCHED_OVERLAP, (min(W, H) - 1) // 2)))
     if blended is None:
         feat = lambda idx: tl.texel_features(btf.factors, index_map.reshape(-1)[idx])  # noqa: E731
     else:
@@ -284,7 +288,7 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     if blended is not None:
         blended = [rows[src] for rows in blended]
     rec = plan.to_json()
-    rec["overlap_mm"] = float(m * pitch_mm)
+    rec["overlap_mm"] = [float(v * pitch_mm) for v in plan.overlap]
     rec["from_size_texels"] = [W, H]
     return index_map, distance, blended, rec
 

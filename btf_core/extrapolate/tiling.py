@@ -13,17 +13,20 @@ texel is the extrapolation's texel at the same position, bit for bit; inside the
 opposite edge, so a ground truth matches only the interior (:func:`interior`). Nothing is averaged: a
 cut chooses between two texels, so the material keeps its contrast.
 
-A cut's cost is every step it adds: between the texels it puts side by side and, where it moves by a
-column from one row to the next, between the texels it puts one above the other; a step is the
-squared ABRDF difference of two texels from their eigentexture rows (``|U (a - b)|^2`` through U's QR
-factor, exact whatever U's scaling), summed over the colour factors.
+A cut's cost is Kwatra et al.'s (2003): how much the texels on either side of the seam differ from
+those that would have been there, for the pairs it puts side by side and, where it moves a column
+from one row to the next, one above the other; two texels differ by their squared ABRDF difference,
+from their eigentexture rows (``|U (a - b)|^2`` through U's QR factor, exact whatever U's scaling),
+summed over the colour factors. Without an overlap given, each axis searches half to twice the
+default one and keeps the overlap whose cut costs least (the smallest within 5 %), so a weave or a
+print joins in phase.
 
 Example
 -------
 >>> import numpy as np
 >>> plan = tile_plan(np.zeros((6, 10, 1), np.float32), 3)
 >>> plan.shape, plan.overlap
-((3, 7), 3)
+((3, 7), (3, 3))
 """
 
 from __future__ import annotations
@@ -34,11 +37,14 @@ import numpy as np
 
 from ..errors import BTFValueError
 
-__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "interior", "wrap_ratio",
+__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "interior", "requested_overlap",
+           "wrap_ratio",
            "seam_ratio"]
 
 #: the overlap when none is given: an eighth of the shorter side, at least this many texels
 MIN_OVERLAP = 4
+#: the largest overlap searched when none is given: the bands' features are held in memory
+MAX_SEARCHED_OVERLAP = 256
 
 
 def default_overlap(width: int, height: int) -> int:
@@ -51,7 +57,7 @@ class TilePlan:
     """Where every texel of the tile comes from.
 
     source : (H', W') int, the flat (row-major) index into the ``W x H`` extrapolation of each tile texel.
-    overlap : m, texels; the tile is ``(W - m) x (H - m)``.
+    overlap : (m_x, m_y), texels; the tile is ``(W - m_x) x (H - m_y)``.
     column_cut : (H,) int, per row of the extrapolation, the first column taken from the left edge.
     row_cut : (W',) int, per column of the tile, the first row taken from the top edge.
     cost : mean squared ABRDF step across the cuts (side by side) and, for scale, between horizontal
@@ -59,10 +65,11 @@ class TilePlan:
     """
 
     source: np.ndarray
-    overlap: int
+    overlap: tuple
     column_cut: np.ndarray
     row_cut: np.ndarray
     cost: dict
+    search: dict | None = None
 
     @property
     def shape(self) -> tuple:
@@ -70,8 +77,10 @@ class TilePlan:
 
     def to_json(self) -> dict:
         h, w = self.shape
-        return {"overlap_texels": self.overlap, "size_texels": [w, h],
-                "interior": {"x0": self.overlap, "y0": self.overlap, "x1": w, "y1": h},
+        mx, my = self.overlap
+        return {"overlap_texels": [mx, my], "size_texels": [w, h],
+                "interior": {"x0": mx, "y0": my, "x1": w, "y1": h},
+                **({"overlap_search": self.search} if self.search else {}),
                 "method": "minimum-error cuts through an overlap of the opposite edges (image quilting); "
                           "texels chosen, never averaged",
                 "cut_cost": {k: float(v) for k, v in self.cost.items()}}
@@ -137,28 +146,59 @@ def _sq(a, b):
 
 
 def _cost(A, B):
-    """The steps a cut through an overlap makes, A the strip taken from the cut on and B the one taken
-    before it, both (n, m, d): ``step`` (n, m), B's column j - 1 beside A's column j where the cut is at
-    j; ``up`` and ``down`` (n - 1, m), the vertical step where the cut moves from j to j + 1 (column j:
-    A above, B below) or to j - 1 (column j - 1: B above, A below). Their sum along a path is every
-    step the seam adds (measured: the overlap's own difference |A - B|, image quilting's cost, left
-    seams 1.3 times a neighbour's step on a leather; these, 0.8)."""
-    step = np.full(A.shape[:2], np.inf)
-    step[:, 1:] = _sq(B[:, :-1], A[:, 1:])
-    up = _sq(A[:-1], B[1:])
+    """The cost of a cut through an overlap, A the strip taken from the cut on and B the one taken
+    before it, both (n, m, d): how much the texels on either side of the seam differ from the ones
+    that would have been there, A's and B's own (Kwatra et al. 2003, graph-cut textures), from
+    ``D = |A - B|^2`` (n, m). ``step`` (n, m): the cut at column j puts B's j - 1 beside A's j:
+    ``D[j - 1] + D[j]``; ``up`` and ``down`` (n - 1, m): where the cut moves from j to j + 1 (column j:
+    A above, B below) or to j - 1 (column j - 1: B above, A below), the same for that vertical pair.
+    Zero where the strips agree, as a weave joined in phase: the steps a seam makes then are the
+    texture's own. (The steps themselves as the cost, tried, preferred joining a texel to a copy of
+    itself: a periodic texture joined one texel out of phase costs nothing.)"""
+    D = _sq(A, B)
+    step = np.full(D.shape, np.inf)
+    step[:, 1:] = D[:, :-1] + D[:, 1:]
+    up = D[:-1] + D[1:]
     down = np.zeros_like(up)
-    down[:, 1:] = _sq(B[:-1, :-1], A[1:, :-1])
+    down[:, 1:] = D[:-1, :-1] + D[1:, :-1]
     return step, up, down
 
 
-def tile_plan(features, overlap: int, *, width: int | None = None, height: int | None = None,
+#: a searched overlap: the smallest whose cut adds at most this much more than the best one's (a larger
+#: overlap gives a cut more room but the tile less of the material)
+SEARCH_TOLERANCE = 0.05
+
+
+def _axis_cut(first, last, overlaps, closed: bool):
+    """The overlap and cut of one axis. ``first``, ``last`` (n, M, d): features of the first and last M
+    columns (M = the largest overlap tried); ``overlaps``: the m to try. Returns (m, cut, step cost
+    along the cut per row, {m: cost per row})."""
+    M = first.shape[1]
+    tried = {}
+    for m in overlaps:
+        step, up, down = _cost(first[:, :m], last[:, M - m:])
+        cut = _cut(step, 1, m, up, down, closed=closed)
+        n = len(cut)
+        moves = np.diff(cut)
+        total = step[np.arange(n), cut].sum() + up[np.arange(n - 1), cut[:-1]][moves == 1].sum() \
+            + down[np.arange(n - 1), cut[:-1]][moves == -1].sum()
+        tried[m] = (float(total / n), cut, float(step[np.arange(n), cut].mean()))
+    best = min(v[0] for v in tried.values())
+    m = min(k for k, v in tried.items() if v[0] <= (1 + SEARCH_TOLERANCE) * best)
+    return m, tried[m][1], tried[m][2], {k: round(v[0], 6) for k, v in tried.items()}
+
+
+def tile_plan(features, overlap, *, width: int | None = None, height: int | None = None,
               n_neighbours: int = 1 << 16, seed: int = 0) -> TilePlan:
     """The tile of a ``width x height`` extrapolation.
 
     features : (H, W, d) array of the texels' features (:func:`texel_features`), or a function of an
         int array of flat texel indices returning their features (``idx.shape + (d,)``), so that only
         the overlap bands are ever computed (with ``width`` and ``height`` given).
-    overlap : m >= 2 texels, less than half of each side.
+    overlap : m >= 2 texels, less than half of each side; or a range (lo, hi): each axis takes the
+        overlap in it whose cut adds the least (the smallest within :data:`SEARCH_TOLERANCE` of the
+        least), which for a periodic texture (a weave, a print) is one that makes the tile a whole
+        number of periods.
     n_neighbours : neighbouring pairs drawn (seeded) for the cost's scale.
     """
     if callable(features):
@@ -168,23 +208,25 @@ def tile_plan(features, overlap: int, *, width: int | None = None, height: int |
         H, W = arr.shape[:2]
         flat = arr.reshape(H * W, -1)
         feat = lambda idx: flat[idx]  # noqa: E731
-    m = int(overlap)
-    if m < 2 or 2 * m >= min(W, H):
-        raise BTFValueError(f"tile overlap {m} texels for a {W} x {H} target; expected 2 <= overlap < half "
+    lo, hi = (int(overlap), int(overlap)) if np.ndim(overlap) == 0 else (int(overlap[0]), int(overlap[1]))
+    if lo < 2 or hi < lo or 2 * hi >= min(W, H):
+        what = f"{lo}" if lo == hi else f"{lo} to {hi}"
+        raise BTFValueError(f"tile overlap {what} texels for a {W} x {H} target; expected 2 <= overlap < half "
                             f"the shorter side ({max(2, (min(W, H) - 1) // 2)} at most)")
-    Wt, Ht = W - m, H - m
+    overlaps = range(lo, hi + 1)
     rows = np.arange(H)[:, None]
-    x = np.arange(m)[None, :]
+    x = np.arange(hi)[None, :]
     # columns: the last m columns over the first m; cut >= 1 so that column 0 of the tile comes from
     # column W - m, the neighbour of the tile's last column W - m - 1
-    cost_c, up, down = _cost(feat(rows * W + x), feat(rows * W + Wt + x))
-    col_cut = _cut(cost_c, 1, m, up, down)
+    mx, col_cut, cost_c, tried_x = _axis_cut(feat(rows * W + x), feat(rows * W + W - hi + x), overlaps, False)
+    Wt = W - mx
     xt = np.arange(Wt)
     col_src = np.where(xt[None, :] < col_cut[:, None], Wt + xt[None, :], xt[None, :])  # (H, Wt) column in E
     comp = rows * W + col_src  # (H, Wt): flat index into E of the column-joined image
     # rows: the last m rows of the column-joined image over its first m, with a periodic cut
-    cost_r, up, down = _cost(np.swapaxes(feat(comp[:m]), 0, 1), np.swapaxes(feat(comp[Ht:]), 0, 1))  # (Wt, m)
-    row_cut = _cut(cost_r, 1, m, up, down, closed=True)
+    my, row_cut, cost_r, tried_y = _axis_cut(np.swapaxes(feat(comp[:hi]), 0, 1),
+                                             np.swapaxes(feat(comp[H - hi:]), 0, 1), overlaps, True)
+    Ht = H - my
     y = np.arange(Ht)
     row_src = np.where(y[:, None] < row_cut[None, :], Ht + y[:, None], y[:, None])  # (Ht, Wt)
     source = np.take_along_axis(comp, row_src, axis=0)
@@ -195,10 +237,20 @@ def tile_plan(features, overlap: int, *, width: int | None = None, height: int |
     py, px = rng.integers(0, H - 1, n), rng.integers(0, W, n)
     scale_y = np.mean(np.sum((feat((py + 1) * W + px) - feat(py * W + px)) ** 2, axis=1, dtype=np.float64))
     dtype = np.int32 if H * W < 2 ** 31 else np.int64
-    return TilePlan(source.astype(dtype), m, col_cut, row_cut,
-                    {"column_cut": float(cost_c[np.arange(H), col_cut].mean()),
-                     "row_cut": float(cost_r[np.arange(Wt), row_cut].mean()),
-                     "neighbours_x": float(scale_x), "neighbours_y": float(scale_y)})
+    cost = {"column_cut": cost_c, "row_cut": cost_r, "neighbours_x": float(scale_x), "neighbours_y": float(scale_y)}
+    plan = TilePlan(source.astype(dtype), (mx, my), col_cut, row_cut, cost)
+    if lo != hi:
+        plan.search = {"overlaps_tried": [lo, hi], "tolerance": SEARCH_TOLERANCE,
+                       "columns_cost_per_row": tried_x, "rows_cost_per_row": tried_y}
+    return plan
+
+
+def requested_overlap(record: dict):
+    """What :func:`tile_plan` was asked for, from a record's ``tiling``: the searched range, or the
+    overlap given (to plan the same tile again)."""
+    if record.get("overlap_search"):
+        return tuple(record["overlap_search"]["overlaps_tried"])
+    return int(record["overlap_texels"][0])
 
 
 def interior(plan_or_record) -> tuple[int, int, int, int]:
