@@ -105,35 +105,48 @@ def _cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None, *, closed: bool
     column between rows. ``up`` (n - 1, m): the extra cost of moving from column j in row i to j + 1
     in row i + 1 (at [i, j]); ``down`` likewise from j to j - 1. ``closed``: the last row's column is
     within one of the first's, so a cut across a periodic image is periodic too (the closing move is
-    not charged); then one pass per starting column, all at once. Returns (n,) int."""
+    not charged). Returns (n,) int."""
     n, m = cost.shape
-    big = np.inf
-    c = np.full((n, m), big)
+    c = np.full((n, m), np.inf)
     c[:, lo:hi] = cost[:, lo:hi]
     up = np.zeros((max(n - 1, 0), m)) if up is None else up
     down = np.zeros((max(n - 1, 0), m)) if down is None else down
-    starts = np.arange(m)
-    if closed:  # one accumulator row per starting column
-        acc = np.full((m, m), big)
-        acc[starts, starts] = c[0]
-    else:
+    path = _paths(c, up, down, None)
+    if not closed or abs(int(path[0]) - int(path[-1])) <= 1:
+        return path
+    # closed: one pass per starting column, all at once; the starts near the open path's ends, where
+    # the cheapest closed one begins unless the whole overlap is alike (then any closed cut will do)
+    near = {j for e in (path[0], path[-1]) for j in range(int(e) - 4, int(e) + 5) if lo <= j < hi}
+    closed_path = _paths(c, up, down, np.array(sorted(near)))
+    return closed_path if closed_path is not None else path
+
+
+def _paths(c, up, down, starts):
+    """The DP of :func:`_cut`: the cheapest path from row 0 to row n - 1 (``starts`` None), or the
+    cheapest that ends within one column of where it starts, over ``starts`` (None if none can)."""
+    n, m = c.shape
+    big = np.inf
+    if starts is None:
         acc = c[:1].copy()
+    else:
+        acc = np.full((len(starts), m), big)
+        acc[np.arange(len(starts)), starts] = c[0, starts]
     back = np.zeros((n, *acc.shape), np.int8)
+    pad = np.full((acc.shape[0], 1), big)
     for i in range(1, n):
-        pad = np.full((acc.shape[0], 1), big)
         from_left = np.concatenate((pad, acc[:, :-1] + up[i - 1, :-1]), axis=1)  # j - 1 -> j
         from_right = np.concatenate((acc[:, 1:] + down[i - 1, 1:], pad), axis=1)  # j + 1 -> j
-        stack = np.stack([from_left, acc, from_right])
-        k = np.argmin(stack, axis=0)
-        back[i] = k - 1
-        acc = c[i][None, :] + np.take_along_axis(stack, k[None], 0)[0]
-    if closed:
-        total = np.where(np.abs(starts[:, None] - starts[None, :]) <= 1, acc, big)
+        stay_or_right = np.minimum(acc, from_right)
+        b = np.where(acc <= from_right, 0, 1)
+        back[i] = np.where(from_left <= stay_or_right, -1, b)  # ties: left, then stay (as argmin)
+        acc = c[i][None, :] + np.minimum(from_left, stay_or_right)
+    if starts is None:
+        s, e = 0, int(np.argmin(acc[0]))
+    else:
+        total = np.where(np.abs(starts[:, None] - np.arange(m)[None, :]) <= 1, acc, big)
         s, e = np.unravel_index(int(np.argmin(total)), total.shape)
         if not np.isfinite(total[s, e]):
-            return _cut(cost, lo, hi, up, down)
-    else:
-        s, e = 0, int(np.argmin(acc[0]))
+            return None
     path = np.empty(n, np.int64)
     path[-1] = e
     for i in range(n - 1, 0, -1):
@@ -175,17 +188,28 @@ def _axis_cut(first, last, overlaps, closed: bool):
     along the cut per row, {m: cost per row})."""
     M = first.shape[1]
     tried = {}
-    for m in overlaps:
-        step, up, down = _cost(first[:, :m], last[:, M - m:])
-        cut = _cut(step, 1, m, up, down, closed=closed)
-        n = len(cut)
-        moves = np.diff(cut)
-        total = step[np.arange(n), cut].sum() + up[np.arange(n - 1), cut[:-1]][moves == 1].sum() \
-            + down[np.arange(n - 1), cut[:-1]][moves == -1].sum()
-        tried[m] = (float(total / n), cut, float(step[np.arange(n), cut].mean()))
+    overlaps = list(overlaps)
+    coarse = overlaps[::3] if len(overlaps) > 12 else overlaps
+    for m in coarse:
+        tried[m] = _try_overlap(first, last, M, m, closed)
+    if coarse is not overlaps:  # then every overlap near the three best: a weave's minimum is a few wide
+        best3 = sorted(tried, key=lambda k: tried[k][0])[:3]
+        for m in sorted({k for b in best3 for k in range(b - 2, b + 3) if k in overlaps} - set(tried)):
+            tried[m] = _try_overlap(first, last, M, m, closed)
     best = min(v[0] for v in tried.values())
     m = min(k for k, v in tried.items() if v[0] <= (1 + SEARCH_TOLERANCE) * best)
-    return m, tried[m][1], tried[m][2], {k: round(v[0], 6) for k, v in tried.items()}
+    return m, tried[m][1], tried[m][2], {k: round(v[0], 6) for k, v in sorted(tried.items())}
+
+
+def _try_overlap(first, last, M, m, closed):
+    """(cost per row, cut, mean step cost along it) of the overlap m (:func:`_axis_cut`)."""
+    step, up, down = _cost(first[:, :m], last[:, M - m:])
+    cut = _cut(step, 1, m, up, down, closed=closed)
+    n = len(cut)
+    moves = np.diff(cut)
+    total = step[np.arange(n), cut].sum() + up[np.arange(n - 1), cut[:-1]][moves == 1].sum() \
+        + down[np.arange(n - 1), cut[:-1]][moves == -1].sum()
+    return float(total / n), cut, float(step[np.arange(n), cut].mean())
 
 
 def tile_plan(features, overlap, *, width: int | None = None, height: int | None = None,
