@@ -81,9 +81,11 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
         lights, view = tile.record["matching_lights"]["lights"], tile.record["matching_lights"]["view"]
         img_p, img_t = top_view(plain.btf, lights, view), top_view(tile.btf, lights, view)
         assert np.array_equal(img_t[y0:y1, x0:x1], img_p[y0:y1, x0:x1])  # the same texels, by construction
-        feat = (lambda idx, res=plain: tl.texel_features(
-            res.btf.factors, (np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)]
-                              if res.btf.index_map is not None else idx.reshape(-1))).reshape(*idx.shape, -1))
+        if plain.btf.index_map is not None:  # the engine's features: the sample's texels through the map
+            feat = (lambda idx, res=plain: tl.appearance_features(
+                btf, np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)]).reshape(*idx.shape, -1))
+        else:
+            feat = (lambda idx, res=plain: tl.appearance_features(res.btf, idx.reshape(-1)).reshape(*idx.shape, -1))
         plan = tl.tile_plan(feat, tl.requested_overlap(rec), width=W, height=H, seed=0)
         inner = {"tile": tile.btf.crop(x0, y0, x1 - x0, y1 - y0), "plain": plain.btf.crop(x0, y0, x1 - x0, y1 - y0)}
         ev = evaluate(btf, inner, truth, u[y0:y1, x0:x1], v[y0:y1, x0:x1], n_texels=texels)

@@ -172,7 +172,7 @@ def test_engine_tile(parts, blend):
         r = tl.wrap_ratio(img.reshape(*img.shape[:2], -1))
         if name == "tile":  # every seam of the repeat, the cuts included, like any neighbours' step
             H2, W2 = res.index_map.shape
-            assert tl.seam_ratio(img, _source_of(res, plain), W)["ratio"] < 1.2
+            assert tl.seam_ratio(img, _source_of(res, plain, btf), W)["ratio"] < 1.2
         for axis in ("columns", "rows"):
             if name == "tile":  # a step like those between neighbours inside (one pair: a sample of them)
                 assert r[axis] <= 1.2 * r[axis + "_max"] and r[axis] < 2.0, r
@@ -180,13 +180,14 @@ def test_engine_tile(parts, blend):
                 assert r[axis] > 1.2 * r[axis + "_max"], r
 
 
-def _source_of(tile, plain):
-    """Where each tile texel sits in the plain extrapolation: its position where it is the same
-    texel there (all of the interior), recovered by matching index and distance along the bands."""
+def _source_of(tile, plain, sample):
+    """Where each tile texel sits in the plain extrapolation (the engine's plan, planned again)."""
     H, W = plain.index_map.shape
-    Ht, Wt = tile.index_map.shape
-    feat = lambda idx: tl.texel_features(plain.btf.factors, plain.btf.index_map.reshape(-1)[idx.reshape(-1)]  # noqa
-                                         if plain.btf.index_map is not None else idx.reshape(-1)).reshape(*idx.shape, -1)
+    if plain.btf.index_map is not None:  # copies: the sample's texels through the index map
+        feat = lambda idx: tl.appearance_features(sample, plain.index_map.reshape(-1)[idx.reshape(-1)]  # noqa
+                                                  ).reshape(*idx.shape, -1)
+    else:  # blended: the plain output's own eigentextures
+        feat = lambda idx: tl.appearance_features(plain.btf, idx.reshape(-1)).reshape(*idx.shape, -1)  # noqa
     plan = tl.tile_plan(feat, tl.requested_overlap(tile.record["tiling"]), width=W, height=H, seed=0)
     assert np.array_equal(plain.index_map.reshape(-1)[plan.source], tile.index_map)  # the engine used this plan
     return plan.source

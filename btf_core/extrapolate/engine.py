@@ -274,11 +274,13 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
         d = tl.default_overlap(W, H)
         m = (max(2, d // 2), max(2, min(2 * d, tl.MAX_SEARCHED_OVERLAP, (min(W, H) - 1) // 2)))
     if blended is None:
-        feat = lambda idx: tl.texel_features(btf.factors, index_map.reshape(-1)[idx])  # noqa: E731
+        feat = lambda idx: tl.appearance_features(btf, index_map.reshape(-1)[idx])  # noqa: E731
     else:
+        from dataclasses import replace
         from ..model import Factor
-        factors = [Factor(f.U, rows, f.S) for f, rows in zip(btf.factors, blended)]
-        feat = lambda idx: tl.texel_features(factors, idx)  # noqa: E731
+        own = replace(btf, factors=[Factor(f.U, rows, f.S) for f, rows in zip(btf.factors, blended)],
+                      width=W, height=H, index_map=None, sample_width=None, sample_height=None)
+        feat = lambda idx: tl.appearance_features(own, idx)  # noqa: E731
     plan = tl.tile_plan(lambda idx: feat(idx.reshape(-1)).reshape(*idx.shape, -1), m, width=W, height=H,
                         seed=seed)
     src = plan.source.reshape(-1)

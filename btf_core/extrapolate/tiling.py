@@ -37,7 +37,8 @@ import numpy as np
 
 from ..errors import BTFValueError
 
-__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "interior", "requested_overlap",
+__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "appearance_features", "interior",
+           "requested_overlap",
            "wrap_ratio",
            "seam_ratio"]
 
@@ -98,6 +99,22 @@ def texel_features(factors, texels) -> np.ndarray:
         rows = np.asarray(f.SxV[np.asarray(texels, np.int64)], np.float64)
         out.append((rows @ r.T).astype(np.float32))
     return np.concatenate(out, axis=1)
+
+
+def appearance_features(btf, texels) -> np.ndarray:
+    """Per texel, what a seam is seen by: the log of its top view under the sampled lights nearest the
+    scanner-like directions (:func:`btf_core.evaluate.contrast_pairs`), (n, lights x channels) float32.
+
+    btf : a BTF without index map (the sample, or materialised eigentextures); texels : (n,) its texels.
+    The ABRDF's L2 difference over all directions (:func:`texel_features`) is the highlights' on a
+    glossy material: on a wood it found joins a hundredth of a neighbour step that showed as seams
+    14 times one in the top view (the grain's colour).
+    """
+    from ..evaluate import contrast_pairs, decode_pairs
+    from ..metrics import LOG_EPS
+    lights, view = contrast_pairs(btf)
+    v = decode_pairs(btf, np.asarray(texels, np.int64), view * btf.n_lights + lights)
+    return np.log(np.maximum(v, 0.0) + LOG_EPS).reshape(len(v), -1).astype(np.float32)
 
 
 def _cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None, *, closed: bool = False) -> np.ndarray:
