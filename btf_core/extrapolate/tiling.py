@@ -15,9 +15,9 @@ cut chooses between two texels, so the material keeps its contrast.
 
 A cut's cost is Kwatra et al.'s (2003): how much the texels on either side of the seam differ from
 those that would have been there, for the pairs it puts side by side and, where it moves a column
-from one row to the next, one above the other; two texels differ by their squared ABRDF difference,
-from their eigentexture rows (``|U (a - b)|^2`` through U's QR factor, exact whatever U's scaling),
-summed over the colour factors. Without an overlap given, each axis searches half to twice the
+from one row to the next, one above the other; two texels differ by the squared difference of their
+log top views under scanner-like lights (:func:`appearance_features`; :func:`texel_features`, the
+ABRDF's own L2 difference, is dominated by a glossy material's highlights). Without an overlap given, each axis searches half to twice the
 default one and keeps the overlap whose cut costs least (the smallest within 5 %), so a weave or a
 print joins in phase.
 
