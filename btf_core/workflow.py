@@ -241,6 +241,11 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                       lines=lines, seconds=time.perf_counter() - t0, data=data)
 
 
+#: a tile's seams: steps across them above this many times a neighbour step are said (``btf
+#: extrapolate --tileable``); the synthetic leather and fibre join at 0.9-1.1, a wood's grain at 2-6
+TILE_SEAM_WARN = 1.5
+
+
 def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: str | None = None,
                 band_texels: int | None = None, progress=None, cancel=None, log=None, scheduler: str | None = None,
                 workers: int | None = None) -> StepResult:
@@ -299,6 +304,17 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
              f"wc = {params.wc:g}, {params.descriptor})",
              f"match distance median {figures['distance_median']:.3f}, p95 {figures['distance_p95']:.3f}; "
              f"{figures['distinct_sample_texels']} sample texels used"]
+    if r.get("tiling"):
+        t = r["tiling"]
+        sx, sy = t["cut_cost"]["seam_step_ratio_x"], t["cut_cost"]["seam_step_ratio_y"]
+        figures.update(tile_seam_step_ratio=[sx, sy])
+        lines.append(f"tileable: {t['size_texels'][0]} x {t['size_texels'][1]} texels, edges joined through "
+                     f"{t['overlap_texels'][0]} x {t['overlap_texels'][1]} texels; steps across the seams "
+                     f"{sx:.2f} (columns) and {sy:.2f} (rows) times a neighbour step")
+        if max(sx, sy) > TILE_SEAM_WARN:
+            lines.append(f"warning: a repeat of this tile will show its seams (steps {max(sx, sy):.1f} times a "
+                         "neighbour's): the material's structure (a grain, a print larger than the overlap) does "
+                         "not continue across its edges; a larger --tile-overlap may help")
     if auto:
         a = r["auto"]
         figures.update(auto_found=not a.get("fallback"), ws=params.ws, wc=params.wc, R=params.R,

@@ -106,11 +106,13 @@ def test_tile_keeps_the_interior_and_its_edges_continue_each_other():
     # texels are chosen, never made: every tile texel is one of the extrapolation's
     assert src.min() >= 0 and src.max() < H * W
     assert tl.seam_ratio(f, np.arange(H * W).reshape(H, W), W)["ratio"] > 10  # the raw field's edges
+    assert plan.cost["seam_step_ratio_x"] > 3  # and the plan says so: a smooth field's strips do not join
     # a texture (structure of a few texels, as a material's): every seam of the repeat, cuts and
     # wrap-around together, steps like the neighbours' inside; the raw edges twice those
     g = ndimage.gaussian_filter(np.random.default_rng(1).standard_normal((H, W, 3)), (0.5, 0.5, 0))
     plan = tl.tile_plan(g, m)
     assert tl.seam_ratio(g.reshape(H * W, -1)[plan.source], plan.source, W)["ratio"] < 1.2
+    assert plan.cost["seam_step_ratio_x"] < 1.5 and plan.cost["seam_step_ratio_y"] < 1.5
     assert tl.seam_ratio(g, np.arange(H * W).reshape(H, W), W)["ratio"] > 1.4
 
 
@@ -201,6 +203,8 @@ def test_cli_and_evaluate(capture, tmp_path):
     assert r.returncode == 0, r.stderr
     rec = json.loads(side_paths(out)["record"].read_text())
     assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == [20, 20]
+    assert "tileable: " in r.stdout and "warning" not in r.stderr
+    assert rec["tiling"]["cut_cost"]["seam_step_ratio_x"] < 1.5 > rec["tiling"]["cut_cost"]["seam_step_ratio_y"]
     full = read(out)
     assert [full.width, full.height] == rec["tiling"]["size_texels"]
     r = subprocess.run([sys.executable, "-m", "btf_core", "evaluate", str(out), "--truth", str(capture),
@@ -209,6 +213,13 @@ def test_cli_and_evaluate(capture, tmp_path):
     rep = json.loads((tmp_path / "e.json").read_text())
     assert rep["tiling_interior"] == {"x0": 20, "y0": 20, "x1": full.width, "y1": full.height}
     assert "a tile: the interior" in r.stdout
+    # a band of 2 texels leaves a cut no room: the seams are said, with what may help
+    r = subprocess.run([*cmd[:-4], "--tile-overlap", "0.2", "-o", str(tmp_path / "thin.btf")], capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and "warning: a repeat of this tile will show its seams" in r.stderr, r.stderr
+    assert "--tile-overlap may help" in r.stderr and "tileable: " in r.stdout
+    rec = json.loads(side_paths(tmp_path / "thin.btf")["record"].read_text())["tiling"]["cut_cost"]
+    assert max(rec["seam_step_ratio_x"], rec["seam_step_ratio_y"]) > 1.5
     r = subprocess.run([*cmd[:-4], "--tile-overlap", "9", "-o", str(tmp_path / "big.btf")], capture_output=True,
                        text=True)
     assert r.returncode == 2 and "tile overlap 90 texels" in r.stderr and not (tmp_path / "big.btf").exists()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from .. import params
 from ..util import Progress, detail
 
@@ -27,6 +29,11 @@ def cmd_extrapolate(args) -> int:
     print(f"  search: {s['method']} ({', '.join(f'{k} {v}' for k, v in s.items() if k != 'method')}); "
           f"{r['distinct_sample_texels_used']} distinct sample texels used; distance median "
           f"{r['distance']['median']:.3f}, p95 {r['distance']['p95']:.3f}")
+    for line in res.lines:
+        if line.startswith("tileable:"):
+            print("  " + line)
+        elif line.startswith("warning: a repeat"):
+            print(f"btf extrapolate: {line}", file=sys.stderr)
     if p.blend is not None:
         print(f"  blend: the {p.blend} nearest combined (bandwidth {p.blend_bandwidth:g}); the output holds "
               "materialised eigentextures, the index map the nearest of each")

@@ -61,8 +61,9 @@ class TilePlan:
     overlap : (m_x, m_y), texels; the tile is ``(W - m_x) x (H - m_y)``.
     column_cut : (H,) int, per row of the extrapolation, the first column taken from the left edge.
     row_cut : (W',) int, per column of the tile, the first row taken from the top edge.
-    cost : mean squared ABRDF step across the cuts (side by side) and, for scale, between horizontal
-        and vertical neighbours in the extrapolation (same units).
+    cost : the cuts' mean cost per row and, for scale, the mean step between horizontal and vertical
+        neighbours in the extrapolation; ``seam_step_ratio_x`` (``_y``): the mean step across the
+        column (row) cut over a neighbour step, 1 where a seam is like any two neighbours.
     """
 
     source: np.ndarray
@@ -277,8 +278,16 @@ def tile_plan(features, overlap, *, width: int | None = None, height: int | None
     scale_x = np.mean(np.sum((feat(py * W + px + 1) - feat(py * W + px)) ** 2, axis=1, dtype=np.float64))
     py, px = rng.integers(0, H - 1, n), rng.integers(0, W, n)
     scale_y = np.mean(np.sum((feat((py + 1) * W + px) - feat(py * W + px)) ** 2, axis=1, dtype=np.float64))
+    # the steps across the cuts themselves, against a neighbour step: what a repeat shows (1: a seam
+    # like any two neighbours)
+    ys = np.arange(H)
+    seam_x = np.mean(np.sum((feat(ys * W + Wt + col_cut - 1) - feat(ys * W + col_cut)) ** 2, axis=-1))
+    xs = np.arange(Wt)
+    seam_y = np.mean(np.sum((feat(comp[Ht + row_cut - 1, xs]) - feat(comp[row_cut, xs])) ** 2, axis=-1))
     dtype = np.int32 if H * W < 2 ** 31 else np.int64
-    cost = {"column_cut": cost_c, "row_cut": cost_r, "neighbours_x": float(scale_x), "neighbours_y": float(scale_y)}
+    cost = {"column_cut": cost_c, "row_cut": cost_r, "neighbours_x": float(scale_x), "neighbours_y": float(scale_y),
+            "seam_step_ratio_x": float(seam_x / scale_x) if scale_x > 0 else float("nan"),
+            "seam_step_ratio_y": float(seam_y / scale_y) if scale_y > 0 else float("nan")}
     plan = TilePlan(source.astype(dtype), (mx, my), col_cut, row_cut, cost)
     if lo != hi:
         plan.search = {"overlaps_tried": [lo, hi], "tolerance": SEARCH_TOLERANCE,
