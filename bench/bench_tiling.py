@@ -80,7 +80,9 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
         H, W = plain.index_map.shape
         lights, view = tile.record["matching_lights"]["lights"], tile.record["matching_lights"]["view"]
         img_p, img_t = top_view(plain.btf, lights, view), top_view(tile.btf, lights, view)
-        assert np.array_equal(img_t[y0:y1, x0:x1], img_p[y0:y1, x0:x1])  # the same texels, by construction
+        # the same texels, by construction (decoded, blended rows may differ in the last bits: BLAS blocks
+        # by position)
+        assert np.allclose(img_t[y0:y1, x0:x1], img_p[y0:y1, x0:x1], rtol=1e-5, atol=1e-7)
         if plain.btf.index_map is not None:  # the engine's features: the sample's texels through the map
             feat = (lambda idx, res=plain: tl.appearance_features(
                 btf, np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)]).reshape(*idx.shape, -1))
