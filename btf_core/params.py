@@ -16,7 +16,7 @@ Example
 >>> ap = argparse.ArgumentParser()
 >>> add_arguments(ap, ExtrapolationParams, keys=("wc", "theta"))
 >>> from_namespace(ExtrapolationParams, ap.parse_args(["--theta", "30"]))
-ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0)
+ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0, tileable=False, tile_overlap_mm=None)
 """
 
 from __future__ import annotations

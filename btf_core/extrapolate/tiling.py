@@ -24,9 +24,9 @@ print joins in phase.
 Example
 -------
 >>> import numpy as np
->>> plan = tile_plan(np.zeros((6, 10, 1), np.float32), 3)
+>>> plan = tile_plan(np.zeros((8, 10, 1), np.float32), 3)
 >>> plan.shape, plan.overlap
-((3, 7), (3, 3))
+((5, 7), (3, 3))
 """
 
 from __future__ import annotations
