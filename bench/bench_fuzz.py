@@ -43,6 +43,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -373,7 +374,9 @@ def run_cli(argv, limit: float, *, call=None, strict_json=False, catalog=False) 
         signal.signal(signal.SIGALRM, old)
     dt = time.perf_counter() - t0
     peak = tracemalloc.get_traced_memory()[1] - base
-    lines = [line for line in err.getvalue().splitlines() if line.strip()]
+    from btf_core.util import PROGRESS_LINE
+    progress = re.compile(PROGRESS_LINE)  # a piped run's progress lines are not messages
+    lines = [line for line in err.getvalue().splitlines() if line.strip() and not progress.match(line)]
     if exc == "hang" or dt > limit:
         return Result("hang", f"over {limit:g} s ({dt:.1f} s)", dt, peak)
     if exc is not None:

@@ -143,6 +143,10 @@ def info(line: str) -> None:
         print(line, flush=True)
 
 
+#: a line :class:`Progress` prints when not on a terminal (what a log's reader may skip)
+PROGRESS_LINE = r"^[\w ()]+: (\d+% \(\d+/\d+\), [\d.]+ s|done \(\d+\) in [\d.]+ s)$"
+
+
 def detail(line: str) -> None:
     """Print one line of a step's detail only with ``-v``."""
     if VERBOSITY >= 2:

@@ -55,7 +55,9 @@ def capture(tmp_path_factory):
     return make_capture(tmp_path_factory.mktemp("capture") / "leather")
 
 
-_PROGRESS_LINE = re.compile(r"^[\w ()]+: (\d+% \(\d+/\d+\), [\d.]+ s|done \(\d+\) in [\d.]+ s)$")
+from btf_core.util import PROGRESS_LINE  # noqa: E402
+
+_PROGRESS_LINE = re.compile(PROGRESS_LINE)
 
 
 def messages(stderr: str) -> list:
