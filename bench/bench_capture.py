@@ -24,6 +24,7 @@ import collections
 import os
 import random
 import resource
+import re
 import shutil
 import signal
 import subprocess
@@ -40,6 +41,7 @@ os.environ["SANE_CONFIG_DIR"] = str(cfg)  # before SANE is initialised
 
 from btf_core.capture import acquire  # noqa: E402
 from btf_core.capture.session import CaptureSession  # noqa: E402
+from btf_core.util import PROGRESS_LINE  # noqa: E402
 
 
 def timing():
@@ -91,6 +93,8 @@ def _temporaries(folder: Path) -> list[str]:
 
 
 #: always printed, so that a zero is seen as a zero
+PROGRESS = re.compile(PROGRESS_LINE)  # what Progress prints off a terminal
+
 _ALWAYS = ("a traceback on stderr (any exit)", "crashed (any signal)", "stderr not one line", "temporaries left",
            "resume failed", "temporaries left after the resume")
 
@@ -123,7 +127,7 @@ def sigint(tries: int, seed: int, window: tuple[float, float], dpi: float, mm: f
             latency = time.perf_counter() - t0
             rc = p.returncode
             codes[rc] += 1
-            lines = err.strip().splitlines()
+            lines = [line for line in err.strip().splitlines() if not PROGRESS.match(line)]  # not messages
             tmp = _temporaries(out)
             traceback = "Traceback (most recent call last)" in err
             kind = ("finished before the signal" if not sent else f"crashed ({signal.Signals(-rc).name})" if rc < 0
