@@ -80,7 +80,7 @@ def test_install_with_blenders_operator_and_run_the_flow(extension_zip, tmp_path
     assert all(status == ["FINISHED"] for _, status in out["steps"]), out["steps"]
     assert Path(out["extrapolated"]).is_file() and Path(out["render"]).is_file() and out["material"]
     assert out["wc_from_prefs"] == 20.0
-    assert out["tiling"] == 20 and out["preset"] == "gltf"  # tileable and the glTF preset, installed
+    assert out["tiling"] == [20, 20] and out["preset"] == "gltf"  # tileable and the glTF preset, installed
     assert out["real_world"] == [[30.0, 20.0], [2.0, 1.0]]
     assert Path(out["cache_dir"]).is_relative_to(tmp_path / "user")  # the extension's user folder
     assert out["disabled"]
