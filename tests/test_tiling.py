@@ -197,12 +197,14 @@ def _source_of(tile, plain, sample):
 
 def test_cli_and_evaluate(capture, tmp_path):
     out = tmp_path / "tile.btf"
+    # 3 mm (30 texels) leaves the cut room on this small capture: at 2 mm its rows' seams sit at the
+    # warning's threshold (1.55 neighbour steps on one machine, under 1.5 on another)
     cmd = [sys.executable, "-m", "btf_core", "extrapolate", "--btf", str(capture / "sample.btf"),
-           "--scans", str(capture / "prepared"), "--tileable", "--tile-overlap", "2", "-o", str(out)]
+           "--scans", str(capture / "prepared"), "--tileable", "--tile-overlap", "3", "-o", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     rec = json.loads(side_paths(out)["record"].read_text())
-    assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == [20, 20]
+    assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == [30, 30]
     assert "tileable: " in r.stdout and "warning" not in r.stderr
     assert rec["tiling"]["cut_cost"]["seam_step_ratio_x"] < 1.5 > rec["tiling"]["cut_cost"]["seam_step_ratio_y"]
     full = read(out)
@@ -211,7 +213,7 @@ def test_cli_and_evaluate(capture, tmp_path):
                         "--texels", "64", "--json", str(tmp_path / "e.json")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "e.json").read_text())
-    assert rep["tiling_interior"] == {"x0": 20, "y0": 20, "x1": full.width, "y1": full.height}
+    assert rep["tiling_interior"] == {"x0": 30, "y0": 30, "x1": full.width, "y1": full.height}
     assert "a tile: the interior" in r.stdout
     # a band of 2 texels leaves a cut no room: the seams are said, with what may help
     r = subprocess.run([*cmd[:-4], "--tile-overlap", "0.2", "-o", str(tmp_path / "thin.btf")], capture_output=True,
