@@ -89,26 +89,12 @@ def central_window(width: int, height: int, size: int) -> tuple[int, int, int]:
 def decode_pairs(btf, sample_texels, rows) -> np.ndarray:
     """Decoded linear values (n, len(rows), C) of the SxV rows ``sample_texels`` (n,) of ``btf`` (no
     index map), at its (light, view) rows ``rows`` only (``view * n_lights + light``)."""
-    t = np.asarray(sample_texels, np.int64)
-    r = np.asarray(rows, np.int64)
-    raw = np.empty((t.size, r.size, btf.n_channels), np.float64)
-    for fi, chans in btf._distinct_factors():
-        sxv = np.asarray(btf.factors[fi].SxV[t], np.float32)
-        for c in chans:
-            raw[:, :, c] = sxv @ btf.channel_U(c)[r].T
-    return btf._finish(raw, (r % btf.n_lights)[None, :])
+    return btf.decode_sxv_rows(sample_texels, rows)
 
 
 def decode_rows(btf, sample_texels) -> np.ndarray:
     """Decoded linear ABRDFs (n, n_rows, 3) of rows ``sample_texels`` of ``btf``'s SxV (no index map)."""
-    t = np.asarray(sample_texels, np.int64)
-    raw = np.empty((t.size, btf.n_rows, btf.n_channels), np.float64)
-    for fi, chans in btf._distinct_factors():
-        sxv = np.asarray(btf.factors[fi].SxV[t], np.float32)
-        for c in chans:
-            raw[:, :, c] = sxv @ btf.channel_U(c).T
-    lights = np.tile(np.arange(btf.n_lights), btf.n_views)
-    return btf._finish(raw, lights[None, :])
+    return btf.decode_sxv_rows(sample_texels)
 
 
 class Oracle:

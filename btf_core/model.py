@@ -256,6 +256,25 @@ class CompressedBTF:
                 out[..., c] = np.einsum("ij,ij->i", u, sxv, dtype=np.float64).reshape(t.shape)
         return out
 
+    def decode_sxv_rows(self, sxv_rows, rows=None) -> np.ndarray:
+        """Linear values (n, m, C) of SxV rows ``sxv_rows`` (n,) (sample texels: no index map) at the
+        BTF rows ``rows`` (m,) (``view * n_lights + light``; every row by default): one matrix
+        product per channel, then the file's colour model, dynamic range and cosine convention.
+
+        A lone SxV row is multiplied as two: BLAS answers one row by a matrix-vector product whose
+        sums differ in the last bit, and a texel must decode alike whatever block it is in."""
+        t = np.asarray(sxv_rows, np.int64).reshape(-1)
+        r = np.arange(self.n_rows) if rows is None else np.asarray(rows, np.int64).reshape(-1)
+        raw = np.empty((t.size, r.size, self.n_channels), np.float64)
+        for fi, chans in self._distinct_factors():
+            sxv = np.asarray(self.factors[fi].SxV[t], np.float32)
+            if t.size == 1:
+                sxv = np.concatenate([sxv, sxv])
+            for c in chans:
+                U = self.channel_U(c) if rows is None else self.channel_U(c)[r]
+                raw[:, :, c] = (sxv @ U.T)[:t.size]
+        return self._finish(raw, (r % self.n_lights)[None, :])
+
     def decode_values(self, texels, lights, views) -> np.ndarray:
         """Linear values (m, C) for arrays of texel, light and view indices (broadcast together)."""
         texels, lights, views = np.broadcast_arrays(np.asarray(texels), np.asarray(lights), np.asarray(views))
@@ -267,13 +286,7 @@ class CompressedBTF:
         if not (0 <= x < self.width and 0 <= y < self.height):
             raise BTFValueError(f"texel ({x}, {y}) outside {self.width} x {self.height}")
         t = int(self.sample_texel(y * self.width + x))
-        raw = np.empty((self.n_rows, self.n_channels), np.float64)
-        for fi, chans in self._distinct_factors():
-            sxv = np.asarray(self.factors[fi].SxV[t], dtype=np.float32)
-            for c in chans:
-                raw[:, c] = self.channel_U(c) @ sxv
-        lights = np.tile(np.arange(self.n_lights), self.n_views)
-        return self._finish(raw, lights).reshape(self.n_views, self.n_lights, self.n_channels)
+        return self.decode_sxv_rows([t])[0].reshape(self.n_views, self.n_lights, self.n_channels)
 
     def decode_image(self, light: int, view: int) -> np.ndarray:
         """The image for one (light, view) index pair: (height, width, C) float32, linear."""
