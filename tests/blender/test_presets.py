@@ -6,6 +6,8 @@ known maps, so each check compares with the fitted values themselves.
 """
 import importlib
 import json
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -50,11 +52,29 @@ def plane_with(mat):
     return obj
 
 
+# The export runs in a child process: after any glTF export, the bpy 4.2.0 module crashes as its
+# interpreter exits (a bare plane does it too), which would fail the whole test run; the child
+# leaves with os._exit once the file is written.
+_EXPORT = """
+import os, sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+print("EXPORT=" + ",".join(bpy.ops.export_scene.gltf(filepath=sys.argv[2], export_format="GLTF_SEPARATE")),
+      flush=True)
+os._exit(0)
+"""
+
+
 def export_gltf(folder: Path) -> tuple[dict, Path]:
     """The scene through Blender's own glTF exporter (separate files): the parsed .gltf, its folder."""
     out = folder / "scene.gltf"
     folder.mkdir(parents=True)
-    assert bpy.ops.export_scene.gltf(filepath=str(out), export_format="GLTF_SEPARATE") == {"FINISHED"}
+    blend = folder.parent / "scene_for_gltf.blend"
+    # absolute image paths: the child opens the file from another folder
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True, relative_remap=False) == {"FINISHED"}
+    r = subprocess.run([sys.executable, "-c", _EXPORT, str(blend), str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0 and "EXPORT=FINISHED" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
     return json.loads(out.read_text()), folder
 
 
