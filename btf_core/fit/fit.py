@@ -4,13 +4,27 @@ For every texel, the parameters of :mod:`.principled` (base colour, tangent-spac
 roughness, Specular IOR Level, optionally sheen weight) that best reproduce its ABRDF over a seeded
 subset of the BTF's sampled (light, view) pairs, in log space (``log(value + eps)``), so that dark
 texels and the dim diffuse pairs count as much as highlights. All texels of a block are fitted at
-once by a Levenberg-Marquardt iteration with one damping factor per texel: the base colour enters
-the model linearly (analytic derivatives), the four other parameters by forward differences.
+once by a Levenberg-Marquardt iteration with one damping factor per texel (:func:`_lm`):
+
+* **single precision** for the iterations (the model, its derivatives, the residuals; the sums and
+  the solves in double), double precision for the reported residuals and the fit-error map;
+* an **exact Jacobian**: the base colour enters linearly, roughness, level, sheen weight and the
+  normal's slopes by their analytic derivatives (:func:`~.principled.geometry_lobes`), where the
+  baseline took four or five forward differences; the material-independent geometry of a normal
+  is computed once per trial (:func:`~.principled.pair_geometry`);
+* **bounds** held: a parameter on its bound that descent would push out is left out of the step;
+* **early stopping** per texel: a texel stops once a step it accepts lowers its cost by less than
+  0.1 %, or when no step can be taken; the others go on, in a compacted block, up to ``iterations``;
+* a rejected trial costs less: the texels whose last step was rejected get the next trial's cost
+  first and its derivatives only if it is accepted.
 
 Start values: the normal and the base colour from a photometric-stereo solve over the pairs whose
 view is near the normal and whose light is far from the mirror direction (one pseudo-inverse for
-all texels); roughness and specular level from a small grid, each point with the base colour
-re-solved in closed form.
+all texels); roughness and specular level from a small grid scored on a seeded subset of 256 of the
+training pairs, each point with the base colour re-solved in closed form.
+
+``progress(done, total)`` counts texels: ``--sheen auto``'s trial fits (up to 256 texels, four
+times) and then the BTF's, so that a bar starts with the trials and its rate holds throughout.
 
 Maps the fit cannot give directly: the **height** (mm, mean zero) by integrating the fitted normal
 field (Frankot-Chellappa, FFT, periodic) at the BTF's physical pitch, and an **ambient-occlusion**
@@ -63,6 +77,14 @@ SHEEN_MODES = tuple(v for v, _, _ in params.SHEEN_MODES)
 _SLOPE = 2.0
 _R_MIN, _R_MAX = 0.05, 1.0
 _SHEEN_ROUGHNESS_GRID = (0.3, 0.5, 0.8)
+# --sheen auto also needs the held-out log RMSE to fall by this much (natural log units)
+_SHEEN_MIN_GAIN = 1e-4
+# the damping's range
+_LAM_MIN, _LAM_MAX = 1e-7, 1e7
+# early stopping: a texel stops once an accepted step lowers its cost by less than this fraction
+_TOL = 1e-3
+# training pairs the start's roughness and level grid is scored on (a seeded subset)
+_GRID_PAIRS = 256
 
 
 @dataclass
@@ -162,19 +184,11 @@ def _pair_dirs(btf, rows):
 
 def decode_block(btf, sxv_rows, pair_rows) -> np.ndarray:
     """ABRDF values including ``cos theta_light`` (n, m, 3) of SxV rows ``sxv_rows`` (n,) at BTF
-    rows ``pair_rows`` (m,): one matrix product per channel, then the file's colour model, dynamic
-    range and cosine convention (the core's decoding)."""
-    t = np.asarray(sxv_rows, np.int64)
-    r = np.asarray(pair_rows, np.int64)
-    raw = np.empty((t.size, r.size, btf.n_channels), np.float64)
-    for fi, chans in btf._distinct_factors():
-        sxv = np.asarray(btf.factors[fi].SxV[t], np.float32)
-        for c in chans:
-            raw[:, :, c] = sxv @ btf.channel_U(c)[r].T
-    lights = np.broadcast_to(r % btf.n_lights, raw.shape[:2])
-    v = btf._finish(raw, lights)
+    rows ``pair_rows`` (m,): :meth:`~btf_core.model.CompressedBTF.decode_sxv_rows`, with the cosine multiplied
+    back in for files that divide it out."""
+    v = btf.decode_sxv_rows(sxv_rows, pair_rows)
     if btf.cosine_flag:  # decoding divided it out; the ABRDF convention here includes it
-        v = v * np.cos(btf.lights.theta)[lights][..., None]
+        v = v * np.cos(btf.lights.theta)[np.asarray(pair_rows, np.int64) % btf.n_lights][None, :, None]
     return v
 
 
@@ -193,27 +207,33 @@ def choose_pairs(btf, n_train: int, n_holdout: int, seed: int):
 # ---- the model on a block --------------------------------------------------------------------
 
 class _Model:
-    """The Principled model for one block of texels against fixed pair directions."""
+    """The Principled model for one block of texels against fixed pair directions (m, 3)."""
 
-    def __init__(self, L, V, sheen_roughness=None):
-        self.L, self.V = L[None], V[None]  # (1, m, 3)
+    def __init__(self, L, V, sheen_roughness=None, dtype=np.float32):
+        self.L, self.V = L, V
         self.sheen_roughness = sheen_roughness
+        self.dtype = np.dtype(dtype)
 
     @staticmethod
     def normal(slopes):
         n = np.concatenate([slopes, np.ones(slopes.shape[:-1] + (1,))], axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
-    def dirs(self, slopes):
-        return pm.pair_cosines(self.normal(slopes), self.L[0], self.V[0], sheen=self.sheen_roughness is not None)
+    def geometry(self, slopes, dtype=None, derivatives=False) -> pm.PairGeometry:
+        return pm.pair_geometry(self.normal(slopes), self.L, self.V, sheen_roughness=self.sheen_roughness,
+                                dtype=self.dtype if dtype is None else dtype, slopes=derivatives)
 
-    def pq(self, d, r, lev, sw):
-        kw = {}
-        if sw is not None:
-            kw = dict(sheen_weight=sw[:, None], sheen_roughness=self.sheen_roughness)
-        return pm.lobes(d["n_dot_l"], d["n_dot_v"], d["n_dot_h"], d["h_dot_v"], r[:, None], lev[:, None],
-                        l_dot_t=d["l_dot_t"], l_dot_b=d["l_dot_b"], s_dot_l=d["s_dot_l"], s_dot_v=d["s_dot_v"],
-                        s_dot_h=d["s_dot_h"], l_z=d["l_z"], n_z=d["n_z"], **kw)
+    def lobes(self, geo, theta, sheen, derivatives=False):
+        """P, Q (n, m) of parameters ``theta`` (n, p) on ``geo``; with ``derivatives`` also their
+        derivatives (k, n, m) with respect to the slopes (a geometry with them), roughness, level
+        (and sheen weight)."""
+        _, _, r, lev, sw = _unpack(theta, sheen)
+        return pm.geometry_lobes(geo, r, lev, sw, derivatives=derivatives)
+
+    def values(self, theta, sheen, dtype=np.float64):
+        """Model values (n, m, 3), the ABRDF including the cosine (double precision by default)."""
+        P, Q = self.lobes(self.geometry(theta[:, 3:5], dtype), theta, sheen)
+        return theta[:, None, 0:3] * P[..., None] + Q[..., None]
 
 
 def _unpack(theta, sheen):
@@ -231,15 +251,29 @@ def _clip(theta, sheen):
     return theta
 
 
+def _bounds(p):
+    """Lower and upper bounds (p,) of the parameters (those :func:`_clip` applies)."""
+    lo = np.array([0.0, 0.0, 0.0, -_SLOPE, -_SLOPE, _R_MIN, 0.0, 0.0])[:p]
+    hi = np.array([1.0, 1.0, 1.0, _SLOPE, _SLOPE, _R_MAX, 1.0, 1.0])[:p]
+    return lo, hi
+
+
 def _log_residual(P, Q, b, lobs, eps):
-    m = b[:, None, :] * P[..., None] + Q[..., None]
+    m = b.astype(P.dtype)[:, None, :] * P[..., None] + Q[..., None]
     return np.log(np.maximum(m, 0.0) + eps) - lobs, m
 
 
-def _start(obs, L, V, model, sheen, eps):
-    """Robust start values (see the module docstring): (n, p) parameters."""
+def _sse(res):
+    """Sum of squares (n,) of residuals (n, m, 3), accumulated in double precision."""
+    return np.einsum("nmc,nmc->n", res, res, dtype=np.float64)
+
+
+def _start(obs, L, V, model, sheen, eps, grid=None):
+    """Robust start values (see the module docstring): (n, p) parameters. ``grid``: indices of the
+    pairs the roughness and level grid is scored on, and ``model`` the model on those pairs
+    (default: all pairs)."""
     n = obs.shape[0]
-    lum = obs @ np.array([0.2126, 0.7152, 0.0722])
+    lum = 0.2126 * obs[..., 0] + 0.7152 * obs[..., 1] + 0.0722 * obs[..., 2]
     Hm = L + V
     Hm /= np.linalg.norm(Hm, axis=1, keepdims=True)
     diffuse = (V[:, 2] > np.cos(np.radians(35))) & (L[:, 2] > np.cos(np.radians(70))) & (Hm[:, 2] < np.cos(np.radians(12)))
@@ -248,89 +282,175 @@ def _start(obs, L, V, model, sheen, eps):
     if diffuse.sum() < 3:
         diffuse = np.ones(L.shape[0], bool)
     Ls = L[diffuse]
-    g = lum[:, diffuse] @ np.linalg.pinv(Ls).T  # (n, 3): lum ~ g . l
+    g = pm._dots(lum[:, diffuse], np.linalg.pinv(Ls))  # (n, 3): lum ~ g . l
     g[:, 2] = np.maximum(g[:, 2], 1e-6)
     slopes = np.clip(g[:, :2] / g[:, 2:3], -_SLOPE, _SLOPE) * 0.7  # shading gradients overshoot
     theta = np.zeros((n, 8 if sheen else 7))
     theta[:, 3:5] = slopes
-    d = model.dirs(slopes)
-    lobs = np.log(np.maximum(obs, 0.0) + eps)
+    if grid is not None:
+        obs, diffuse = obs[:, grid], diffuse[grid]
+    geo = model.geometry(slopes)  # the grid below changes the material only
+    obs = obs.astype(model.dtype, copy=False)
+    w = diffuse[None, :]
+
+    def colour(P, Q, o):
+        """The base colour (n, c) in closed form: linear least squares over the diffuse-dominated pairs."""
+        num = np.einsum("nm,nmc->nc", P * w, o - Q[..., None])
+        return np.clip(num / np.maximum(np.sum(P * P * w, axis=1), 1e-12)[:, None], 0.0, 1.0)
+
+    # the grid is scored on the luminance: a third of the logarithms for the same choice of lobe
+    # (the base colour is solved per channel at the chosen point)
+    o = (0.2126 * obs[..., 0] + 0.7152 * obs[..., 1] + 0.0722 * obs[..., 2])[..., None]
+    lobs = np.log(np.maximum(o, 0.0) + eps)
     best = np.full(n, np.inf)
     for r in (0.15, 0.3, 0.5, 0.7, 0.9):
         for lev in (0.25, 0.5, 1.0):
-            rr, ll = np.full(n, r), np.full(n, lev)
-            sw = np.full(n, 0.3) if sheen else None
-            P, Q = model.pq(d, rr, ll, sw)
-            # base colour in closed form (linear least squares over the diffuse-dominated pairs)
-            w = diffuse[None, :]
-            num = np.einsum("nm,nmc->nc", P * w, obs - Q[..., None])
-            b = np.clip(num / np.maximum(np.sum(P * P * w, axis=1), 1e-12)[:, None], 0.0, 1.0)
+            th = theta.copy()
+            th[:, 5], th[:, 6] = r, lev
+            if sheen:
+                th[:, 7] = 0.3
+            P, Q = model.lobes(geo, th, sheen)
+            b = colour(P, Q, o)
             res, _ = _log_residual(P, Q, b, lobs, eps)
-            cost = np.sum(res * res, axis=(1, 2))
+            cost = _sse(res)
             better = cost < best
             best[better] = cost[better]
-            theta[better, 0:3] = b[better]
-            theta[better, 5] = r
-            theta[better, 6] = lev
-            if sheen:
-                theta[better, 7] = 0.3
+            theta[better] = th[better]
+    P, Q = model.lobes(geo, theta, sheen)
+    theta[:, 0:3] = colour(P, Q, obs)
     return theta
 
 
-def _lm(obs, L, V, theta, model, sheen, iterations, eps, cancel=None):
-    """Levenberg-Marquardt on log residuals for all texels at once; returns theta and costs."""
-    lobs = np.log(np.maximum(obs, 0.0) + eps)
+def _normal_equations(b, P, D, inv, res):
+    """J^T J (n, p, p) and J^T r (n, p) of the log residuals ``res`` (n, m, 3).
+
+    The model is ``b_c P + Q`` with P (n, m) and the derivatives of P and Q along the k = p - 3
+    non-colour parameters side by side in ``D`` (n, k, 2m): dP in ``D[..., :m]``, dQ in
+    ``D[..., m:]``; ``inv`` (n, m, 3) is d log(value + eps) / d value. J never exists: the colour
+    columns of channel c are ``P inv_c`` on that channel's residuals only, so one small product per
+    channel gives every block of J^T J."""
+    n, k, m2 = D.shape
+    m = m2 // 2
+    dP, dQ = D[..., :m], D[..., m:]
+    p = 3 + k
+    A = np.zeros((n, p, p))
+    g = np.zeros((n, p))
+    X = np.empty((n, 1 + k, m), D.dtype)
+    b = b.astype(D.dtype)
+    for c in range(3):
+        w = inv[:, None, :, c]
+        np.multiply(P[:, None, :], w, out=X[:, :1])
+        np.multiply(b[:, c, None, None] * dP + dQ, w, out=X[:, 1:])
+        M = X @ X.transpose(0, 2, 1)
+        v = (X @ res[:, :, c, None])[..., 0]
+        A[:, c, c] = M[:, 0, 0]
+        A[:, c, 3:] = M[:, 0, 1:]
+        A[:, 3:, c] = M[:, 1:, 0]
+        A[:, 3:, 3:] += M[:, 1:, 1:]
+        g[:, c] = v[:, 0]
+        g[:, 3:] += v[:, 1:]
+    return A, g
+
+
+def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=None, steps=None, values=None):
+    """Levenberg-Marquardt on log residuals for all texels at once; returns theta (n, p) and the
+    costs (n,) (sums of squared log residuals).
+
+    Single precision (``model.dtype``) and an exact Jacobian (:func:`~.principled.geometry_lobes`
+    with the slopes' derivatives). A parameter on a bound that descent would push out is held there
+    for the step. A rejected step keeps the Jacobian it was computed from, and a texel whose last
+    step was rejected has its next trial's cost computed first, its derivatives only if it is
+    accepted (on a ridge, most are not). A texel stops early once a step it accepts lowers its cost
+    by less than ``tol`` (relative), or when no step can be taken (damping at its maximum, every
+    parameter held); ``tol`` 0 runs every texel for all ``iterations``. The texels do not interact:
+    each one's result is the same whichever others share the block.
+
+    ``trace``: optional list; each iteration appends a dict of arrays over the texels still
+    running (``rows`` their indices, ``cost`` before the step, ``trial`` the step's cost,
+    ``accepted``, ``stopped``). ``steps``: optional (n,) int array, set to the steps each texel
+    took (accepted or not). ``values``: optional (n, m, 3) array, set to the model values at the
+    returned parameters (``model.values`` in the model's dtype, without evaluating them again)."""
+    lobs = np.log(np.maximum(obs, 0.0) + eps).astype(model.dtype, copy=False)
     n, m, _ = obs.shape
     p = theta.shape[1]
+    theta = theta.copy()
+    cost_out = np.empty(n)
+    rows = np.arange(n)
+    th = theta.copy()
+
+    def derivatives(t):  # (n, p - 3, 2m): dP then dQ along the pairs
+        _, _, dP, dQ = model.lobes(model.geometry(t[:, 3:5], derivatives=True), t, sheen, derivatives=True)
+        return np.concatenate([dP, dQ], axis=2).transpose(1, 0, 2)
+
+    def evaluate(t, lobs, with_derivatives):
+        geo = model.geometry(t[:, 3:5], derivatives=with_derivatives)
+        out = model.lobes(geo, t, sheen, derivatives=with_derivatives)
+        res, mod = _log_residual(out[0], out[1], t[:, 0:3], lobs, eps)
+        D = np.concatenate(out[2:], axis=2).transpose(1, 0, 2) if with_derivatives else None
+        return out[0], out[1], D, res, mod, _sse(res)
+
+    P, Q, D, res, mod, cost = evaluate(th, lobs, True)
+    D = D.copy()
     lam = np.full(n, 1e-2)
-
-    def cost_of(th):
-        b, slopes, r, lev, sw = _unpack(th, sheen)
-        P, Q = model.pq(model.dirs(slopes), r, lev, sw)
-        res, _ = _log_residual(P, Q, b, lobs, eps)
-        return np.sum(res * res, axis=(1, 2))
-
-    cost = cost_of(theta)
-    h = {3: 1e-3, 4: 1e-3, 5: 1e-3, 6: 1e-3, 7: 1e-3}
+    last_ok = np.ones(n, bool)
+    lo, hi = _bounds(p)
+    diag_mask = np.eye(p, dtype=bool)[None]
+    eye = np.eye(p)[None]
     for _ in range(int(iterations)):
+        if rows.size == 0:
+            break
         if cancel is not None and cancel():
             raise BTFCancelled("fit cancelled")
-        b, slopes, r, lev, sw = _unpack(theta, sheen)
-        d = model.dirs(slopes)
-        P, Q = model.pq(d, r, lev, sw)
-        res, mod = _log_residual(P, Q, b, lobs, eps)
         inv = 1.0 / (np.maximum(mod, 0.0) + eps)  # d log(m + eps) / dm
-        J = np.zeros((n, m, 3, p))
-        for c in range(3):
-            J[:, :, c, c] = P * inv[:, :, c]
-        for j in range(3, p):
-            th = theta.copy()
-            step = h[j] * np.where(th[:, j] + h[j] > _bound_hi(j), -1.0, 1.0)
-            th[:, j] += step
-            b2, s2, r2, l2, sw2 = _unpack(th, sheen)
-            d2 = model.dirs(s2) if j in (3, 4) else d
-            P2, Q2 = model.pq(d2, r2, l2, sw2)
-            dm = (b[:, None, :] * (P2 - P)[..., None] + (Q2 - Q)[..., None]) / step[:, None, None]
-            J[:, :, :, j] = dm * inv
-        J = J.reshape(n, m * 3, p)
-        rr = res.reshape(n, m * 3)
-        Jt = J.transpose(0, 2, 1)
-        JTJ = Jt @ J
-        JTr = (Jt @ rr[..., None])[..., 0]
-        diag = np.einsum("npp->np", JTJ)
-        A = JTJ + (lam[:, None] * (diag + 1e-9))[:, :, None] * np.eye(p)[None]
-        delta = -np.linalg.solve(A, JTr[..., None])[..., 0]
-        trial = _clip(theta + delta, sheen)
-        new = cost_of(trial)
-        ok = new < cost
-        theta[ok] = trial[ok]
-        cost[ok] = new[ok]
-        lam = np.where(ok, np.maximum(lam / 3.0, 1e-7), np.minimum(lam * 4.0, 1e7))
-    return theta, cost
-
-
-def _bound_hi(j):
-    return {3: _SLOPE, 4: _SLOPE, 5: _R_MAX, 6: 1.0, 7: 1.0}[j]
+        A, g = _normal_equations(th[:, 0:3], P, D, inv, res)
+        # parameters on a bound that descent would push further out stay there: the step is a
+        # Gauss-Newton step in the others, not one that clipping bends afterwards
+        frozen = ((th <= lo) & (g > 0)) | ((th >= hi) & (g < 0))
+        if frozen.any():
+            A = np.where(frozen[:, :, None] | frozen[:, None, :], 0.0, A)
+            A[frozen[:, :, None] & diag_mask] = 1.0
+            g = np.where(frozen, 0.0, g)
+        diag = np.einsum("npp->np", A)
+        delta = -np.linalg.solve(A + (lam[:, None] * (diag + 1e-9))[:, :, None] * eye, g[..., None])[..., 0]
+        # a non-finite step (an overflowing observation, single precision's range) is one that cannot
+        # be taken: the texel keeps its last parameters rather than carrying NaN into the tables
+        delta[~np.isfinite(delta).all(axis=1)] = 0.0
+        trial = _clip(th + delta, sheen)
+        if steps is not None:
+            steps[rows] += 1
+        ok = np.zeros(rows.size, bool)
+        tcost = np.empty(rows.size)
+        for group, eager in ((np.nonzero(last_ok)[0], True), (np.nonzero(~last_ok)[0], False)):
+            if group.size == 0:
+                continue
+            gP, gQ, gD, gres, gmod, gcost = evaluate(trial[group], lobs[group], eager)
+            acc = gcost < cost[group]
+            ok[group], tcost[group] = acc, gcost
+            sel = group[acc]
+            if eager and sel.size == rows.size:  # every texel accepted (often, early on): no copies
+                P, Q, res, mod, D = gP, gQ, gres, gmod, gD
+            elif sel.size:
+                P[sel], Q[sel], res[sel], mod[sel] = gP[acc], gQ[acc], gres[acc], gmod[acc]
+                D[sel] = gD[acc] if eager else derivatives(trial[sel])
+        # stopped: an accepted step gained less than tol; or none can be taken (damping at its
+        # maximum, or every parameter held on a bound)
+        done = (ok & (cost - tcost < tol * cost)) | (~ok & ((lam >= _LAM_MAX) | np.all(trial == th, axis=1)))
+        if trace is not None:
+            trace.append({"rows": rows.copy(), "cost": cost.copy(), "trial": tcost, "accepted": ok, "stopped": done})
+        th[ok], cost[ok] = trial[ok], tcost[ok]
+        lam = np.where(ok, np.maximum(lam / 3.0, _LAM_MIN), np.minimum(lam * 4.0, _LAM_MAX))
+        last_ok = ok
+        if done.any():
+            theta[rows[done]], cost_out[rows[done]] = th[done], cost[done]
+            if values is not None:
+                values[rows[done]] = mod[done]
+            keep = ~done
+            rows, th, lam, lobs, last_ok = rows[keep], th[keep], lam[keep], lobs[keep], last_ok[keep]
+            P, Q, D, res, mod, cost = P[keep], Q[keep], D[keep], res[keep], mod[keep], cost[keep]
+    theta[rows], cost_out[rows] = th, cost
+    if values is not None:
+        values[rows] = mod
+    return theta, cost_out
 
 
 class _Residuals:
@@ -366,52 +486,75 @@ class _Residuals:
 
 
 def _fit_rows(btf, rows, train, hold, opts, sheen, sheen_roughness, progress=None, cancel=None, done0=0, total=None):
-    """Fit SxV rows ``rows`` block by block: parameters (n, p) and residual accumulators."""
+    """Fit SxV rows ``rows`` block by block: parameters (n, p) and residual accumulators.
+
+    ``progress(done0 + texels done, total)`` after each block (total: ``rows.size`` by default)."""
     L, V, _ = _pair_dirs(btf, train)
     Lh, Vh, _ = _pair_dirs(btf, hold)
     model = _Model(L, V, sheen_roughness)
     hmodel = _Model(Lh, Vh, sheen_roughness)
+    # the start's roughness and level grid is scored on a seeded subset of the training pairs
+    grid = None
+    if train.size > _GRID_PAIRS:
+        grid = np.sort(np.random.default_rng(opts.seed + 3).choice(train.size, int(_GRID_PAIRS), replace=False))
+    gmodel = model if grid is None else _Model(L[grid], V[grid], sheen_roughness)
     p = 8 if sheen else 7
     out = np.empty((rows.size, p))
     rtrain, rhold = _Residuals(opts.eps), _Residuals(opts.eps)
+    rtrain.steps = np.zeros(rows.size, np.int64)  # LM steps per texel, for the record
     for s in range(0, rows.size, int(opts.block)):
         if cancel is not None and cancel():
             raise BTFCancelled("fit cancelled")
         blk = rows[s:s + int(opts.block)]
         obs = decode_block(btf, blk, train)
-        theta = _start(obs, L, V, model, sheen, opts.eps)
-        theta, _ = _lm(obs, L, V, theta, model, sheen, opts.iterations, opts.eps, cancel)
+        theta = _start(obs, L, V, gmodel, sheen, opts.eps, grid=grid)
+        # the training residuals from the iterations' own (single-precision) model values; the
+        # held-out ones, which feed the fit-error map, in double precision
+        fitted = np.empty(obs.shape, model.dtype)
+        theta, _ = _lm(obs, theta, model, sheen, opts.iterations, opts.eps, _TOL, cancel,
+                       steps=rtrain.steps[s:s + blk.size], values=fitted)
         out[s:s + blk.size] = theta
-        b, slopes, r, lev, sw = _unpack(theta, sheen)
-        P, Q = model.pq(model.dirs(slopes), r, lev, sw)
-        rtrain.add(obs, b[:, None, :] * P[..., None] + Q[..., None])
+        rtrain.add(obs, fitted)
         if hold.size:
-            obs_h = decode_block(btf, blk, hold)
-            P, Q = hmodel.pq(hmodel.dirs(slopes), r, lev, sw)
-            rhold.add(obs_h, b[:, None, :] * P[..., None] + Q[..., None])
+            rhold.add(decode_block(btf, blk, hold), hmodel.values(theta, sheen))
         if progress is not None:
             progress(done0 + s + blk.size, total if total is not None else rows.size)
     return out, rtrain, rhold
 
 
-def _decide_sheen(btf, rows, train, hold, opts, log):
-    """Sheen on or off and its roughness, from a seeded subset of up to 256 texels."""
-    if opts.sheen == "off":
-        return False, None, None
+def _sheen_plan(rows, opts):
+    """The sheen trials: the seeded subset of up to 256 texels (sorted SxV rows) and the sheen
+    roughnesses to try on it (None: a trial without sheen); none when nothing is to decide."""
+    if opts.sheen == "off" or (opts.sheen == "on" and opts.sheen_roughness is not None):
+        return np.zeros(0, np.int64), []
     rng = np.random.default_rng(opts.seed + 1)
     sub = np.sort(rng.choice(rows, min(256, rows.size), replace=False))
-    grid = (opts.sheen_roughness,) if opts.sheen_roughness is not None else _SHEEN_ROUGHNESS_GRID
-    scored = {}
-    for sr in grid:
-        _, _, rh = _fit_rows(btf, sub, train, hold if hold.size else train, opts, True, sr)
-        scored[sr] = rh.to_json()["log_rmse"]
+    grid = [opts.sheen_roughness] if opts.sheen_roughness is not None else list(_SHEEN_ROUGHNESS_GRID)
+    return sub, grid + ([None] if opts.sheen == "auto" else [])
+
+
+def _decide_sheen(btf, rows, train, hold, opts, log, progress=None, cancel=None, total=None):
+    """Sheen on or off and its roughness, from the trials of :func:`_sheen_plan` (held-out log RMSE
+    of each trial's fit). ``progress(done, total)`` counts the trials' texels as they finish."""
+    if opts.sheen == "off":
+        return False, None, None
+    sub, trials = _sheen_plan(rows, opts)
+    if not trials:  # sheen on at a given roughness: nothing to choose
+        return True, float(opts.sheen_roughness), {"subset_texels": 0, "decision": "on"}
+    scored, off = {}, None
+    for k, sr in enumerate(trials):
+        _, _, rh = _fit_rows(btf, sub, train, hold if hold.size else train, opts, sr is not None, sr, progress,
+                             cancel, k * sub.size, total)
+        if sr is None:
+            off = rh.to_json()["log_rmse"]
+        else:
+            scored[sr] = rh.to_json()["log_rmse"]
     best = min(scored, key=scored.get)
     record = {"subset_texels": int(sub.size), "log_rmse_by_sheen_roughness": {str(k): v for k, v in scored.items()}}
     if opts.sheen == "auto":
-        _, _, rh0 = _fit_rows(btf, sub, train, hold if hold.size else train, opts, False, None)
-        off = rh0.to_json()["log_rmse"]
         record["log_rmse_without_sheen"] = off
-        use = scored[best] < 0.97 * off
+        # a gain at the single-precision floor of the iterations' residuals is no gain
+        use = scored[best] < 0.97 * off and off - scored[best] > _SHEEN_MIN_GAIN
         record["decision"] = "on" if use else "off"
         if log:
             log(f"sheen auto: held-out log RMSE {scored[best]:.4f} with sheen (roughness {best}) against "
@@ -480,7 +623,9 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
     options : :class:`FitOptions`.
     path : the file ``btf`` was read from (default ``btf.source``): where ``<stem>_index.png`` is
         looked for when the BTF itself has no index map.
-    progress : optional ``progress(done, total)`` callback (fitted texels).
+    progress : optional ``progress(done, total)`` callback: texels fitted, those of the sheen
+        trials (``--sheen auto``: four fits of up to 256 texels) first, then the BTF's; ``done``
+        rises to ``total``.
     cancel : optional callable; when it returns True the fit stops with :class:`BTFCancelled`.
     log : optional callable taking one line of text.
 
@@ -500,8 +645,13 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
     train, hold = choose_pairs(btf, int(o.pairs), int(o.holdout), o.seed)
     if log:
         log(f"fitting {rows.size} texels ({how}) over {train.size} (light, view) pairs, {hold.size} held out")
-    sheen, sheen_r, sheen_rec = _decide_sheen(btf, rows, train, hold, o, log)
-    theta, rtrain, rhold = _fit_rows(btf, rows, train, hold, o, sheen, sheen_r, progress, cancel, 0, rows.size)
+    # one progress bar for the sheen trials and the fit: both fit texels at about the same cost
+    sub, trials = _sheen_plan(rows, o)
+    n_trial = sub.size * len(trials)
+    total = n_trial + rows.size
+    sheen, sheen_r, sheen_rec = _decide_sheen(btf, rows, train, hold, o, log, progress, cancel, total)
+    t_trials = time.perf_counter() - t0
+    theta, rtrain, rhold = _fit_rows(btf, rows, train, hold, o, sheen, sheen_r, progress, cancel, n_trial, total)
     t_fit = time.perf_counter() - t0
     if cancel is not None and cancel():
         raise BTFCancelled("fit cancelled")
@@ -527,8 +677,12 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
         "fit_error": {"pairs": "holdout" if hold.size else "train", "values_per_texel": int(err_from.row_values),
                       "unit": "natural-log RMSE per texel (the residual space)"},
         "sheen": sheen_rec or {"decision": "off"},
+        "iterations": {"max": int(o.iterations), "mean": round(float(rtrain.steps.mean()), 3) if rows.size else 0.0,
+                       "early_stop_tolerance": _TOL,
+                       "stopped_early": round(float(np.mean(rtrain.steps < int(o.iterations))), 4) if rows.size else 0.0},
         "options": asdict(o),
-        "timing_s": {"fit": round(t_fit, 3), "per_texel_ms": round(1e3 * t_fit / max(rows.size, 1), 4),
+        "timing_s": {"fit": round(t_fit, 3), "sheen_trials": round(t_trials, 3),
+                     "per_texel_ms": round(1e3 * t_fit / max(rows.size, 1), 4),
                      "maps": round(time.perf_counter() - t0 - t_fit, 3)},
     }
     return FitResult(base, normal, th[:, 5].reshape(H, W), th[:, 6].reshape(H, W),
