@@ -250,6 +250,24 @@ class DirectionInterpolator:
                 w[rows] = _snap_normalise(ew)
         return idx.reshape(lead + (3,)), w.reshape(lead + (3,))
 
+    def outside(self, queries) -> np.ndarray:
+        """Whether each query direction (..., 3) is above the horizon but outside the samples'
+        convex hull in the parabolic plane (what ``beyond`` of :meth:`weights` decides): bool (...).
+
+        >>> from btf_core.sampling import dome1
+        >>> DirectionInterpolator(dome1()).outside([[0.0, 0.0, 1.0], [1.0, 0.0, 0.05], [0.0, 0.0, -1.0]]).tolist()
+        [False, True, False]
+        """
+        q = np.asarray(queries, dtype=np.float64)
+        lead = q.shape[:-1]
+        q = q.reshape(-1, 3)
+        out = np.zeros(q.shape[0], bool)
+        up = np.flatnonzero(q[:, 2] > 0)
+        if up.size:
+            qu = q[up] / np.linalg.norm(q[up], axis=1, keepdims=True)
+            out[up] = self.triangulation.find_simplex(parabolic_projection(qu)) < 0
+        return out.reshape(lead)
+
     def _nearest_edge(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hull edge of each point p (k, 2): edge index (k,) and position t in [0, 1] on it."""
         k = p.shape[0]

@@ -331,7 +331,13 @@ class CompressedBTF:
             over a Delaunay triangulation of each sampling in the parabolic plane (as the Bonn
             and Tempest readers do). Beyond the outermost ring (75 deg for Dome I),
             ``beyond="clamp"`` uses the nearest point of the sampled region's boundary and
-            ``beyond="zero"`` returns 0; directions below the horizon give 0 in both modes.
+            ``beyond="zero"`` returns 0; directions below the horizon give 0 in every mode.
+            ``beyond="cosine"`` clamps too, but a light beyond the ring keeps the boundary's
+            BRDF rather than its value: for a file whose values hold ``cos theta_light`` (no
+            cosine flag) the clamped value is divided by the interpolated cosine of the sampled
+            lights and multiplied by the light's own, so that the reflection falls to 0 at the
+            horizon as the cosine does (with the cosine flag, decoding has divided it out and
+            the caller multiplies the true cosine back in: the same as ``"clamp"``).
 
         Each of the 4 x 9 neighbouring samples is fully decoded before weighting, because the
         colour models are non-linear (log) in the factor space.
@@ -346,8 +352,17 @@ class CompressedBTF:
             raise BTFValueError(f"decode_at: u, v, light_dirs, view_dirs have {u.size}, {v.size}, "
                                 f"{L.shape[0]}, {V.shape[0]} entries; expected equal counts")
         out = np.empty((m, self.n_channels), np.float64)
-        li, lw = self._light_interp.weights(L, beyond=beyond)
-        vi, vw = self._view_interp.weights(V, beyond=beyond)
+        if beyond not in ("clamp", "zero", "cosine"):
+            raise BTFValueError(f"decode_at: beyond={beyond!r}; expected 'clamp', 'zero' or 'cosine'")
+        li, lw = self._light_interp.weights(L, beyond="zero" if beyond == "zero" else "clamp")
+        vi, vw = self._view_interp.weights(V, beyond="zero" if beyond == "zero" else "clamp")
+        light_scale = None
+        if beyond == "cosine" and not self.cosine_flag:
+            far = self._light_interp.outside(L)
+            if far.any():
+                cos_sampled = np.sum(lw[far] * np.cos(self.lights.theta)[li[far]], axis=1)
+                cos_own = L[far, 2] / np.linalg.norm(L[far], axis=1)
+                light_scale = (far, cos_own / np.maximum(cos_sampled, 1e-6))
         rows, rw = combine_weights(li, lw, vi, vw, self.n_lights)
         lights_of_rows = rows % self.n_lights
         tex, tw = bilinear_texels(u, v, self.width, self.height, wrap=wrap)
@@ -361,6 +376,8 @@ class CompressedBTF:
             vals = self._finish(self.decode_raw(T, R), Ls)
             w = tw[sl][:, :, None] * rw[sl][:, None, :]
             out[sl] = np.einsum("nab,nabc->nc", w, vals)
+        if light_scale is not None:
+            out[light_scale[0]] *= light_scale[1][:, None]
         return out
 
     @cached_property

@@ -3,9 +3,10 @@
 The shader (``blender_addon/osl/btf_preview.osl``) evaluates the BTF with *the core's own
 interpolation*, so that Cycles reproduces :func:`btf_core.render.render_btf` to float precision:
 bilinear over texels (wrapped), barycentric over the Delaunay triangulations of the light and view
-samplings in the parabolic plane, nearest boundary point beyond the outermost ring (``beyond =
-"clamp"``), and each of the 4 x 9 neighbouring samples fully decoded (colour model, dynamic range,
-cosine) before weighting, exactly as :meth:`~btf_core.model.CompressedBTF.decode_at` does. Nothing
+samplings in the parabolic plane, nearest boundary point beyond the outermost ring, where a light
+keeps the boundary's BRDF and its own cosine (``beyond="cosine"``, the renderer's default), and
+each of the 4 x 9 neighbouring samples fully decoded (colour model, dynamic range, cosine) before
+weighting, exactly as :meth:`~btf_core.model.CompressedBTF.decode_at` does. Nothing
 is resampled onto a coarser grid, so there is no resampling error to trade against memory: a 4-D
 (light x view) grid fine enough for a specular lobe would take gigabytes, whereas the eigen-ABRDFs
 at their sampled rows plus a triangle look-up take a few MB.
@@ -387,7 +388,8 @@ def export_osl(btf, out_dir, name: str | None = None, *, lookup_size: int = LOOK
         "files": files,
         "source": str(btf.source) if btf.source else None,
         "evaluation": "CompressedBTF.decode_at: bilinear over texels (wrapped), barycentric over the Delaunay "
-                      "triangulations in the parabolic plane (clamped beyond the hull), samples decoded "
+                      "triangulations in the parabolic plane (clamped beyond the hull, a light there with the "
+                      "boundary's BRDF and its own cosine: beyond='cosine'), samples decoded "
                       "before weighting",
     }
     path = out_dir / f"{name}_osl.json"

@@ -47,11 +47,14 @@ Evaluation
 ----------
 :func:`render_btf` evaluates the compressed BTF exactly with
 :meth:`~btf_core.model.CompressedBTF.decode_at` (bilinear over texels, wrapped; barycentric over the
-Delaunay triangulations of the light and view samplings; beyond the outermost ring clamped by
-default). When the file's cosine flag is set, decoding has divided ``cos theta_light`` out, so the
-renderer multiplies it back in (the light direction's local ``z``). :func:`render_truth` renders the
-same scene from a ``btf synth`` ground truth (``Material.evaluate`` point by point), and
-:func:`render_function` from any function of (texel position, light, view).
+Delaunay triangulations of the light and view samplings; beyond the outermost ring clamped, a
+light keeping the boundary's BRDF and its own cosine by default, ``beyond="cosine"``: the clamped
+value itself, cosine of the ring included, up to the horizon would light a band past the ring that
+neither the material nor a BSDF has). When the file's cosine flag is set, decoding has divided
+``cos theta_light`` out, so the renderer multiplies it back in (the light direction's local
+``z``). :func:`render_truth` renders the same scene from a ``btf synth`` ground truth
+(``Material.evaluate`` point by point), and :func:`render_function` from any function of (texel
+position, light, view).
 
 Output (:func:`write_render`): a linear float EXR with the scene in its attributes
 (``render:scene`` holds the whole scene as JSON; ``render:*`` the readable parameters, see
@@ -453,11 +456,12 @@ def render_function(fn, scene: Scene, width_texels: int, height_texels: int, pit
     return out.reshape(scene.height_px, scene.width_px, 3)
 
 
-def render_btf(btf, scene: Scene, *, beyond: str = "clamp", chunk: int = CHUNK, progress=None) -> np.ndarray:
+def render_btf(btf, scene: Scene, *, beyond: str = "cosine", chunk: int = CHUNK, progress=None) -> np.ndarray:
     """Render ``btf`` (a :class:`~btf_core.model.CompressedBTF`) on the scene's cylinder:
     (height_px, width_px, 3) float32 linear radiance.
 
-    The BTF is evaluated with ``decode_at(..., wrap=True, beyond=beyond)`` at every hit; with the
+    The BTF is evaluated with ``decode_at(..., wrap=True, beyond=beyond)`` at every hit (see
+    :meth:`~btf_core.model.CompressedBTF.decode_at` for "cosine", "clamp" and "zero"); with the
     cosine flag set the decoded values lack ``cos theta_light``, which is multiplied back in.
     """
     pitch = btf.pitch_mm

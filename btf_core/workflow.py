@@ -586,7 +586,9 @@ def render(output, btf=None, *, truth=None, scans=None, scene=None, scene_option
         if kind == "btf":
             img = render_btf(sample, scene, progress=part)
             extra = {"source": str(btf), "evaluation": "CompressedBTF.decode_at (bilinear, wrapped; "
-                                                       "barycentric directions, clamped)"}
+                                                       "barycentric directions, clamped; a light beyond "
+                                                       "the outermost ring with the ring's BRDF and its "
+                                                       "own cosine)"}
         else:
             img = render_truth(material, scene, texel_to_mm=mapping, width_texels=tex[0], height_texels=tex[1],
                                pitch_mm=tex[2], progress=part)

@@ -96,6 +96,28 @@ def test_lambertian_interpolated_cosine(scene):
     assert np.all(img[hit & agree & (cos == 0)] == 0)
 
 
+def test_beyond_the_outer_ring_the_cosine_follows_the_light(scene):
+    """Past Dome I's 75 deg ring, "clamp" holds the ring's value (cosine included) up to the
+    horizon and then drops to 0; "cosine" (the default) holds the BRDF and follows the light's
+    cosine, as the closed form does; inside the ring the two are the same."""
+    btf = lambertian_btf(dome1())
+    clamp, cosine = render_btf(btf, scene, beyond="clamp"), render_btf(btf, scene)
+    exp, hit, cos = closed_form(scene)
+    agree = hit & (coverage(scene) > 0.5)
+    inside, grazing = agree & (cos > math.cos(math.radians(70))), agree & (cos > 0) & (cos < math.cos(math.radians(80)))
+    assert grazing.sum() > 50
+    np.testing.assert_array_equal(cosine[inside], clamp[inside])
+    rel = lambda img: np.abs(img[grazing] - exp[grazing]) / exp[grazing]
+    assert rel(cosine).max() < 0.03 and np.median(rel(clamp)) > 0.5  # clamp: the ring's cos(75) for cos(85)
+    assert np.all(cosine[agree & (cos == 0)] == 0)
+    # with the cosine flag, decoding divides the sampled cosine out and the renderer multiplies
+    # the true one in: the modes agree
+    flagged = lambertian_btf(dome1(), cosine_flag=True)
+    np.testing.assert_array_equal(render_btf(flagged, scene), render_btf(flagged, scene, beyond="clamp"))
+    with pytest.raises(BTFValueError, match="beyond"):
+        btf.decode_at([0.0], [0.0], [[0, 0, 1.0]], [[0, 0, 1.0]], beyond="extrapolate")
+
+
 def test_supersampling_averages_the_rays(scene):
     """4 x 4 rays per pixel: the mean of the closed form over the sub-pixel grid."""
     sc = scene.with_(width_px=24, height_px=32, samples=4)

@@ -54,6 +54,12 @@ def test_preview_matches_the_reference_through_an_index_map(tmp_path):
     assert lit.sum() > 200 and img.max() > 2 * params.background  # not black, not background only
     assert m["psnr_db"] >= PSNR_DB, m
     assert np.abs(img - ref).max() < 0.02 * ref.max()
+    # past the outermost light ring the shader follows the light's cosine (beyond="cosine"), not the
+    # ring's clamped value: where the two references differ, it is the first
+    clamp = render_btf(full, params, beyond="clamp")
+    band = np.abs(clamp - ref).max(axis=2) > 0.01 * ref.max()
+    assert band.sum() > 20
+    assert np.abs(img - ref)[band].max() < 0.1 * np.abs(clamp - ref)[band].mean()
     assert (tmp_path / "t.exr").is_file() and not list(tmp_path.glob(".*tmp*"))
     node = mat.node_tree.nodes[preview.SCRIPT_NODE]
     assert node.mode == "INTERNAL" and node.script.name == preview.TEXT_NAME
