@@ -67,7 +67,8 @@ def main(argv=None) -> int:
     from btf_core.fit.textureset import write_texture_set
     from btf_core.imageio import write_image
     from btf_core.osl_export import export_osl
-    from btf_core.render import Scene, preview_exposure, render_btf
+    from btf_core.render import Scene, preview_exposure, render_btf, render_truth
+    from btf_core.synth.truth import load_truth
     from btf_core.synth.generate import SynthOptions, synthesize
 
     W, H = (int(x) for x in args.size.lower().split("x"))
@@ -112,11 +113,18 @@ def main(argv=None) -> int:
 
         mo = image_metrics(osl, ref, exposure)
         mf = image_metrics(fitted, ref, exposure)
+        # the same against the synthetic truth itself, and against the BTF rendered with the value
+        # (cosine of the ring included) clamped beyond the outermost light ring, as before 2026-12
+        ref_clamp = render_btf(btf, params, beyond="clamp")
+        truth = render_truth(load_truth(d), params)
+        psnr = lambda a, b: image_metrics(a, b, exposure)["psnr_db"]  # noqa: E731
+        vs = {"fit_vs_clamp": psnr(fitted, ref_clamp), "fit_vs_truth": psnr(fitted, truth),
+              "btf_vs_truth": psnr(ref, truth), "btf_clamp_vs_truth": psnr(ref_clamp, truth)}
         hold = fit_rec.get("fit", {}).get("holdout", {})
         row = {"material": m, "osl_psnr": mo["psnr_db"], "osl_ssim": mo["ssim"], "fit_psnr": mf["psnr_db"],
                "fit_ssim": mf["ssim"], "fit_log_rmse": hold.get("log_rmse"), "t_ref": t_ref, "t_osl": t_osl,
                "t_fitted": t_fitted, "t_fit": t_fit, "t_synth": t_synth,
-               "sheen": "sheen" in fit_rec.get("maps", {})}
+               "sheen": "sheen" in fit_rec.get("maps", {}), **vs}
         rows.append(row)
         print(f"{m:10s} OSL preview {mo['psnr_db']:6.1f} dB SSIM {mo['ssim']:.4f} | fitted {mf['psnr_db']:5.1f} dB "
               f"SSIM {mf['ssim']:.4f} | renders: reference {t_ref:.1f} s, OSL {t_osl:.1f} s, fitted {t_fitted:.2f} s",
@@ -135,11 +143,23 @@ def main(argv=None) -> int:
             "are `btf fit` with its defaults, rendered without displacement (same geometry as the reference). "
             "PSNR and SSIM as `btf evaluate --render` computes them (the reference's preview exposure, "
             "clipped, sRGB). Measured with `bench/bench_fidelity.py` on a 2-core machine.\n")
+    head2 = ("\n| material | fitted vs BTF | fitted vs truth | BTF vs truth | fitted vs BTF, value clamped | "
+             "BTF, value clamped, vs truth |\n|---|---|---|---|---|---|\n")
+    body2 = "".join(f"| {r['material']} | {r['fit_psnr']:.1f} dB | {r['fit_vs_truth']:.1f} dB | "
+                    f"{r['btf_vs_truth']:.1f} dB | {r['fit_vs_clamp']:.1f} dB | {r['btf_clamp_vs_truth']:.1f} dB |\n"
+                    for r in rows)
+    note2 = ("\nThe same renders against the synthetic truth (`render_truth`: the material itself, "
+             "self-shadowing and parallax included), and against the BTF rendered with `beyond=\"clamp\"`, "
+             "the renderer's default before: past the outermost sampled light ring (75 deg) a BTF holds no "
+             "data, and the clamp kept the ring's value, its cosine included, up to the horizon, a bright "
+             "band at the terminator where the truth and the Principled BSDF fall to 0 with the cosine. "
+             "The default (`beyond=\"cosine\"`, the OSL preview too) keeps the ring's BRDF and follows "
+             "the light's cosine.\n")
     print()
-    print(head + body + note)
+    print(head + body + note + head2 + body2 + note2)
     if not args.no_docs and rows:
         docs = ROOT / "docs"
-        (docs / "fidelity_table.md").write_text(head + body + note)
+        (docs / "fidelity_table.md").write_text(head + body + note + head2 + body2 + note2)
         gap = 4
         strip = [np.concatenate([a, np.ones((H, gap, 3)), b, np.ones((H, gap, 3)), c], axis=1) for a, b, c in panels]
         fig = np.concatenate(sum(([x, np.ones((gap, x.shape[1], 3))] for x in strip), [])[:-1], axis=0)
