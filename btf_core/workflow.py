@@ -540,13 +540,14 @@ def _render_scanset(btf_path, truth_dir, scans, size) -> dict | None:
 
 
 def render(output, btf=None, *, truth=None, scans=None, scene=None, scene_options=None, exposure=None,
-           half: bool = False, progress=None) -> StepResult:
+           half: bool = False, beyond: str = "cosine", progress=None) -> StepResult:
     """``btf render`` on files: a BTF, the ground truth of a ``btf synth`` folder, or both, on the
     reference cylinder scene; linear EXR at ``output`` (the truth's at ``<stem>_truth.exr`` when both)
     and an sRGB PNG preview beside each, with one exposure for both.
 
     scene : a :class:`~btf_core.render.Scene`; None: ``Scene.default_for`` the texture's size with
         ``scene_options``. scans : the scan set the BTF was extrapolated from (which truth texels it shows).
+    beyond : the BTF's directions past its outermost sampled ring (:func:`~btf_core.render.render_btf`).
     """
     from .render import Scene, render_btf, render_truth, truth_texel_mapping, write_render
     t_start = time.perf_counter()
@@ -584,11 +585,10 @@ def render(output, btf=None, *, truth=None, scans=None, scene=None, scene_option
         part = None if progress is None else (lambda d, t, i=i: progress(i * 1000 + int(1000 * d / max(t, 1)),
                                                                          1000 * len(jobs)))
         if kind == "btf":
-            img = render_btf(sample, scene, progress=part)
-            extra = {"source": str(btf), "evaluation": "CompressedBTF.decode_at (bilinear, wrapped; "
-                                                       "barycentric directions, clamped; a light beyond "
-                                                       "the outermost ring with the ring's BRDF and its "
-                                                       "own cosine)"}
+            img = render_btf(sample, scene, beyond=beyond, progress=part)
+            extra = {"source": str(btf), "beyond": beyond,
+                     "evaluation": f"CompressedBTF.decode_at (bilinear, wrapped; barycentric directions; "
+                                   f"beyond the outermost ring: {beyond})"}
         else:
             img = render_truth(material, scene, texel_to_mm=mapping, width_texels=tex[0], height_texels=tex[1],
                                pitch_mm=tex[2], progress=part)

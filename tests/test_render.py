@@ -347,6 +347,17 @@ def test_cmd_render_btf_and_truth(tmp_path, capture, capsys):
     assert tattrs["render:truth_texels"] == "sample" and tattrs["render:scene"] == attrs["render:scene"]
     assert tattrs["render:preview_exposure"] == attrs["render:preview_exposure"]  # comparable previews
     assert "wrote" in capsys.readouterr().out
+    assert attrs["render:beyond"] == "cosine"
+    # --beyond clamp: the renderer of before, recorded as such; the image differs only past the ring
+    args = _parser().parse_args(["render", str(capture / "sample.btf"), "-o", str(tmp_path / "c.exr"), "--size",
+                                 "24x32", "--light-azimuth", "-30", "--radius", "2", "--beyond", "clamp",
+                                 "--exposure", str(attrs["render:preview_exposure"])])
+    assert cmd_render(args) == 0
+    cimg, cattrs = read_image(tmp_path / "c.exr")
+    assert cattrs["render:beyond"] == "clamp" and "clamp" in cattrs["render:evaluation"]
+    assert not np.array_equal(cimg, img) and np.mean(cimg == img) > 0.5
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["render", str(capture / "sample.btf"), "-o", str(out), "--beyond", "extrapolate"])
 
     # a scene file, and the truth alone (its whole sample)
     scene_file = tmp_path / "scene.json"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import BTFFormatError
-from ..render import Scene
+from ..render import BEYOND_MODES, Scene
 from . import args as argtypes
 
 
@@ -54,6 +54,9 @@ def add_parsers(sub):
     s.add_argument("--exposure", type=float, default=None,
                    help="PNG preview scale (default: the 99th percentile of the lit pixels -> 0.8)")
     s.add_argument("--half", action="store_true", help="write half-float EXR (default float)")
+    s.add_argument("--beyond", choices=BEYOND_MODES, default=BEYOND_MODES[0],
+                   help="a light or view past the BTF's outermost sampled ring: cosine (the ring's BRDF, "
+                        "the light's own cosine; default), clamp (the ring's value), zero")
     s.set_defaults(func=cmd_render)
     return s
 
@@ -78,7 +81,8 @@ def cmd_render(args) -> int:
                    background=args.background, samples=args.samples, texture_scale=args.texture_scale)
     with Progress("rendering") as bar:
         res = render(args.output, args.file, truth=args.truth, scans=args.scans, scene=scene,
-                     scene_options=options, exposure=args.exposure, half=args.half, progress=bar)
+                     scene_options=options, exposure=args.exposure, half=args.half, beyond=args.beyond,
+                     progress=bar)
     for line in res.lines:
         print(line)
     return 0
