@@ -9,9 +9,13 @@ For every synthetic material family (``btf synth``): a Dome I sample BTF, its fi
 * **fitted material** (``blender_addon.material``): the Principled BSDF of the texture set.
 
 Both are compared with the reference as the previews show them (``btf_core.evaluate.image_metrics``:
-the reference's preview exposure, clipped, sRGB; pixel centres sampled in both renderers). Prints
-the table, writes it to ``docs/fidelity_table.md`` and the figure ``docs/fidelity.png`` (per
-material: reference | OSL preview | fitted material).
+the reference's preview exposure, clipped, sRGB; pixel centres sampled in both renderers). A second
+table compares the fitted material and the BTF's rendering with the synthetic truth itself
+(``btf_core.render.render_truth``), and the fitted material with the BTF rendered with
+``beyond="clamp"`` (the renderer's default until 2026-12: the ring's value held past the outermost
+light ring), so that what the reference's own error hides is in sight. Prints the tables, writes
+them to ``docs/fidelity_table.md`` and the figure ``docs/fidelity.png`` (per material: reference |
+OSL preview | fitted material).
 
 Usage (needs bpy; run from the core venv it re-runs itself in ``.venv-blender50``)::
 
