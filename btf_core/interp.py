@@ -168,7 +168,7 @@ class DirectionInterpolator:
         """Number of sample directions ``n``."""
         return int(self.directions.shape[0])
 
-    def weights(self, queries, beyond: str = "clamp") -> tuple[np.ndarray, np.ndarray]:
+    def weights(self, queries, beyond: str = "clamp", *, return_outside: bool = False) -> tuple:
         """Indices and barycentric weights of the sample directions around each query.
 
         Parameters
@@ -195,6 +195,8 @@ class DirectionInterpolator:
             the horizon (``z <= 0``, zero-length included) and, with ``beyond="zero"``, for
             queries outside the hull. A query at a sample direction gets exactly weight 1
             on that direction's index.
+        outside : (m,) ndarray of bool, with ``return_outside`` only
+            The queries above the horizon but outside the hull (what ``beyond`` decided).
 
         Raises
         ------
@@ -210,6 +212,8 @@ class DirectionInterpolator:
         ((2, 3), (2, 3))
         >>> w.sum(axis=1)
         array([1., 0.])
+        >>> interp.weights([[0.0, 0.0, 1.0], [1.0, 0.0, 0.05]], return_outside=True)[2].tolist()
+        [False, True]
         """
         if beyond not in ("clamp", "zero"):
             raise BTFValueError(f"DirectionInterpolator.weights: beyond={beyond!r}; expected 'clamp' or 'zero'")
@@ -223,6 +227,7 @@ class DirectionInterpolator:
         m = q.shape[0]
         idx = np.zeros((m, 3), dtype=np.int64)
         w = np.zeros((m, 3), dtype=np.float64)
+        outside = np.zeros(m, bool)
 
         # z > 0 also excludes zero-length vectors, so the normalisation below never divides by 0.
         up = np.flatnonzero(q[:, 2] > 0)
@@ -233,6 +238,7 @@ class DirectionInterpolator:
             tri = self.triangulation
             s = tri.find_simplex(p)
             inside = s >= 0
+            outside[up] = ~inside
             if np.any(inside):
                 si = s[inside]
                 t = tri.transform[si]
@@ -248,25 +254,8 @@ class DirectionInterpolator:
                 rows = up[out]
                 idx[rows] = self._edge_tri[ei]
                 w[rows] = _snap_normalise(ew)
-        return idx.reshape(lead + (3,)), w.reshape(lead + (3,))
-
-    def outside(self, queries) -> np.ndarray:
-        """Whether each query direction (..., 3) is above the horizon but outside the samples'
-        convex hull in the parabolic plane (what ``beyond`` of :meth:`weights` decides): bool (...).
-
-        >>> from btf_core.sampling import dome1
-        >>> DirectionInterpolator(dome1()).outside([[0.0, 0.0, 1.0], [1.0, 0.0, 0.05], [0.0, 0.0, -1.0]]).tolist()
-        [False, True, False]
-        """
-        q = np.asarray(queries, dtype=np.float64)
-        lead = q.shape[:-1]
-        q = q.reshape(-1, 3)
-        out = np.zeros(q.shape[0], bool)
-        up = np.flatnonzero(q[:, 2] > 0)
-        if up.size:
-            qu = q[up] / np.linalg.norm(q[up], axis=1, keepdims=True)
-            out[up] = self.triangulation.find_simplex(parabolic_projection(qu)) < 0
-        return out.reshape(lead)
+        out = idx.reshape(lead + (3,)), w.reshape(lead + (3,))
+        return out + (outside.reshape(lead),) if return_outside else out
 
     def _nearest_edge(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hull edge of each point p (k, 2): edge index (k,) and position t in [0, 1] on it."""

@@ -27,6 +27,7 @@ import numpy as np
 from . import colour
 from .errors import BTFValueError
 from .sampling import Sampling
+from .util import matmul_rows
 
 # Texels per chunk when streaming over eigentextures; 64k x k=64 float32 is 16 MB.
 CHUNK_TEXELS = 1 << 16
@@ -259,20 +260,15 @@ class CompressedBTF:
     def decode_sxv_rows(self, sxv_rows, rows=None) -> np.ndarray:
         """Linear values (n, m, C) of SxV rows ``sxv_rows`` (n,) (sample texels: no index map) at the
         BTF rows ``rows`` (m,) (``view * n_lights + light``; every row by default): one matrix
-        product per channel, then the file's colour model, dynamic range and cosine convention.
-
-        A lone SxV row is multiplied as two: BLAS answers one row by a matrix-vector product whose
-        sums differ in the last bit, and a texel must decode alike whatever block it is in."""
+        product per channel (:func:`~btf_core.util.matmul_rows`: a texel decodes alike whatever
+        block it is in), then the file's colour model, dynamic range and cosine convention."""
         t = np.asarray(sxv_rows, np.int64).reshape(-1)
         r = np.arange(self.n_rows) if rows is None else np.asarray(rows, np.int64).reshape(-1)
         raw = np.empty((t.size, r.size, self.n_channels), np.float64)
         for fi, chans in self._distinct_factors():
             sxv = np.asarray(self.factors[fi].SxV[t], np.float32)
-            if t.size == 1:
-                sxv = np.concatenate([sxv, sxv])
             for c in chans:
-                U = self.channel_U(c) if rows is None else self.channel_U(c)[r]
-                raw[:, :, c] = (sxv @ U.T)[:t.size]
+                raw[:, :, c] = matmul_rows(sxv, self.channel_U(c) if rows is None else self.channel_U(c)[r])
         return self._finish(raw, (r % self.n_lights)[None, :])
 
     def decode_values(self, texels, lights, views) -> np.ndarray:
@@ -354,15 +350,14 @@ class CompressedBTF:
         out = np.empty((m, self.n_channels), np.float64)
         if beyond not in ("clamp", "zero", "cosine"):
             raise BTFValueError(f"decode_at: beyond={beyond!r}; expected 'clamp', 'zero' or 'cosine'")
-        li, lw = self._light_interp.weights(L, beyond="zero" if beyond == "zero" else "clamp")
+        li, lw, far = self._light_interp.weights(L, beyond="zero" if beyond == "zero" else "clamp",
+                                                 return_outside=True)
         vi, vw = self._view_interp.weights(V, beyond="zero" if beyond == "zero" else "clamp")
         light_scale = None
-        if beyond == "cosine" and not self.cosine_flag:
-            far = self._light_interp.outside(L)
-            if far.any():
-                cos_sampled = np.sum(lw[far] * np.cos(self.lights.theta)[li[far]], axis=1)
-                cos_own = L[far, 2] / np.linalg.norm(L[far], axis=1)
-                light_scale = (far, cos_own / np.maximum(cos_sampled, 1e-6))
+        if beyond == "cosine" and not self.cosine_flag and far.any():
+            cos_sampled = np.sum(lw[far] * np.cos(self.lights.theta)[li[far]], axis=1)
+            cos_own = L[far, 2] / np.linalg.norm(L[far], axis=1)
+            light_scale = (far, cos_own / np.maximum(cos_sampled, 1e-6))
         rows, rw = combine_weights(li, lw, vi, vw, self.n_lights)
         lights_of_rows = rows % self.n_lights
         tex, tw = bilinear_texels(u, v, self.width, self.height, wrap=wrap)

@@ -29,6 +29,21 @@ def check_finite_bits(a: np.ndarray, chunk: int = 1 << 22):
     return None
 
 
+def matmul_rows(A, B) -> np.ndarray:
+    """``A @ B.T`` for A (n, k) and B (m, k), every element the same bits whatever n: BLAS answers a
+    single row by a matrix-vector product whose sums differ in the last bit from the matrix
+    product's, so a lone row is computed as two (a texel must come out alike whichever block it
+    is in).
+
+    >>> A, B = np.arange(6.0).reshape(2, 3), np.ones((4, 3))
+    >>> np.array_equal(matmul_rows(A[:1], B), matmul_rows(A, B)[:1])
+    True
+    """
+    if A.shape[0] == 1:
+        return (np.concatenate([A, A]) @ B.T)[:1]
+    return A @ B.T
+
+
 def one_blas_thread(fn):
     """Run ``fn`` with BLAS on one thread (a decorator), so that its sums come out in one order and
     its results are the same bytes wherever it runs: a Dask worker has one BLAS thread, a shell as

@@ -63,7 +63,7 @@ import numpy as np
 
 from .. import metrics, params
 from ..errors import BTFCancelled, BTFFormatError, BTFValueError
-from ..util import one_blas_thread
+from ..util import matmul_rows, one_blas_thread
 from ..params import FitOptions
 from . import principled as pm
 
@@ -282,7 +282,7 @@ def _start(obs, L, V, model, sheen, eps, grid=None):
     if diffuse.sum() < 3:
         diffuse = np.ones(L.shape[0], bool)
     Ls = L[diffuse]
-    g = pm._dots(lum[:, diffuse], np.linalg.pinv(Ls))  # (n, 3): lum ~ g . l
+    g = matmul_rows(lum[:, diffuse], np.linalg.pinv(Ls))  # (n, 3): lum ~ g . l
     g[:, 2] = np.maximum(g[:, 2], 1e-6)
     slopes = np.clip(g[:, :2] / g[:, 2:3], -_SLOPE, _SLOPE) * 0.7  # shading gradients overshoot
     theta = np.zeros((n, 8 if sheen else 7))

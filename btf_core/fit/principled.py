@@ -63,6 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BTFFormatError, BTFValueError
+from ..util import matmul_rows
 
 __all__ = ["TABLES_PATH", "F0_IOR15", "tables", "eta_from_level", "fresnel_dielectric",
            "fresnel_dielectric_fss", "ggx_lambda", "ggx_d", "sheen_ltc", "lobes", "evaluate",
@@ -483,16 +484,6 @@ class PairGeometry:
         return PairGeometry(rows.size, self.m, self.dtype, hv=self.hv, **out)
 
 
-def _dots(A, B):
-    """``A @ B.T`` for A (n, k), B (m, k), every element the same bits whatever n: BLAS answers a
-    single row by a matrix-vector product whose sums differ in the last bit from the matrix
-    product's, so a lone row is computed as two (the fit's results must not depend on which texels
-    share a block)."""
-    if A.shape[0] == 1:
-        return (np.concatenate([A, A]) @ B.T)[:1]
-    return A @ B.T
-
-
 def _corrected_cosines(N, L, V, H, i, j, slopes=False):
     """:func:`valid_reflection_normal` of normals ``N[i]`` (n, 3) for views ``V[j]`` (m, 3), and its
     cosines with ``L[j]``, ``V[j]``, ``H[j]`` (k,) each: the same arithmetic on components, which
@@ -614,7 +605,7 @@ def _sheen_lobe(Nd, lv, vxl, nl, nv, bt, valid, sheen_roughness, dbt_nl=None, db
     ok = sn > 1e-9
     inv_sn = np.where(ok, 1.0 / np.where(ok, sn, 1.0), 0.0)
     lt = (lv - nl * nv) * inv_sn
-    lb = _dots(Nd, vxl) * inv_sn
+    lb = matmul_rows(Nd, vxl) * inv_sn
     x = np.clip(nv, 0.0, 1.0)
     ltc = _sheen_ltc_rows(x, sheen_roughness, derivatives)
     a, b, R = ltc[:3]
@@ -657,9 +648,9 @@ def pair_geometry(normals, light, view, *, sheen_roughness=None, bump=BUMP_TERMI
     dt = np.dtype(dtype)
     N, L, V, H = _unit_pairs(normals, light, view)
     Nd, Ld, Vd, Hd = N.astype(dt), L.astype(dt), V.astype(dt), H.astype(dt)
-    nl, nv = _dots(Nd, Ld), _dots(Nd, Vd)
+    nl, nv = matmul_rows(Nd, Ld), matmul_rows(Nd, Vd)
     # the half vector's sine from double precision: 1 - cos^2 cancels at sharp highlights
-    nh = _dots(N, H)
+    nh = matmul_rows(N, H)
     s2h = (1.0 - nh) * (1.0 + nh)
     sh = nh.astype(dt)
     sl, sv = nl, nv
@@ -690,7 +681,7 @@ def pair_geometry(normals, light, view, *, sheen_roughness=None, bump=BUMP_TERMI
             R_, S_, dR_nv, dS_nl, dS_nv, dS_nc, dS_nz = _sheen_lobe(
                 Nd, lv, vxl, nl, nv, bt, valid, sheen_roughness, None if bump == "conty" else dbt_nl, dbt_nz,
                 derivatives=True)
-            d_nc = d_cos(_dots(Nd, vxl), vxl)
+            d_nc = d_cos(matmul_rows(Nd, vxl), vxl)
             d_sheen_R = dR_nv * d_sv
             d_sheen_S = dS_nl * d_sl + dS_nv * d_sv + dS_nc * d_nc + dS_nz * d_nz
         else:
