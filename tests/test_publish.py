@@ -2,6 +2,7 @@
 
 import os
 import resource
+import shutil
 import signal
 import subprocess
 import sys
@@ -310,14 +311,21 @@ def test_ctrl_c_in_other_commands_exits_130_and_leaves_no_output(capture, tmp_pa
     out = tmp_path / "out"
     argv = {"prepare": ["prepare", capture, "--btf", capture / "sample.btf", "-o", out],
             "fit": ["fit", capture / "sample.btf", "-o", out, "--iterations", "50"],
-            "synth": ["synth", "wood", "-o", out, "--size", "96x96", "--sample-size", "32x32", "--sampling",
-                      "small1", "--k", "4", "--dpi", "150"]}[command]
-    p = subprocess.Popen([PY, "-m", "btf_core", *map(str, argv)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, preexec_fn=default_sigint)
-    code, err = interrupt_after(p, "_multiarray_umath", 1.5)
+            # about 9 s on a 2-core machine: one several times faster is still at work after 1.5 s
+            "synth": ["synth", "wood", "-o", out, "--size", "256x256", "--sample-size", "32x32", "--sampling",
+                      "small1", "--k", "4", "--dpi", "300"]}[command]
+    # a faster or idler machine finishes sooner: interrupt earlier until the signal lands in the run
+    # (at 0 s it lands in the imports, which also must leave nothing)
+    for delay_s in (1.5, 0.7, 0.3, 0.0):
+        p = subprocess.Popen([PY, "-m", "btf_core", *map(str, argv)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
+        code, err = interrupt_after(p, "_multiarray_umath", delay_s)
+        if code != 0:
+            break
+        shutil.rmtree(out)
+    else:
+        pytest.fail(f"btf {command} finished before any interrupt: make its data larger")
     lines = messages(err)
-    if code == 0:
-        pytest.fail(f"btf {command} finished before the interrupt: make its data larger")
     assert code == 130 and len(lines) == 1 and "interrupted" in lines[0], (code, err)
     assert not out.exists() and temporaries(tmp_path) == []
 
