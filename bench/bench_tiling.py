@@ -12,7 +12,9 @@ with ``--tileable`` (overlap: the default, an eighth of the side). Figures:
 * **seams**: every step of a 3 x 3 repeat between texels that were not neighbours in the extrapolation
   (along the cuts and across the edges), over the steps between those that were
   (:func:`btf_core.extrapolate.tiling.seam_ratio`), tile and plain (the plain output's seams are its
-  edges);
+  edges); pairs that a bent seam made diagonal neighbours (or one texel apart along the seam) are
+  counted apart, as **bent**, with their share of all the repeat's pairs, and the largest shift and
+  slope of the bend per axis;
 * **interior**: the log RMSE against the ground truth (1024 texels x all pairs, as a ratio to the
   oracle's) and the contrast (standard deviation of the high-passed top view) of the interior, tile
   and plain, which are the same texels; and the contrast of the whole tile against the whole plain
@@ -20,8 +22,8 @@ with ``--tileable`` (overlap: the default, an eighth of the side). Figures:
 * **maps**: the wrap ratios of every fitted map of the tile (a quick fit: 128 pairs, 6 iterations,
   no sheen; the seam is about which texels, not about the fit's accuracy).
 
-Writes docs/tiling_table.md and docs/tiling.png (the leather's top view repeated 3 x 3, plain beside
-tileable). Prints figures; never fails on a number.
+Writes docs/tiling_table.md, docs/tiling.png (the leather's top view repeated 3 x 3, plain beside
+tileable) and docs/tiling_wood.png (the wood's). Prints figures; never fails on a number.
 
 Usage: python bench/bench_tiling.py [--dir build/paper_study] [--materials leather,...] [--texels 1024]
 """
@@ -53,6 +55,9 @@ from btf_core.synth.truth import load_truth  # noqa: E402
 from study import MATERIALS, make_data  # noqa: E402
 
 HIGHPASS_TEXELS = 4.0
+#: the materials whose 3 x 3 repeat is drawn (plain beside tileable): the leather, and the wood whose
+#: rings the seam bends into each other
+PICTURES = ("leather", "wood")
 QUICK_FIT = FitOptions(pairs=128, holdout=64, iterations=6, sheen="off")
 
 
@@ -99,7 +104,7 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
                "interior_log_ratio": {k: ev["log_ratio_to_oracle"][k] for k in inner},
                "interior_contrast": {"tile": contrast(img_t[y0:y1, x0:x1]), "plain": contrast(img_p[y0:y1, x0:x1])},
                "contrast": {"tile": contrast(img_t), "plain": contrast(img_p)},
-               "cut_cost": rec["cut_cost"]}
+               "cut_cost": rec["cut_cost"], "warp": rec.get("warp") or {}}
         if label == "paper":
             t0 = time.perf_counter()
             fr = fit_btf(tile.btf, QUICK_FIT)
@@ -132,14 +137,21 @@ def write_picture(path: Path, plain, tile, scale: int = 1):
 
 def table(results: dict) -> str:
     f2 = lambda x: f"{x:.2f}"  # noqa: E731
-    lines = ["| material | method | seams plain | seams tileable (cols / rows) | wrap tileable cols / rows (rank) | "
+    lines = ["| material | method | seams plain | seams tileable (cols / rows) | bent: step (share of pairs) | "
+             "bend: max shift, slope (axis) | wrap tileable cols / rows (rank) | "
              "interior log RMSE / oracle: tile (plain) | contrast tile / plain | tiling s |",
-             "|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for mat, rows in results.items():
         for label, r in rows.items():
             sp, st, wt = r["seams_plain"], r["seams"], r["wrap_tile"]
+            n_pairs = 2 * r["size"][0] * r["size"][1]
+            bent = (f"{f2(st['bent_ratio'])} ({100 * st['bent_pairs'] / n_pairs:.1f} %)"
+                    if st.get("bent_pairs") else "none")
+            bend = ", ".join(f"{w['max_shift_texels']}, {w['max_slope']:.2f} ({axis})"
+                             for axis, w in (r.get("warp") or {}).items()) or "straight"
             lines.append(f"| {mat} | {label} | {f2(sp['ratio'])} | {f2(st['ratio'])} ({f2(st['columns'])} / "
-                         f"{f2(st['rows'])}) | {f2(wt['columns'])} / {f2(wt['rows'])} ({f2(wt['columns_rank'])}, "
+                         f"{f2(st['rows'])}) | {bent} | {bend} | {f2(wt['columns'])} / {f2(wt['rows'])} "
+                         f"({f2(wt['columns_rank'])}, "
                          f"{f2(wt['rows_rank'])}) | {f2(r['interior_log_ratio']['tile'])} "
                          f"({f2(r['interior_log_ratio']['plain'])}) | "
                          f"{r['contrast']['tile'] / r['contrast']['plain']:.3f} | {r['tiling_s']:.2f} |")
@@ -150,6 +162,10 @@ def table(results: dict) -> str:
         m = rows["paper"]["maps"]
         lines.append(f"| {mat} | " + " | ".join(f"{f2(m[k]['seams'])} ({f2(m[k]['columns'])} / {f2(m[k]['rows'])})"
                                                 for k in keys) + " |")
+    lines += ["", "Seams: cut pairs only (bent pairs apart, their share of all the repeat's neighbour pairs); "
+              "wrap: one pair of edges, a sample of the spread inside (rank), and on the wood the rings run along "
+              "its rows, so one row step can be the largest. Measured on a 2-core machine; tiling s: the wall "
+              "time of the tile's planning."]
     return "\n".join(lines) + "\n"
 
 
@@ -160,12 +176,20 @@ def main(argv=None) -> int:
     ap.add_argument("--texels", type=int, default=1024)
     ap.add_argument("--table", default=str(ROOT / "docs" / "tiling_table.md"))
     ap.add_argument("--picture", default=str(ROOT / "docs" / "tiling.png"))
+    ap.add_argument("--table-from", help="write the table from this tiling_results.json, measure nothing")
     a = ap.parse_args(argv)
+    if a.table_from:
+        Path(a.table).write_text(table(json.loads(Path(a.table_from).read_text())))
+        return 0
     results = {}
     for mat in a.materials.split(","):
         folder = Path(a.dir) / mat
         make_data(folder, mat)
-        results[mat] = run(folder, a.texels, Path(a.picture) if mat == "leather" and a.picture else None)
+        picture = Path(a.picture) if a.picture and mat != "leather" else None
+        if picture is not None:  # docs/tiling.png for the leather, docs/tiling_wood.png and so on
+            picture = picture.with_name(f"{picture.stem}_{mat}{picture.suffix}")
+        results[mat] = run(folder, a.texels, Path(a.picture) if mat == "leather" and a.picture else
+                           picture if mat in PICTURES else None)
     Path(a.dir, "tiling_results.json").write_text(json.dumps(results, indent=1))
     if a.table:
         Path(a.table).write_text(table(results))

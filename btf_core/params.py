@@ -280,7 +280,8 @@ class ExtrapolationParams:
                                         "--auto chooses it")
     tileable: bool = param(False, key="tileable", label="Tileable",
                            help="make the output tile seamlessly: minimum-error cuts join its opposite edges "
-                                "through an overlap band, which the output is smaller by")
+                                "through an overlap band, which the output is smaller by, bending a grain or "
+                                "a print into itself where it meets out of phase")
     tile_overlap_mm: float | None = param(None, key="tile_overlap", label="Tile overlap", unit="mm", minimum=0.0,
                                           metavar="MM", ui_default=0.0,
                                           help="width of the band where --tileable joins the edges (default, or 0 "

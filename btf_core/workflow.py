@@ -242,7 +242,8 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
 
 
 #: a tile's seams: steps across them above this many times a neighbour step are said (``btf
-#: extrapolate --tileable``); the synthetic leather and fibre join at 0.9-1.1, a wood's grain at 2-6
+#: extrapolate --tileable``); the synthetic leather and fibre join at 0.9-1.1, a wood's grain bent into
+#: itself at 1.2-1.4 (2-6 straight)
 TILE_SEAM_WARN = 1.5
 
 
@@ -311,6 +312,9 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
         lines.append(f"tileable: {t['size_texels'][0]} x {t['size_texels'][1]} texels, edges joined through "
                      f"{t['overlap_texels'][0]} x {t['overlap_texels'][1]} texels; steps across the seams "
                      f"{sx:.2f} (columns) and {sy:.2f} (rows) times a neighbour step")
+        for axis, wp in (t.get("warp") or {}).items():
+            lines.append(f"tileable: the {axis}' seam bends the material by up to {wp['max_shift_texels']} texels "
+                         f"(slope {wp['max_slope']:.2f}) so that its structure continues across the edges")
         if max(sx, sy) > TILE_SEAM_WARN:
             lines.append(f"warning: a repeat of this tile will show its seams (steps {max(sx, sy):.1f} times a "
                          "neighbour's): the material's structure (a grain, a print larger than the overlap) does "

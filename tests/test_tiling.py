@@ -255,3 +255,56 @@ def test_a_searched_overlap_joins_a_periodic_texture_in_phase():
     rec = plan.to_json()
     assert rec["overlap_texels"] == [mx, my] and tl.requested_overlap(rec) == (5, 20)
     assert tl.requested_overlap(fixed.to_json()) == 12
+    assert plan.warp is None and rec["warp"] == {}  # joined straight: nothing to bend
+
+
+def rings(H, W, drift, seed=3):
+    """A wood-like field: bands along x whose height drifts by ``drift`` texels across the width (so
+    the right edge meets the left that much lower), with texel noise."""
+    rng = np.random.default_rng(seed)
+    profile = ndimage.gaussian_filter1d(rng.standard_normal(4 * H), 2.0) * 4
+    y = np.arange(H)[:, None] + drift * np.arange(W)[None, :] / W
+    f = np.interp(y, np.arange(4 * H) - H, profile)[..., None] * np.array([1.0, 0.7, 0.4])
+    return f + 0.1 * rng.standard_normal((H, W, 3))
+
+
+@pytest.mark.parametrize("axis", ["columns", "rows"])
+def test_a_bent_seam_joins_rings_that_meet_out_of_phase(axis, monkeypatch):
+    """Rings across the column seam (the rows' seam: the same field transposed) that meet the opposite
+    edge 5 texels off: no cut joins them; moving the band's texels along the seam does, and a repeat's
+    seams step like neighbours while the interior stays the extrapolation's own. (A whole number of
+    texels: what is left of a fraction is a seam no choice of texels removes.)"""
+    m = 24  # a bend of at most a quarter of the overlap: 5 texels
+    f = rings(96, 128, drift=5.0 * 128 / (128 - m))  # the edges of the tile meet 5 texels off
+    if axis == "rows":
+        f = np.ascontiguousarray(f.transpose(1, 0, 2))
+    H, W = f.shape[:2]
+    flat = f.reshape(H * W, -1)
+    plan = tl.tile_plan(f, m)
+    assert set(plan.warp) == {axis} and plan.warp[axis]["max_shift_texels"] == 5
+    assert plan.to_json()["warp"] == plan.warp
+    src = plan.source
+    tile = flat[src]
+    assert np.array_equal(tile[m:, m:], f[m:H - m, m:W - m])  # outside the bands, untouched
+    assert src.min() >= 0 and src.max() < H * W  # texels moved, never made
+    bent = tl.seam_ratio(tile, src, W)
+    monkeypatch.setattr(tl, "WARP_GAIN", 0.0)  # the straight join, for comparison
+    straight_plan = tl.tile_plan(f, m)
+    assert straight_plan.warp is None
+    straight = tl.seam_ratio(flat[straight_plan.source], straight_plan.source, W)
+
+    def this_seam(plan):  # outside the other axis's band, whose cut crosses the rings where it moves
+        away = (slice(m, None), slice(None)) if axis == "columns" else (slice(None), slice(m, None))
+        return tl.seam_ratio(flat[plan.source][away], plan.source[away], W)[axis]
+    assert this_seam(straight_plan) > 10 and this_seam(plan) < 1.5, (this_seam(straight_plan), this_seam(plan))
+    assert straight[axis] > 3 * bent[axis], (straight, bent)
+    assert bent["bent_pairs"] > 0 and np.isfinite(bent["bent_ratio"]) and straight["bent_pairs"] == 0
+    key = "seam_step_ratio_x" if axis == "columns" else "seam_step_ratio_y"
+    assert plan.cost[key] < 0.5 * straight_plan.cost[key]
+
+
+def test_a_warp_that_moves_nothing_costs_what_a_straight_join_does():
+    A, B = smooth_field(20, 7, seed=4), smooth_field(20, 7, seed=5)
+    i = np.broadcast_to(np.arange(20)[:, None], (20, 7))
+    for straight, warped in zip(tl._cost(A, B), tl._warped_cost(A, B, i, i, lambda k: np.clip(k, 0, 19))):
+        assert np.allclose(straight, warped)

@@ -8,6 +8,11 @@ first. The last ``m`` columns are then dropped, so the tile's right edge continu
 edge through texels that were neighbours in the extrapolation. The same is done for the rows, with a
 cut that is itself periodic across the columns, so the corners tile too.
 
+Where the opposite edges' structure meets out of phase along the seam (a wood's rings a few texels
+higher, a print's stripes a little to the side), no cut joins them: each axis also matches the two
+strips along the seam (:func:`_shift`) and takes that displacement up across the band, moving texels
+along the seam so that both strips meet where the cut runs (:func:`_try_overlap`).
+
 The output is ``(W - m) x (H - m)`` texels. Outside the two bands ``[0, m)`` (columns and rows) every
 texel is the extrapolation's texel at the same position, bit for bit; inside them texels come from the
 opposite edge, so a ground truth matches only the interior (:func:`interior`). Nothing is averaged: a
@@ -64,6 +69,8 @@ class TilePlan:
     cost : the cuts' mean cost per row and, for scale, the mean step between horizontal and vertical
         neighbours in the extrapolation; ``seam_step_ratio_x`` (``_y``): the mean step across the
         column (row) cut over a neighbour step, 1 where a seam is like any two neighbours.
+    warp : per axis (``columns``, ``rows``) whose seam was bent: the largest and the mean displacement
+        taken up along it (texels) and the largest slope; None where both were joined straight.
     """
 
     source: np.ndarray
@@ -72,6 +79,7 @@ class TilePlan:
     row_cut: np.ndarray
     cost: dict
     search: dict | None = None
+    warp: dict | None = None
 
     @property
     def shape(self) -> tuple:
@@ -83,8 +91,10 @@ class TilePlan:
         return {"overlap_texels": [mx, my], "size_texels": [w, h],
                 "interior": {"x0": mx, "y0": my, "x1": w, "y1": h},
                 **({"overlap_search": self.search} if self.search else {}),
-                "method": "minimum-error cuts through an overlap of the opposite edges (image quilting); "
-                          "texels chosen, never averaged",
+                "method": "minimum-error cuts through an overlap of the opposite edges (image quilting), "
+                          "the edges' displacement along a seam taken up across its band; texels chosen, "
+                          "never averaged",
+                "warp": self.warp or {},
                 "cut_cost": {k: float(v) for k, v in self.cost.items()}}
 
 
@@ -198,12 +208,26 @@ def _cost(A, B):
 #: a searched overlap: the smallest whose cut adds at most this much more than the best one's (a larger
 #: overlap gives a cut more room but the tile less of the material)
 SEARCH_TOLERANCE = 0.05
+#: the largest displacement along a seam that a join takes up (texels), and its largest slope across
+#: the overlap band (texels along per texel across)
+MAX_SHIFT = 32
+SHIFT_SLOPE = 0.25
+#: the texels each side along the seam over which a displacement is compared
+SHIFT_WINDOW = 6
+#: a displacement's cost per texel of it (up to the largest) and per texel it moves along the seam, in
+#: the median comparison's units: rings or stripes repeat, and of two matches the nearer one bends less
+SHIFT_PRIOR = 0.3
+SHIFT_MOVE = 0.3
+#: a warped join is taken only where its cut costs at most this fraction of the straight one's. (Its
+#: bent rows are not charged: Kwatra's measure counts each texel moved by one along a wood's rings as
+#: a step across them, and found a 5.6x seam cheaper than rings bent into each other.)
+WARP_GAIN = 0.8
 
 
 def _axis_cut(first, last, overlaps, closed: bool):
     """The overlap and cut of one axis. ``first``, ``last`` (n, M, d): features of the first and last M
     columns (M = the largest overlap tried); ``overlaps``: the m to try. Returns (m, cut, step cost
-    along the cut per row, {m: cost per row})."""
+    along the cut per row, {m: cost per row}, warp: None or the (n, m) rows of each strip)."""
     M = first.shape[1]
     tried = {}
     overlaps = list(overlaps)
@@ -216,18 +240,94 @@ def _axis_cut(first, last, overlaps, closed: bool):
             tried[m] = _try_overlap(first, last, M, m, closed)
     best = min(v[0] for v in tried.values())
     m = min(k for k, v in tried.items() if v[0] <= (1 + SEARCH_TOLERANCE) * best)
-    return m, tried[m][1], tried[m][2], {k: round(v[0], 6) for k, v in sorted(tried.items())}
+    return m, tried[m][1], tried[m][2], {k: round(v[0], 6) for k, v in sorted(tried.items())}, tried[m][3]
 
 
 def _try_overlap(first, last, M, m, closed):
-    """(cost per row, cut, mean step cost along it) of the overlap m (:func:`_axis_cut`)."""
-    step, up, down = _cost(first[:, :m], last[:, M - m:])
+    """(cost per row, cut, mean step cost along it, warp) of the overlap m (:func:`_axis_cut`).
+
+    warp : None (a straight join), or (ia, ib, shift): the (n, m) positions along the seam in the first
+    and the last strip of each band texel, and the (n,) displacement taken up. The last strip's texel
+    i lies at i + s_i in the first (:func:`_shift`); across the band (x = 0 .. m - 1, t = x / (m - 1))
+    the first strip is read at i + s_i (1 - t) and the last at i - s_i t, so both meet wherever the
+    cut runs, and each is itself at its pinned edge: the last strip where it continues the tile's far
+    edge (t = 0), the first where the untouched interior begins (t = 1). Texels are moved, never mixed.
+    The warp is kept where its cut costs at most :data:`WARP_GAIN` of the straight one's.
+    """
+    A, B = first[:, :m], last[:, M - m:]
+    straight = _cut_through(A, B, closed)
+    S = min(MAX_SHIFT, int(SHIFT_SLOPE * (m - 1)))
+    if S < 1:
+        return straight
+    shift = _shift(A, B, S, closed)
+    if not shift.any():
+        return straight
+    n = A.shape[0]
+    t = np.arange(m) / (m - 1)
+    i = np.arange(n)[:, None]
+    wrap = (lambda k: k % n) if closed else (lambda k: np.clip(k, 0, n - 1))
+    taken = np.rint(shift[:, None] * t[None, :]).astype(np.int64)  # so that ia - ib is the shift itself
+    ia = wrap(i + shift[:, None] - taken)
+    ib = wrap(i - taken)
+    warped = _cut_through(A, B, closed, (ia, ib, wrap))
+    if warped[0] < WARP_GAIN * straight[0]:
+        return (*warped[:3], (ia, ib, shift))
+    return straight
+
+
+def _cut_through(A, B, closed, warp=None):
+    """(cost per row, cut, mean step cost along it, None) of the strips A (from the cut on) and B, read
+    straight or through ``warp`` = (ia, ib, wrap) (:func:`_try_overlap`)."""
+    step, up, down = _cost(A, B) if warp is None else _warped_cost(A, B, *warp)
+    m = A.shape[1]
     cut = _cut(step, 1, m, up, down, closed=closed)
     n = len(cut)
     moves = np.diff(cut)
     total = step[np.arange(n), cut].sum() + up[np.arange(n - 1), cut[:-1]][moves == 1].sum() \
         + down[np.arange(n - 1), cut[:-1]][moves == -1].sum()
-    return float(total / n), cut, float(step[np.arange(n), cut].mean())
+    return float(total / n), cut, float(step[np.arange(n), cut].mean()), None
+
+
+def _warped_cost(A, B, ia, ib, wrap):
+    """:func:`_cost` of the strips read through a warp: each side's texel against the one that would
+    have been beside (above, below) the other side's in *its* strip. Read straight this is ``_cost``;
+    bent, it charges a cut that falls where a strip's source row moves (a step across the rings) and
+    not one that falls where the two sides are aligned."""
+    m = A.shape[1]
+    x = np.arange(m)[None, :]
+    Aw, Bw = A[ia, x], B[ib, x]
+    step = np.full(Aw.shape[:2], np.inf)
+    step[:, 1:] = _sq(B[ib[:, :-1], x[:, 1:]], Aw[:, 1:]) + _sq(A[ia[:, 1:], x[:, :-1]], Bw[:, :-1])
+    # up, at [i, j]: column j, A's texel in row i above B's in row i + 1
+    up = _sq(A[wrap(ia[:-1] + 1), x], Bw[1:]) + _sq(B[wrap(ib[1:] - 1), x], Aw[:-1])
+    # down, at [i, j]: column j - 1, B's texel in row i above A's in row i + 1
+    down = np.zeros_like(up)
+    xl = x[:, :-1]
+    down[:, 1:] = _sq(B[wrap(ib[:-1, :-1] + 1), xl], Aw[1:, :-1]) + _sq(A[wrap(ia[1:, :-1] - 1), xl], Bw[:-1, :-1])
+    return step, up, down
+
+
+def _shift(A, B, S, closed):
+    """Per texel i along the seam, the displacement s_i (|s_i| <= S, moving at most one texel per
+    texel along the seam) by which the last strip's texels lie from the first's: ``B[i] ~ A[i + s_i]``,
+    compared over the whole overlap and a window of :data:`SHIFT_WINDOW` texels each side. A wood's
+    rings meet the opposite edge a few texels higher or lower, a print's stripes a little to the side:
+    no cut joins those, a shift taken up across the band does."""
+    from scipy import ndimage
+    n = A.shape[0]
+    ks = np.arange(-S, S + 1)
+    a = A.reshape(n, -1).astype(np.float64)
+    b = B.reshape(n, -1).astype(np.float64)
+    rows = (np.arange(-S, n + S) % n) if closed else np.clip(np.arange(-S, n + S), 0, n - 1)
+    windows = np.lib.stride_tricks.sliding_window_view(a[rows], len(ks), axis=0)  # (n, m d, 2S + 1)
+    # |b_i - a_(i+k)|^2 over the overlap, as norms and one correlation per shift
+    norms_a = np.einsum("if,if->i", a, a)[rows][np.arange(n)[:, None] + np.arange(len(ks))[None, :]]
+    D = (np.einsum("if,if->i", b, b)[:, None] + norms_a - 2 * np.einsum("if,ifk->ik", b, windows)) / A.shape[1]
+    D = ndimage.uniform_filter1d(D, 2 * SHIFT_WINDOW + 1, axis=0, mode="wrap" if closed else "nearest")
+    scale = float(np.median(D)) or 1.0
+    D = D + SHIFT_PRIOR * scale * np.abs(ks)[None, :] / S  # of two equal matches, the smaller shift
+    move = np.full((n - 1, len(ks)), SHIFT_MOVE * scale)
+    return _cut(D, 0, len(ks), move, move, closed=closed) - S
 
 
 def tile_plan(features, overlap, *, width: int | None = None, height: int | None = None,
@@ -260,18 +360,29 @@ def tile_plan(features, overlap, *, width: int | None = None, height: int | None
     x = np.arange(hi)[None, :]
     # columns: the last m columns over the first m; cut >= 1 so that column 0 of the tile comes from
     # column W - m, the neighbour of the tile's last column W - m - 1
-    mx, col_cut, cost_c, tried_x = _axis_cut(feat(rows * W + x), feat(rows * W + W - hi + x), overlaps, False)
+    mx, col_cut, cost_c, tried_x, warp_x = _axis_cut(feat(rows * W + x), feat(rows * W + W - hi + x), overlaps,
+                                                     False)
     Wt = W - mx
     xt = np.arange(Wt)
-    col_src = np.where(xt[None, :] < col_cut[:, None], Wt + xt[None, :], xt[None, :])  # (H, Wt) column in E
-    comp = rows * W + col_src  # (H, Wt): flat index into E of the column-joined image
+    left = xt[None, :] < col_cut[:, None]
+    col_src = np.where(left, Wt + xt[None, :], xt[None, :])  # (H, Wt) column in E
+    row_src = np.broadcast_to(rows, (H, Wt)).copy()
+    if warp_x is not None:  # the band's rows, shifted along the seam
+        ia, ib, _ = warp_x
+        row_src[:, :mx] = np.where(left[:, :mx], ib, ia)
+    comp = row_src * W + col_src  # (H, Wt): flat index into E of the column-joined image
     # rows: the last m rows of the column-joined image over its first m, with a periodic cut
-    my, row_cut, cost_r, tried_y = _axis_cut(np.swapaxes(feat(comp[:hi]), 0, 1),
-                                             np.swapaxes(feat(comp[H - hi:]), 0, 1), overlaps, True)
+    my, row_cut, cost_r, tried_y, warp_y = _axis_cut(np.swapaxes(feat(comp[:hi]), 0, 1),
+                                                     np.swapaxes(feat(comp[H - hi:]), 0, 1), overlaps, True)
     Ht = H - my
     y = np.arange(Ht)
-    row_src = np.where(y[:, None] < row_cut[None, :], Ht + y[:, None], y[:, None])  # (Ht, Wt)
-    source = np.take_along_axis(comp, row_src, axis=0)
+    top = y[:, None] < row_cut[None, :]
+    row_src = np.where(top, Ht + y[:, None], y[:, None])  # (Ht, Wt)
+    col_in = np.broadcast_to(xt[None, :], (Ht, Wt)).copy()
+    if warp_y is not None:  # the band's columns (of the periodic column-joined image), shifted
+        ia, ib, _ = warp_y  # (Wt, my), along the seam first
+        col_in[:my] = np.where(top[:my], ib.T, ia.T)
+    source = comp[row_src, col_in]
     rng = np.random.default_rng(seed)
     n = int(min(n_neighbours, H * (W - 1)))
     py, px = rng.integers(0, H, n), rng.integers(0, W - 1, n)
@@ -280,15 +391,17 @@ def tile_plan(features, overlap, *, width: int | None = None, height: int | None
     scale_y = np.mean(np.sum((feat((py + 1) * W + px) - feat(py * W + px)) ** 2, axis=1, dtype=np.float64))
     # the steps across the cuts themselves, against a neighbour step: what a repeat shows (1: a seam
     # like any two neighbours)
-    ys = np.arange(H)
-    seam_x = np.mean(np.sum((feat(ys * W + Wt + col_cut - 1) - feat(ys * W + col_cut)) ** 2, axis=-1))
-    xs = np.arange(Wt)
-    seam_y = np.mean(np.sum((feat(comp[Ht + row_cut - 1, xs]) - feat(comp[row_cut, xs])) ** 2, axis=-1))
+    ys, xs = np.arange(H), np.arange(Wt)
+    seam_x = np.mean(np.sum((feat(comp[ys, col_cut - 1]) - feat(comp[ys, col_cut])) ** 2, axis=-1))
+    seam_y = np.mean(np.sum((feat(source[row_cut - 1, xs]) - feat(source[row_cut, xs])) ** 2, axis=-1))
     dtype = np.int32 if H * W < 2 ** 31 else np.int64
     cost = {"column_cut": cost_c, "row_cut": cost_r, "neighbours_x": float(scale_x), "neighbours_y": float(scale_y),
             "seam_step_ratio_x": float(seam_x / scale_x) if scale_x > 0 else float("nan"),
             "seam_step_ratio_y": float(seam_y / scale_y) if scale_y > 0 else float("nan")}
-    plan = TilePlan(source.astype(dtype), (mx, my), col_cut, row_cut, cost)
+    warp = {name: {"max_shift_texels": int(np.abs(w[2]).max()), "mean_shift_texels": float(np.abs(w[2]).mean()),
+                   "max_slope": float(np.abs(w[2]).max() / max(m - 1, 1))}
+            for name, w, m in (("columns", warp_x, mx), ("rows", warp_y, my)) if w is not None}
+    plan = TilePlan(source.astype(dtype), (mx, my), col_cut, row_cut, cost, warp=warp or None)
     if lo != hi:
         plan.search = {"overlaps_tried": [lo, hi], "tolerance": SEARCH_TOLERANCE,
                        "columns_cost_per_row": tried_x, "rows_cost_per_row": tried_y}
@@ -341,24 +454,35 @@ def seam_ratio(image, source, width: int) -> dict:
     (along the cuts, the wrap-around included), over the steps between texels that were.
 
     image : (H', W') or (H', W', c), a map of the tile; source : :attr:`TilePlan.source` (H', W');
-    width : W, the extrapolation's width. Pairs are taken periodically (the tile repeated). Returns
-    ``ratio`` (mean squared step over seam pairs / over the others), ``pairs`` (how many seam pairs),
-    and the same per axis.
+    width : W, the extrapolation's width. Pairs are taken periodically (the tile repeated). A pair is
+    *natural* where the second texel's source is the first's neighbour in that direction; *bent* where
+    it is within one texel of that neighbour (a warp moved it along the seam: a diagonal neighbour, the
+    same texel, or one texel further on); a *seam* pair otherwise. Returns ``ratio`` (mean squared step
+    over seam pairs / over natural pairs, both axes), ``pairs`` (how many seam pairs), the same per
+    axis (``columns``, ``rows``), and for the bent pairs ``bent_pairs`` and ``bent_ratio`` (their mean
+    step over the natural pairs', what a bend adds across the rings or stripes it bends).
     """
     a = np.asarray(image, np.float64)
     a = a.reshape(a.shape[0], a.shape[1], -1)
     src = np.asarray(source, np.int64)
-    out = {"pairs": 0}
-    seam_sum = seam_n = rest_sum = rest_n = 0.0
-    for axis, step, name in ((1, 1, "columns"), (0, int(width), "rows")):
-        nxt = np.roll(src, -1, axis=axis)
+    sy, sx = np.divmod(src, int(width))
+    out = {"pairs": 0, "bent_pairs": 0}
+    sums = {"seam": [0.0, 0], "natural": [0.0, 0], "bent": [0.0, 0]}
+    for axis, (ey, ex), name in ((1, (0, 1), "columns"), (0, (1, 0), "rows")):
+        dy = np.roll(sy, -1, axis=axis) - sy - ey
+        dx = np.roll(sx, -1, axis=axis) - sx - ex
         d = np.mean((np.roll(a, -1, axis=axis) - a) ** 2, axis=2)
-        seam = nxt != src + step
-        out[name] = float(d[seam].mean() / d[~seam].mean()) if seam.any() and (~seam).any() else float("nan")
-        seam_sum += d[seam].sum()
-        seam_n += seam.sum()
-        rest_sum += d[~seam].sum()
-        rest_n += (~seam).sum()
+        natural = (dy == 0) & (dx == 0)
+        bent = ~natural & (np.abs(dy) <= 1) & (np.abs(dx) <= 1)
+        seam = ~natural & ~bent
+        out[name] = float(d[seam].mean() / d[natural].mean()) if seam.any() and natural.any() else float("nan")
+        for key, sel in (("seam", seam), ("natural", natural), ("bent", bent)):
+            sums[key][0] += d[sel].sum()
+            sums[key][1] += int(sel.sum())
         out["pairs"] += int(seam.sum())
-    out["ratio"] = float((seam_sum / seam_n) / (rest_sum / rest_n)) if seam_n and rest_n else float("nan")
+        out["bent_pairs"] += int(bent.sum())
+    mean = {k: v[0] / v[1] if v[1] else float("nan") for k, v in sums.items()}
+    out["ratio"] = float(mean["seam"] / mean["natural"]) if sums["seam"][1] and sums["natural"][1] else float("nan")
+    out["bent_ratio"] = float(mean["bent"] / mean["natural"]) if sums["bent"][1] and sums["natural"][1] \
+        else float("nan")
     return out
