@@ -9,7 +9,10 @@ options (``--sheen auto`` by default: its trial fits are in the time); printed: 
 per texel, held-out RMSE and log RMSE (log(value + 0.01)) of the fitted ABRDF against the BTF on
 the fit's own held-out pairs, the same log RMSE on a fixed **evaluation set** of 2048 pairs that no
 fit trains on (drawn from the seed-0 pair permutation beyond its first 2048, so that fits with
-different pair counts are scored on the same pairs), the sheen decision, and the fitted maps' means.
+different pair counts are scored on the same pairs), the fitted material **between the samples**
+(:func:`between_samples`: against the BTF interpolated at random directions, as a renderer sees it,
+with the largest ratio of model to BTF there: a highlight no pair showed), the texels the peak guard
+fitted again, the sheen decision, and the fitted maps' means.
 
 ``--compare REV`` also runs the fit of the git revision REV (``git archive REV btf_core`` in a
 temporary folder, this script beside it, in a child process, on the very same sample BTF) and
@@ -104,6 +107,40 @@ def evaluation_log_rmse(btf, maps: dict, eps: float = 0.01, chunk: int = 256) ->
     return float(np.sqrt(sse / count))
 
 
+def between_samples(btf, maps: dict, n_texels: int = 256, n_pairs: int = 512, seed: int = 0) -> dict:
+    """The fitted maps against the BTF *between* its sampled directions, as a renderer sees it: the
+    BTF interpolated (``decode_at``, ``beyond="cosine"``) at random (light, view) pairs uniform in the
+    sampled cone, on ``n_texels`` seeded texels. Returns the linear RMSE, the log RMSE and ``spikes``:
+    the share of values where the fitted model exceeds 8 times the BTF there (plus 0.01 1/sr),
+    highlights the BTF does not have, and the largest such ratio."""
+    rng = np.random.default_rng(seed)
+    cmin = float(np.min(btf.lights.vectors[:, 2]))
+
+    def dirs(k):
+        z = rng.uniform(cmin, 1.0, k)  # uniform in solid angle over the cone
+        phi = rng.uniform(0, 2 * np.pi, k)
+        r = np.sqrt(1 - z * z)
+        return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    L, V = dirs(n_pairs), dirs(n_pairs)
+    texels = np.sort(rng.choice(btf.n_texels, min(n_texels, btf.n_texels), replace=False))
+    ty, tx = np.divmod(texels, btf.width)
+    ref = btf.decode_at(np.repeat(tx, n_pairs).astype(float), np.repeat(ty, n_pairs).astype(float),
+                        np.tile(L, (texels.size, 1)), np.tile(V, (texels.size, 1)), beyond="cosine")
+    if btf.cosine_flag:
+        ref = ref * np.tile(L[:, 2], texels.size)[:, None]
+    ref = ref.reshape(texels.size, n_pairs, 3)
+    base, rough = maps["base_color"].reshape(-1, 3)[texels], maps["roughness"].reshape(-1)[texels]
+    spec, normal = maps["specular"].reshape(-1)[texels], maps["normal"].reshape(-1, 3)[texels]
+    sheen = None if maps["sheen"] is None else maps["sheen"].reshape(-1)[texels]
+    mod = pm.evaluate(base[:, None], rough[:, None], spec[:, None], normal[:, None], L[None], V[None],
+                      sheen_weight=None if sheen is None else sheen[:, None],
+                      sheen_roughness=maps["sheen_roughness"] or 0.5)
+    e = np.log(np.maximum(mod, 0.0) + 0.01) - np.log(np.maximum(ref, 0.0) + 0.01)
+    ratio = (mod.mean(axis=2) + 0.01) / (np.maximum(ref.mean(axis=2), 0.0) + 0.01)
+    return {"rmse": float(np.sqrt(np.mean((mod - ref) ** 2))), "log_rmse": float(np.sqrt(np.mean(e * e))),
+            "spikes": float(np.mean(ratio > 8.0)), "max_ratio": float(ratio.max())}
+
+
 def run_fit(btf, sheen: str) -> dict:
     """Fit ``btf`` with the default options (and ``sheen``): figures and the maps."""
     t0, c0 = time.perf_counter(), time.process_time()
@@ -114,6 +151,7 @@ def run_fit(btf, sheen: str) -> dict:
             "texels": int(btf.n_texels), "holdout_rmse": st["holdout"]["rmse"],
             "holdout_log_rmse": st["holdout"]["log_rmse"], "train_log_rmse": st["train"]["log_rmse"],
             "sheen": "off" if res.sheen is None else f"on (r {res.constants['sheen_roughness']})",
+            "guarded": res.stats.get("peak_guard", {}).get("texels"),
             "maps": {"base_color": res.base_color, "normal": res.normal, "roughness": res.roughness,
                      "specular": res.specular, "sheen": res.sheen,
                      "sheen_roughness": res.constants.get("sheen_roughness")}}
@@ -156,8 +194,9 @@ def main(argv=None) -> int:
           f"{o.holdout} held-out pairs, at most {o.iterations} LM iterations), sheen {args.sheen}; evaluation set "
           f"{EVAL_PAIRS} pairs" + (f"; before = {args.compare}" if args.compare else ""))
     print("| family | run | fit s (CPU s) | ms / texel | LM steps / texel | held-out RMSE | held-out log RMSE | "
-          "evaluation log RMSE | train log RMSE | sheen | mean base colour | mean roughness | mean specular |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "evaluation log RMSE | train log RMSE | between samples: RMSE / log RMSE / spikes (max ratio) | "
+          "peak-guarded texels | sheen | mean base colour | mean roughness | mean specular |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     changes = []
     for fam in args.families.split(","):
         btf = sample_btf(fam, args.size)
@@ -166,11 +205,14 @@ def main(argv=None) -> int:
             runs.insert(0, ("before", run_revision(args.compare, btf, args.sheen)))
         for label, r in runs:
             r["eval_log_rmse"] = evaluation_log_rmse(btf, r["maps"])
+            r["between"] = bw = between_samples(btf, r["maps"])
             mp = r["maps"]
             steps = "-" if r["steps"] is None else f"{r['steps']:.2f}"
             print(f"| {fam} | {label} | {r['time_s']:.1f} ({r['cpu_s']:.1f}) | {1e3 * r['time_s'] / r['texels']:.1f} | "
                   f"{steps} | {r['holdout_rmse']:.4f} | {r['holdout_log_rmse']:.4f} | {r['eval_log_rmse']:.4f} | "
-                  f"{r['train_log_rmse']:.4f} | {r['sheen']} | "
+                  f"{r['train_log_rmse']:.4f} | {bw['rmse']:.4f} / {bw['log_rmse']:.4f} / "
+                  f"{100 * bw['spikes']:.2f} % ({bw['max_ratio']:.3g}) | "
+                  f"{'-' if r.get('guarded') is None else r['guarded']} | {r['sheen']} | "
                   f"{np.round(mp['base_color'].reshape(-1, 3).mean(0), 3).tolist()} | {mp['roughness'].mean():.2f} | "
                   f"{mp['specular'].mean():.2f} |", flush=True)
         if args.compare:

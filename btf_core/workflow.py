@@ -374,6 +374,11 @@ def fit(btf, output, name: str | None = None, *, sheen: str | None = None, forma
                "output_bytes": sum(_size_bytes(f) for f in files)}
     lines = [f"texture set {rec['name']}: {result.width} x {result.height} texels ({st['texels_fitted']} fitted)",
              f"held-out ABRDF RMSE {hold['rmse']:.4g}, log RMSE {hold['log_rmse']:.3f}"]
+    guarded = st.get("peak_guard", {}).get("texels", 0)
+    figures["peak_guarded_texels"] = guarded
+    if guarded:
+        lines.append(f"{guarded} texels fitted again with a broader highlight: their first fit peaked over "
+                     f"{st['peak_guard']['ratio']:g} times the brightest value their pairs showed")
     if "fit_error" in diag:
         lines.append(f"fit-error map {diag['fit_error']} (99th percentile {diag['fit_error_view_scale']:.3f} log "
                      f"RMSE, view {diag['fit_error_view']}), contact sheet {diag['contact_sheet']}")

@@ -274,15 +274,21 @@ def test_early_stopping_stops_only_texels_whose_cost_no_longer_falls():
     np.testing.assert_array_equal(th[~stopped], full[~stopped])
 
 
-@pytest.mark.filterwarnings("ignore::RuntimeWarning")
-def test_a_texel_with_non_finite_observations_stops_and_leaves_the_others_alone():
+def lm_block(seed=6):
+    """Eight texels of a model BTF over 200 pairs: (observations, model, start values)."""
     from btf_core.fit import fit as F
-    btf, _ = model_btf(4, 2, seed=6)
+    btf, _ = model_btf(4, 2, seed=seed)
     train, _ = F.choose_pairs(btf, 200, 0, 0)
     L, V, _ = F._pair_dirs(btf, train)
     obs = decode_block(btf, np.arange(8), train)
     model = F._Model(L, V)
-    start = F._start(obs, L, V, model, False, 0.01)
+    return obs, model, F._start(obs, L, V, model, False, 0.01)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_a_texel_with_non_finite_observations_stops_and_leaves_the_others_alone():
+    from btf_core.fit import fit as F
+    obs, model, start = lm_block()
     bad = obs.copy()
     bad[3, :5] = np.inf  # its residuals, derivatives and step are inf / NaN
     th, cost = F._lm(bad, start, model, False, 6, 0.01)
@@ -500,3 +506,70 @@ def test_cli_fit(tmp_path, capsys):
     (tmp_path / "junk.btf").write_bytes(b"not a btf at all")
     assert main(["fit", str(tmp_path / "junk.btf"), "-o", str(out)]) == 2
     assert "junk.btf" in capsys.readouterr().err
+
+
+# ---- the peak guard: no highlight that no pair showed ---------------------------------------------
+
+def _worst_peak(btf, res):
+    """The largest ratio of a texel's fitted peak (at the sampled views' mirror directions) to the
+    brightest value of its training and held-out pairs."""
+    from btf_core.fit import fit as F
+    o = FitOptions()
+    train, hold = F.choose_pairs(btf, o.pairs, o.holdout, o.seed)
+    obs = decode_block(btf, np.arange(btf.n_texels), np.concatenate([train, hold]))
+    n = res.normal.reshape(-1, 3)
+    theta = np.concatenate([res.base_color.reshape(-1, 3), n[:, :2] / n[:, 2:], res.roughness.reshape(-1, 1),
+                            res.specular.reshape(-1, 1)] + ([res.sheen.reshape(-1, 1)] if res.sheen is not None
+                                                            else []), axis=1)
+    probe, min_cos = F._peak_probes(btf)
+    peak = F._peak(theta, res.sheen is not None, res.constants.get("sheen_roughness"), probe, min_cos)
+    return float(np.max(peak / obs.mean(axis=2).max(axis=1)))
+
+
+def test_a_highlight_no_pair_showed_is_fitted_no_more(monkeypatch):
+    """A woven cloth (Dome I): unguarded, texels at the roughness floor predict highlights hundreds of
+    times brighter than anything their pairs showed, which also lands on some held-out pairs; the
+    guard fits those texels again, broader, at about the same log error."""
+    import sys
+    sys.path.insert(0, osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), "bench"))
+    from bench_fit import sample_btf
+    from btf_core.fit import fit as F
+    btf = sample_btf("cloth", 16)
+    opts = FitOptions(sheen="on", sheen_roughness=0.8)
+    guarded = fit_btf(btf, opts)
+    monkeypatch.setattr(F, "PEAK_RATIO", np.inf)
+    free = fit_btf(btf, opts)
+    assert free.stats["peak_guard"]["texels"] == 0 and guarded.stats["peak_guard"]["texels"] > 10
+    assert _worst_peak(btf, free) > 10 * F.PEAK_LIMIT
+    assert _worst_peak(btf, guarded) < 2 * 8.0
+    g, f = guarded.stats["holdout"], free.stats["holdout"]
+    assert g["log_rmse"] < 1.02 * f["log_rmse"] and g["rmse"] < 0.7 * f["rmse"], (g, f)
+
+
+def test_a_roughness_floor_holds_and_changes_nothing_at_the_bound():
+    from btf_core.fit import fit as F
+    obs, model, start = lm_block()
+    free, cost = F._lm(obs, start, model, False, 8, 0.01)
+    same, same_cost = F._lm(obs, start, model, False, 8, 0.01, r_floor=np.full(8, F._R_MIN))
+    np.testing.assert_array_equal(same, free)
+    floor = np.linspace(0.5, 0.9, 8)
+    held, held_cost = F._lm(obs, start, model, False, 8, 0.01, r_floor=floor)
+    assert np.all(held[:, 5] >= floor) and np.all(held_cost >= cost * (1 - 1e-6))
+
+
+def test_the_peak_floor_is_the_first_roughness_step_within_the_bound():
+    from btf_core.fit import fit as F
+    btf, p = model_btf(4, 2, seed=6)
+    theta = np.concatenate([p["base"], p["normal"][:, :2] / p["normal"][:, 2:], np.full((8, 1), 0.06),
+                            p["lev"][:, None]], axis=1)
+    probe, min_cos = F._peak_probes(btf)
+    peak = F._peak(theta, False, None, probe, min_cos)
+    bound = peak / 20  # each texel's peak must fall 20 times
+    floor = F._peak_floor(theta, False, None, probe, min_cos, bound)
+    at = theta.copy()
+    at[:, 5] = floor
+    below = theta.copy()
+    below[:, 5] = floor / 1.25
+    assert np.all(F._peak(at, False, None, probe, min_cos) <= bound)
+    assert np.all(F._peak(below, False, None, probe, min_cos) > bound)
+    assert np.all(floor > 0.06) and np.all(floor <= 1.0)

@@ -352,7 +352,8 @@ def _normal_equations(b, P, D, inv, res):
     return A, g
 
 
-def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=None, steps=None, values=None):
+def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=None, steps=None, values=None,
+        r_floor=None):
     """Levenberg-Marquardt on log residuals for all texels at once; returns theta (n, p) and the
     costs (n,) (sums of squared log residuals).
 
@@ -369,11 +370,17 @@ def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=N
     running (``rows`` their indices, ``cost`` before the step, ``trial`` the step's cost,
     ``accepted``, ``stopped``). ``steps``: optional (n,) int array, set to the steps each texel
     took (accepted or not). ``values``: optional (n, m, 3) array, set to the model values at the
-    returned parameters (``model.values`` in the model's dtype, without evaluating them again)."""
+    returned parameters (``model.values`` in the model's dtype, without evaluating them again).
+    ``r_floor``: optional (n,) per-texel lower bound of the roughness (held like the others)."""
     lobs = np.log(np.maximum(obs, 0.0) + eps).astype(model.dtype, copy=False)
     n, m, _ = obs.shape
     p = theta.shape[1]
     theta = theta.copy()
+    lo, hi = _bounds(p)
+    if r_floor is not None:
+        lo = np.repeat(lo[None], n, axis=0)
+        lo[:, 5] = np.maximum(lo[:, 5], r_floor)
+        theta[:, 5] = np.maximum(theta[:, 5], lo[:, 5])
     cost_out = np.empty(n)
     rows = np.arange(n)
     th = theta.copy()
@@ -393,7 +400,6 @@ def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=N
     D = D.copy()
     lam = np.full(n, 1e-2)
     last_ok = np.ones(n, bool)
-    lo, hi = _bounds(p)
     diag_mask = np.eye(p, dtype=bool)[None]
     eye = np.eye(p)[None]
     for _ in range(int(iterations)):
@@ -416,6 +422,8 @@ def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=N
         # be taken: the texel keeps its last parameters rather than carrying NaN into the tables
         delta[~np.isfinite(delta).all(axis=1)] = 0.0
         trial = _clip(th + delta, sheen)
+        if r_floor is not None:
+            trial[:, 5] = np.maximum(trial[:, 5], lo[:, 5])
         if steps is not None:
             steps[rows] += 1
         ok = np.zeros(rows.size, bool)
@@ -446,6 +454,8 @@ def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=N
                 values[rows[done]] = mod[done]
             keep = ~done
             rows, th, lam, lobs, last_ok = rows[keep], th[keep], lam[keep], lobs[keep], last_ok[keep]
+            if r_floor is not None:
+                lo = lo[keep]
             P, Q, D, res, mod, cost = P[keep], Q[keep], D[keep], res[keep], mod[keep], cost[keep]
     theta[rows], cost_out[rows] = th, cost
     if values is not None:
@@ -502,6 +512,9 @@ def _fit_rows(btf, rows, train, hold, opts, sheen, sheen_roughness, progress=Non
     out = np.empty((rows.size, p))
     rtrain, rhold = _Residuals(opts.eps), _Residuals(opts.eps)
     rtrain.steps = np.zeros(rows.size, np.int64)  # LM steps per texel, for the record
+    guarded = np.zeros(rows.size, bool)
+    rtrain.guarded = guarded
+    probe, min_cos = _peak_probes(btf)
     for s in range(0, rows.size, int(opts.block)):
         if cancel is not None and cancel():
             raise BTFCancelled("fit cancelled")
@@ -511,15 +524,89 @@ def _fit_rows(btf, rows, train, hold, opts, sheen, sheen_roughness, progress=Non
         # the training residuals from the iterations' own (single-precision) model values; the
         # held-out ones, which feed the fit-error map, in double precision
         fitted = np.empty(obs.shape, model.dtype)
-        theta, _ = _lm(obs, theta, model, sheen, opts.iterations, opts.eps, _TOL, cancel,
-                       steps=rtrain.steps[s:s + blk.size], values=fitted)
+        theta, cost = _lm(obs, theta, model, sheen, opts.iterations, opts.eps, _TOL, cancel,
+                          steps=rtrain.steps[s:s + blk.size], values=fitted)
+        hobs = decode_block(btf, blk, hold) if hold.size else None
+        brightest = np.max(obs.mean(axis=2), axis=1)
+        if hobs is not None:
+            brightest = np.maximum(brightest, np.max(hobs.mean(axis=2), axis=1))
+        spikes = np.arange(blk.size)
+        for _ in range(_PEAK_ROUNDS):  # a refit may move the normal or the level: check it again
+            peak = _peak(theta[spikes], sheen, sheen_roughness, probe, min_cos)
+            high = peak > PEAK_RATIO * brightest[spikes]
+            spikes, peak = spikes[high], peak[high]
+            if spikes.size == 0:
+                break
+            floor = _peak_floor(theta[spikes], sheen, sheen_roughness, probe, min_cos, PEAK_RATIO * brightest[spikes])
+            refit = np.empty((spikes.size, *obs.shape[1:]), model.dtype)
+            extra = np.zeros(spikes.size, np.int64)
+            th_g, cost_g = _lm(obs[spikes], theta[spikes], model, sheen, opts.iterations, opts.eps, _TOL, cancel,
+                               steps=extra, values=refit, r_floor=floor)
+            rtrain.steps[s + spikes] += extra
+            # only where the pairs cannot tell the spike from the broader lobe: a glossy lobe whose
+            # shoulders they sample keeps its roughness
+            ok = (cost_g <= (1.0 + PEAK_COST_TOLERANCE) * cost[spikes]) | (peak > PEAK_LIMIT * brightest[spikes])
+            spikes, th_g, refit = spikes[ok], th_g[ok], refit[ok]
+            theta[spikes], fitted[spikes], cost[spikes] = th_g, refit, cost_g[ok]
+            guarded[s + spikes] = True
         out[s:s + blk.size] = theta
         rtrain.add(obs, fitted)
         if hold.size:
-            rhold.add(decode_block(btf, blk, hold), hmodel.values(theta, sheen))
+            rhold.add(hobs, hmodel.values(theta, sheen))
         if progress is not None:
             progress(done0 + s + blk.size, total if total is not None else rows.size)
     return out, rtrain, rhold
+
+
+#: a texel's fitted peak (at the mirror direction of each sampled view, within the sampled angles)
+#: may exceed the brightest value it was fitted to by this factor: a glossy lobe between the samples
+#: is expected (the synthetic wood's reach 6x), a spike no sample saw is not. Above it, the texel is
+#: fitted again with its roughness held at least where its peak comes within the factor, and that fit
+#: is kept where the pairs cannot tell the two apart (:data:`PEAK_COST_TOLERANCE`). (Woven cloth
+#: texels at the roughness floor predicted 10^5 times what any of their pairs showed: highlights
+#: that neither the BTF nor the material has.)
+PEAK_RATIO = 8.0
+#: ... and only where that costs at most this much more (relative, the texel's training cost), unless
+#: the peak was above this ratio: true Principled materials of roughness 0.2 on a sparse sampling
+#: reach 32x, the cloth's spikes, which a few bright pairs pay for in the log error, 10^3-10^5x
+PEAK_COST_TOLERANCE = 0.05
+PEAK_LIMIT = 100.0
+_PEAK_ROUNDS = 3
+
+
+def _peak_probes(btf):
+    """The views whose mirror directions probe a texel's peak (every sampled view), and the cosine of
+    the most oblique sampled light (a mirror direction beyond it is not probed)."""
+    return btf.views.vectors.astype(np.float64), float(np.min(btf.lights.vectors[:, 2]))
+
+
+def _peak(theta, sheen, sheen_roughness, views, min_cos):
+    """(n,) the model's brightest value (mean of the channels) at the mirror directions of ``views``
+    about each texel's normal, where the mirror light is within the sampled angles."""
+    b, slopes, r, lev, sw = _unpack(theta, sheen)
+    nrm = _Model.normal(slopes)
+    dn = nrm @ views.T  # (n, v)
+    L = 2.0 * dn[..., None] * nrm[:, None, :] - views[None]
+    ok = (L[..., 2] >= min_cos) & (dn > 0)
+    kw = {"sheen_weight": sw[:, None], "sheen_roughness": sheen_roughness} if sheen else {}
+    val = pm.evaluate(b[:, None, :], r[:, None], lev[:, None], nrm[:, None, :], L,
+                      np.broadcast_to(views[None], L.shape), **kw)
+    return np.where(ok, val.mean(axis=2), 0.0).max(axis=1)
+
+
+def _peak_floor(theta, sheen, sheen_roughness, views, min_cos, bound, step=1.25):
+    """(n,) the smallest roughness, in steps of ``step`` times the fitted one, at which each texel's
+    peak (:func:`_peak`) is at most ``bound`` (n,); 1 where none below is."""
+    floor = np.ones(len(theta))
+    t = theta.copy()
+    todo = np.arange(len(theta))
+    while todo.size:
+        t[todo, 5] = np.minimum(t[todo, 5] * step, _R_MAX)
+        ok = _peak(t[todo], sheen, sheen_roughness, views, min_cos) <= bound[todo]
+        last = t[todo, 5] >= _R_MAX
+        floor[todo[ok]] = t[todo[ok], 5]
+        todo = todo[~ok & ~last]
+    return floor
 
 
 def _sheen_plan(rows, opts):
@@ -677,6 +764,12 @@ def fit_btf(btf, options: FitOptions | None = None, *, path=None, progress=None,
         "fit_error": {"pairs": "holdout" if hold.size else "train", "values_per_texel": int(err_from.row_values),
                       "unit": "natural-log RMSE per texel (the residual space)"},
         "sheen": sheen_rec or {"decision": "off"},
+        "peak_guard": {"ratio": PEAK_RATIO, "texels": int(rtrain.guarded.sum()),
+                       "cost_tolerance": PEAK_COST_TOLERANCE, "limit": PEAK_LIMIT,
+                       "rule": "a texel whose peak at the sampled views' mirror directions exceeds this ratio times "
+                               "the brightest value it was fitted to is fitted again with its roughness held at "
+                               "least where the peak comes within it; kept where its training cost rises by at "
+                               "most the tolerance, or where the peak was above the limit times that value"},
         "iterations": {"max": int(o.iterations), "mean": round(float(rtrain.steps.mean()), 3) if rows.size else 0.0,
                        "early_stop_tolerance": _TOL,
                        "stopped_early": round(float(np.mean(rtrain.steps < int(o.iterations))), 4) if rows.size else 0.0},
