@@ -6,7 +6,11 @@ study's data stage, whose cache this shares: ``--dir``), cropped to the 512^2 ta
 
 * ``paper``: ``btf extrapolate`` with the paper's defaults (R = 1, w_s = 1, w_c = 10, differences);
 * ``auto``: ``btf extrapolate --auto`` (locate, calibrate, held-out parameters, extrapolate);
-* ``auto blend K``: ``btf extrapolate --auto --blend K``;
+* ``auto blend K``: ``btf extrapolate --auto --blend K --blend-sharpen 1`` (the blend unsharpened, as
+  before 2026-12-24);
+* ``auto blend K sharpened``: ``btf extrapolate --auto --blend K``, its default now: the same blend with
+  the fine detail given back at the gain that matches the contrast of its nearest texels' copy
+  (:mod:`btf_core.extrapolate.sharpen`);
 
 each evaluated with ``btf_core.evaluate`` (1024 target texels x all 22,801 light-view pairs) as a
 ratio to the oracle's linear and log RMSE, beside its contrast (the top view's high-passed luminance
@@ -36,6 +40,7 @@ sys.path.insert(0, str(ROOT / "bench" / "paper_study"))
 from btf_core.evaluate import baseline_maps, evaluate, rendering_metrics  # noqa: E402
 from btf_core.extrapolate.autoparams import auto_extrapolate  # noqa: E402
 from btf_core.extrapolate.engine import ExtrapolationParams, extrapolate  # noqa: E402
+from btf_core.extrapolate.sharpen import choose_gain, sharpen_btf  # noqa: E402
 from btf_core.files import read  # noqa: E402
 from btf_core.prepare.pipeline import read_scanset  # noqa: E402
 from btf_core.synth.truth import load_truth  # noqa: E402
@@ -53,9 +58,17 @@ def run(folder: Path, blend: int, texels: int, render: int = 256) -> dict:
     times["paper"] = time.perf_counter() - t0
     for name, K in (("auto", None), (f"auto blend {blend}", blend)):
         t0 = time.perf_counter()
-        res = auto_extrapolate(btf, ss, blend=K)
+        # the blend as it was (no sharpening); its sharpened form, --auto --blend's default, below
+        res = auto_extrapolate(btf, ss, ExtrapolationParams(blend_sharpen=1.0) if K else None, blend=K)
         times[name] = time.perf_counter() - t0
         methods[name] = res.btf
+        if K:
+            t1 = time.perf_counter()
+            H, W = res.index_map.shape
+            gain, srec = choose_gain(btf.with_index_map(res.index_map.reshape(-1), W, H), res.btf)
+            methods[f"{name} sharpened"] = sharpen_btf(res.btf, gain)
+            times[f"{name} sharpened"] = times[name] + time.perf_counter() - t1
+            records[f"{name} sharpened"] = {"gain": gain, "contrast_ratio_by_gain": srec["contrast_ratio_by_gain"]}
         a = res.record["auto"]
         records[name] = {"chosen": a.get("chosen"), "held_out_log_rmse": a.get("held_out_log_rmse"),
                          "paper_held_out_log_rmse": a.get("paper_defaults_held_out_log_rmse"),
@@ -95,7 +108,7 @@ def _get(d: dict, *keys, fmt: str = ".2f") -> str:
 
 
 def table(results: dict, blend: int) -> str:
-    names = ["paper", "auto", f"auto blend {blend}"]
+    names = ["paper", "auto", f"auto blend {blend}", f"auto blend {blend} sharpened"]
     cols = names + ["tiled"]
     lines = ["| material | oracle RMSE / log RMSE / contrast | "
              + " | ".join(f"{n}: ratio / log ratio / contrast" for n in cols)
@@ -137,7 +150,9 @@ def table(results: dict, blend: int) -> str:
             f"{cal['colour_held_out_rmse']['paper']:.4f}) | {cal['descriptor_model'][c['descriptor']]} | "
             f"R {c['R']}, ws {c['ws']:g}, wc {c['wc']:g}, {c['descriptor']} ({a['held_out_log_rmse']:.4f}; "
             f"{a['paper_held_out_log_rmse']:.4f}) | R {cb['R']}, ws {cb['ws']:g}, wc {cb['wc']:g}, "
-            f"{cb['descriptor']}, K {cb['blend']}, bandwidth {cb['blend_bandwidth']:g} |")
+            f"{cb['descriptor']}, K {cb['blend']}, bandwidth {cb['blend_bandwidth']:g}"
+            + (f", sharpen {r['auto'][f'auto blend {blend} sharpened']['gain']:g}"
+               if f"auto blend {blend} sharpened" in r["auto"] else "") + " |")
     lines += ["", "| material | auto: locate / calibrate / choose / extrapolate (s) | auto blend: the same (s) |",
               "|---|---|---|"]
     for mat, r in results.items():

@@ -16,7 +16,7 @@ Example
 >>> ap = argparse.ArgumentParser()
 >>> add_arguments(ap, ExtrapolationParams, keys=("wc", "theta"))
 >>> from_namespace(ExtrapolationParams, ap.parse_args(["--theta", "30"]))
-ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0, tileable=False, tile_overlap_mm=None)
+ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0, blend_sharpen=None, tileable=False, tile_overlap_mm=None)
 """
 
 from __future__ import annotations
@@ -245,6 +245,9 @@ class ExtrapolationParams:
         distance (:mod:`.extrapolate.blend`); the output then holds materialised eigentextures.
         K = 1 equals plain copying bit for bit.
     blend_bandwidth : the relative kernel width beta of :func:`.extrapolate.blend.blend_weights`.
+    blend_sharpen : the gain of the fine detail given back to a blend (:mod:`.extrapolate.sharpen`);
+        None: chosen by ``--auto`` (K >= 2) to match the contrast of the nearest texels' copy, none
+        otherwise; 1: none.
     tileable : join the output's opposite edges (:mod:`.extrapolate.tiling`); the output is smaller by
         the overlap on each axis.
     tile_overlap_mm : the overlap band's width in mm; None or 0: searched per axis around
@@ -278,6 +281,12 @@ class ExtrapolationParams:
     blend_bandwidth: float = param(1.0, key="blend_bandwidth", label="Blend bandwidth", metavar="BETA",
                                    help="relative kernel width of --blend, weights exp(-(d_j^2/d_1^2 - 1)/BETA); "
                                         "--auto chooses it")
+    blend_sharpen: float | None = param(None, key="blend_sharpen", label="Blend sharpen", minimum=1.0, maximum=4.0,
+                                        metavar="GAIN",
+                                        help="give a blend back the fine detail that averaging removes: the "
+                                             "coefficients' residual from a 1-texel Gaussian times GAIN; default: "
+                                             "--auto chooses it (1 to 1.5) to match the top-view contrast of the "
+                                             "nearest texels' copy, none without --auto; 1: none")
     tileable: bool = param(False, key="tileable", label="Tileable",
                            help="make the output tile seamlessly: minimum-error cuts join its opposite edges "
                                 "through an overlap band, which the output is smaller by, bending a grain or "
@@ -310,6 +319,11 @@ class ExtrapolationParams:
             raise BTFValueError(f"blend K = {self.blend}; expected an integer >= 1 (or None: copy one texel)")
         if not (math.isfinite(self.blend_bandwidth) and self.blend_bandwidth > 0):
             raise BTFValueError(f"blend bandwidth {self.blend_bandwidth}; expected a finite value > 0")
+        if self.blend_sharpen is not None and not (math.isfinite(self.blend_sharpen) and self.blend_sharpen >= 1.0):
+            raise BTFValueError(f"blend sharpen gain {self.blend_sharpen}; expected a finite value >= 1 (1: none)")
+        if self.blend_sharpen is not None and self.blend_sharpen != 1.0 and self.blend is None:
+            raise BTFValueError(f"blend sharpen gain {self.blend_sharpen} without --blend; expected --blend K (it "
+                                "sharpens the blended coefficients; a copy keeps the sample's own detail)")
         if self.tile_overlap_mm is not None and not (math.isfinite(self.tile_overlap_mm) and self.tile_overlap_mm >= 0):
             raise BTFValueError(f"tile overlap {self.tile_overlap_mm} mm; expected a finite width >= 0 (0: the default)")
         check_ranges(self)

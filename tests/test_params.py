@@ -110,15 +110,16 @@ BOUNDED = [(cls, p) for cls in TABLES.values() for p in params.declared(cls)
 
 @pytest.mark.parametrize("cls,p", BOUNDED, ids=[f"{c.__name__}.{p.key}" for c, p in BOUNDED])
 def test_declared_bounds_are_the_ones_checked(cls, p):
-    extra = {"ws": 1.0} if p.field == "wc" else {"wc": 1.0} if p.field == "ws" else {}
+    extra = {"ws": 1.0} if p.field == "wc" else {"wc": 1.0} if p.field == "ws" else \
+        {"blend": 4} if p.field == "blend_sharpen" else {}
     if p.minimum is not None:
         _validate(cls, **{p.field: p.kind(p.minimum), **extra})
         with pytest.raises(BTFValueError):
             _validate(cls, **{p.field: p.kind(_below(p)), **extra})
     if p.maximum is not None:
-        _validate(cls, **{p.field: p.kind(p.maximum)})
+        _validate(cls, **{p.field: p.kind(p.maximum), **extra})
         with pytest.raises(BTFValueError):
-            _validate(cls, **{p.field: p.maximum + (1 if p.kind is int else 0.5)})
+            _validate(cls, **{p.field: p.maximum + (1 if p.kind is int else 0.5), **extra})
 
 
 def test_choices_are_the_ones_checked():

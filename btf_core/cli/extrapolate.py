@@ -37,6 +37,9 @@ def cmd_extrapolate(args) -> int:
     if p.blend is not None:
         print(f"  blend: the {p.blend} nearest combined (bandwidth {p.blend_bandwidth:g}); the output holds "
               "materialised eigentextures, the index map the nearest of each")
+        sh = r.get("blend", {}).get("sharpen")
+        if sh:
+            print(f"  blend sharpen: fine detail times {sh['gain']:g} ({sh['chosen_by']})")
     if args.auto:
         a = r["auto"]
         loc = a["location"]

@@ -372,6 +372,21 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
     result = extrapolate(btf, scans, run_params, progress=stage(pre, total - pre), cancel=cancel, log=log,
                          band_texels=band_texels or BAND_TEXELS, calibration=calibration, bands=bands)
     times["extrapolate_s"] = round(time.perf_counter() - t0, 3)
+    if (run_params.blend or 0) >= 2 and run_params.blend_sharpen is None:
+        # the blend's fine detail back, as much as the copy of its nearest texels has at the same place
+        from . import sharpen
+        from .engine import sharpen_record
+        t0 = time.perf_counter()
+        Ht, Wt = result.index_map.shape
+        copy = btf.with_index_map(result.index_map.reshape(-1), Wt, Ht)
+        gain, rec = sharpen.choose_gain(copy, result.btf, wrap=run_params.tileable)
+        if gain != 1.0:
+            result.btf = sharpen.sharpen_btf(result.btf, gain, wrap=run_params.tileable)
+        result.record["blend"]["sharpen"] = sharpen_record(gain, run_params.tileable, "auto", rec)
+        run_params = replace(run_params, blend_sharpen=gain)
+        times["sharpen_s"] = round(time.perf_counter() - t0, 3)
+        say(f"blend sharpen {gain:g}: the top view's contrast {rec['contrast_ratio_by_gain'][f'{gain:g}']:.3f} "
+            "of the nearest texels' copy")
     auto["timing_s"] = times
     auto["params"] = asdict(run_params)
     result.record["auto"] = auto
