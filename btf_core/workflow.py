@@ -305,6 +305,10 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
              f"wc = {params.wc:g}, {params.descriptor})",
              f"match distance median {figures['distance_median']:.3f}, p95 {figures['distance_p95']:.3f}; "
              f"{figures['distinct_sample_texels']} sample texels used"]
+    sharpened = (r.get("blend") or {}).get("sharpen")
+    if sharpened:
+        figures["blend_sharpen"] = sharpened["gain"]
+        lines.append(f"blend sharpen: the blend's fine detail times {sharpened['gain']:g} ({sharpened['chosen_by']})")
     if r.get("tiling"):
         t = r["tiling"]
         sx, sy = t["cut_cost"]["seam_step_ratio_x"], t["cut_cost"]["seam_step_ratio_y"]

@@ -83,7 +83,8 @@ def test_engine_and_auto_record_the_sharpening(parts):
     res = auto_extrapolate(btf, ss, blend=2, n_queries=128)
     rec = res.record["blend"]["sharpen"]
     assert rec["chosen_by"] == "auto" and rec["gain"] in sh.GAINS
-    assert res.record["auto"]["params"]["blend_sharpen"] == rec["gain"] and "sharpen_s" in res.record["auto"]["timing_s"]
+    assert res.record["auto"]["params"]["blend_sharpen"] == rec["gain"] == res.record["params"]["blend_sharpen"]
+    assert "sharpen_s" in res.record["auto"]["timing_s"]
     copy = auto_extrapolate(btf, ss, n_queries=128)  # copying keeps the sample's own detail
     assert "blend" not in copy.record and copy.record["auto"]["params"]["blend_sharpen"] is None
     with pytest.raises(BTFValueError, match="without --blend"):
@@ -102,3 +103,13 @@ def test_cli_blend_sharpen(capture, tmp_path):
                         "--scans", str(capture / "prepared"), "-o", str(tmp_path / "bad.btf"), "--blend-sharpen",
                         "0.5"], capture_output=True, text=True)
     assert r.returncode == 2 and "0.5" in r.stderr and not (tmp_path / "bad.btf").exists()
+
+
+def test_the_workflow_reports_the_gain(capture, tmp_path):
+    from btf_core import workflow
+    r = workflow.extrapolate(capture / "sample.btf", capture / "prepared", tmp_path / "full.btf",
+                             {"blend": 2, "blend_sharpen": 1.2})
+    assert r.figures["blend_sharpen"] == 1.2
+    assert "blend sharpen: the blend's fine detail times 1.2 (given)" in r.lines
+    plain = workflow.extrapolate(capture / "sample.btf", capture / "prepared", tmp_path / "plain.btf", {"blend": 2})
+    assert "blend_sharpen" not in plain.figures

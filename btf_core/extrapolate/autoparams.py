@@ -384,6 +384,7 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
             result.btf = sharpen.sharpen_btf(result.btf, gain, wrap=run_params.tileable)
         result.record["blend"]["sharpen"] = sharpen_record(gain, run_params.tileable, "auto", rec)
         run_params = replace(run_params, blend_sharpen=gain)
+        result.record["params"]["blend_sharpen"] = gain  # the gain the output has, as for a given one
         times["sharpen_s"] = round(time.perf_counter() - t0, 3)
         say(f"blend sharpen {gain:g}: the top view's contrast {rec['contrast_ratio_by_gain'][f'{gain:g}']:.3f} "
             "of the nearest texels' copy")
