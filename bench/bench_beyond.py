@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT / "bench" / "paper_study"))
 from btf_core.evaluate import baseline_maps, evaluate, rendering_metrics  # noqa: E402
 from btf_core.extrapolate.autoparams import auto_extrapolate  # noqa: E402
 from btf_core.extrapolate.engine import ExtrapolationParams, extrapolate  # noqa: E402
-from btf_core.extrapolate.sharpen import choose_gain, sharpen_btf  # noqa: E402
+from btf_core.extrapolate.sharpen import choose_gain_for, sharpen_btf  # noqa: E402
 from btf_core.files import read  # noqa: E402
 from btf_core.prepare.pipeline import read_scanset  # noqa: E402
 from btf_core.synth.truth import load_truth  # noqa: E402
@@ -64,8 +64,7 @@ def run(folder: Path, blend: int, texels: int, render: int = 256) -> dict:
         methods[name] = res.btf
         if K:
             t1 = time.perf_counter()
-            H, W = res.index_map.shape
-            gain, srec = choose_gain(btf.with_index_map(res.index_map.reshape(-1), W, H), res.btf)
+            gain, srec = choose_gain_for(btf, res)
             methods[f"{name} sharpened"] = sharpen_btf(res.btf, gain)
             times[f"{name} sharpened"] = times[name] + time.perf_counter() - t1
             records[f"{name} sharpened"] = {"gain": gain, "contrast_ratio_by_gain": srec["contrast_ratio_by_gain"]}

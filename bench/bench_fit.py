@@ -86,21 +86,27 @@ def evaluation_pairs(btf) -> np.ndarray:
     return np.sort(np.random.default_rng(EVAL_SEED).choice(pool, min(EVAL_PAIRS, pool.size), replace=False))
 
 
+def fitted_values(maps: dict, texels, L, V) -> np.ndarray:
+    """The fitted material (the forward model of ``maps``) of ``texels`` (n,) at directions L, V
+    (m, 3): (n, m, 3)."""
+    t = np.asarray(texels)
+    sheen = None if maps["sheen"] is None else maps["sheen"].reshape(-1)[t, None]
+    return pm.evaluate(maps["base_color"].reshape(-1, 3)[t, None], maps["roughness"].reshape(-1)[t, None],
+                       maps["specular"].reshape(-1)[t, None], maps["normal"].reshape(-1, 3)[t, None], L[None],
+                       V[None], sheen_weight=sheen, sheen_roughness=maps["sheen_roughness"] or 0.5)
+
+
 def evaluation_log_rmse(btf, maps: dict, eps: float = 0.01, chunk: int = 256) -> float:
     """Log RMSE of the fitted maps (the forward model) against the BTF on :func:`evaluation_pairs`."""
     pairs = evaluation_pairs(btf)
     L = btf.lights.vectors[pairs % btf.n_lights].astype(np.float64)
     V = btf.views.vectors[pairs // btf.n_lights].astype(np.float64)
-    base, rough = maps["base_color"].reshape(-1, 3), maps["roughness"].reshape(-1)
-    spec, normal = maps["specular"].reshape(-1), maps["normal"].reshape(-1, 3)
-    sheen = None if maps["sheen"] is None else maps["sheen"].reshape(-1)
+    n = maps["roughness"].size
     sse, count = 0.0, 0
-    for s in range(0, rough.size, chunk):
-        t = np.arange(s, min(rough.size, s + chunk))
+    for s in range(0, n, chunk):
+        t = np.arange(s, min(n, s + chunk))
         obs = decode_block(btf, t, pairs)
-        mod = pm.evaluate(base[t, None], rough[t, None], spec[t, None], normal[t, None], L[None], V[None],
-                          sheen_weight=None if sheen is None else sheen[t, None],
-                          sheen_roughness=maps["sheen_roughness"] or 0.5)
+        mod = fitted_values(maps, t, L, V)
         e = np.log(np.maximum(mod, 0.0) + eps) - np.log(np.maximum(obs, 0.0) + eps)
         sse += float(np.sum(e * e))
         count += e.size
@@ -129,12 +135,7 @@ def between_samples(btf, maps: dict, n_texels: int = 256, n_pairs: int = 512, se
     if btf.cosine_flag:
         ref = ref * np.tile(L[:, 2], texels.size)[:, None]
     ref = ref.reshape(texels.size, n_pairs, 3)
-    base, rough = maps["base_color"].reshape(-1, 3)[texels], maps["roughness"].reshape(-1)[texels]
-    spec, normal = maps["specular"].reshape(-1)[texels], maps["normal"].reshape(-1, 3)[texels]
-    sheen = None if maps["sheen"] is None else maps["sheen"].reshape(-1)[texels]
-    mod = pm.evaluate(base[:, None], rough[:, None], spec[:, None], normal[:, None], L[None], V[None],
-                      sheen_weight=None if sheen is None else sheen[:, None],
-                      sheen_roughness=maps["sheen_roughness"] or 0.5)
+    mod = fitted_values(maps, texels, L, V)
     e = np.log(np.maximum(mod, 0.0) + 0.01) - np.log(np.maximum(ref, 0.0) + 0.01)
     ratio = (mod.mean(axis=2) + 0.01) / (np.maximum(ref.mean(axis=2), 0.0) + 0.01)
     return {"rmse": float(np.sqrt(np.mean((mod - ref) ** 2))), "log_rmse": float(np.sqrt(np.mean(e * e))),

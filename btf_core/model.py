@@ -29,6 +29,9 @@ from .errors import BTFValueError
 from .sampling import Sampling
 from .util import matmul_rows
 
+#: ``decode_at``'s modes beyond the outermost sampled ring, the renderer's default first
+BEYOND_MODES = ("cosine", "clamp", "zero")
+
 # Texels per chunk when streaming over eigentextures; 64k x k=64 float32 is 16 MB.
 CHUNK_TEXELS = 1 << 16
 
@@ -348,8 +351,8 @@ class CompressedBTF:
             raise BTFValueError(f"decode_at: u, v, light_dirs, view_dirs have {u.size}, {v.size}, "
                                 f"{L.shape[0]}, {V.shape[0]} entries; expected equal counts")
         out = np.empty((m, self.n_channels), np.float64)
-        if beyond not in ("clamp", "zero", "cosine"):
-            raise BTFValueError(f"decode_at: beyond={beyond!r}; expected 'clamp', 'zero' or 'cosine'")
+        if beyond not in BEYOND_MODES:
+            raise BTFValueError(f"decode_at: beyond={beyond!r}; expected one of {', '.join(BEYOND_MODES)}")
         li, lw, far = self._light_interp.weights(L, beyond="zero" if beyond == "zero" else "clamp",
                                                  return_outside=True)
         vi, vw = self._view_interp.weights(V, beyond="zero" if beyond == "zero" else "clamp")

@@ -456,8 +456,6 @@ def render_function(fn, scene: Scene, width_texels: int, height_texels: int, pit
     return out.reshape(scene.height_px, scene.width_px, 3)
 
 
-#: ``decode_at``'s modes beyond the outermost sampled ring, the renderer's default first
-BEYOND_MODES = ("cosine", "clamp", "zero")
 
 
 def render_btf(btf, scene: Scene, *, beyond: str = "cosine", chunk: int = CHUNK, progress=None) -> np.ndarray:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import BTFFormatError
-from ..render import BEYOND_MODES, Scene
+from ..model import BEYOND_MODES
+from ..render import Scene
 from . import args as argtypes
 
 

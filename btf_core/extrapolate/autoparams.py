@@ -375,14 +375,9 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
     if (run_params.blend or 0) >= 2 and run_params.blend_sharpen is None:
         # the blend's fine detail back, as much as the copy of its nearest texels has at the same place
         from . import sharpen
-        from .engine import sharpen_record
         t0 = time.perf_counter()
-        Ht, Wt = result.index_map.shape
-        copy = btf.with_index_map(result.index_map.reshape(-1), Wt, Ht)
-        gain, rec = sharpen.choose_gain(copy, result.btf, wrap=run_params.tileable)
-        if gain != 1.0:
-            result.btf = sharpen.sharpen_btf(result.btf, gain, wrap=run_params.tileable)
-        result.record["blend"]["sharpen"] = sharpen_record(gain, run_params.tileable, "auto", rec)
+        gain, rec = sharpen.choose_gain_for(btf, result, wrap=run_params.tileable)
+        sharpen.sharpen_result(result, gain, periodic=run_params.tileable, chosen_by="auto", extra=rec)
         run_params = replace(run_params, blend_sharpen=gain)
         result.record["params"]["blend_sharpen"] = gain  # the gain the output has, as for a given one
         times["sharpen_s"] = round(time.perf_counter() - t0, 3)

@@ -218,11 +218,6 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         from ..model import Factor
         out = replace(btf, factors=[Factor(fct.U, rows, fct.S) for fct, rows in zip(btf.factors, blended)],
                       width=W, height=H, index_map=None, sample_width=None, sample_height=None, source=None)
-        if p.blend_sharpen is not None and p.blend_sharpen != 1.0:
-            from . import sharpen
-            t0 = time.perf_counter()
-            out = sharpen.sharpen_btf(out, p.blend_sharpen, wrap=p.tileable)
-            timings["sharpen_s"] = time.perf_counter() - t0
     counts = np.zeros(btf.n_sample_texels, np.int64)
     for y0 in range(0, H, band):  # in bands: bincount would copy the whole map to int64
         counts += np.bincount(index_map[y0:y0 + band].reshape(-1), minlength=btf.n_sample_texels)
@@ -262,18 +257,13 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
                            "space": "the file's coefficient space (colour model "
                                     f"{btf.colour_model}{', dynamic-range reduced' if btf.dynamic_range else ''})",
                            "output": "materialised eigentextures (no index map); index map and distance: the nearest"}
-        if p.blend_sharpen is not None and p.blend_sharpen != 1.0:
-            record["blend"]["sharpen"] = sharpen_record(p.blend_sharpen, p.tileable, "given")
     if calibration is not None:
         record["calibration"] = calibration.to_json()
-    return Extrapolation(out, index_map, distance, record)
-
-
-def sharpen_record(gain, periodic, chosen_by, extra=None) -> dict:
-    """The record's ``blend.sharpen`` (:mod:`.sharpen`)."""
-    from . import sharpen
-    return {"gain": float(gain), "sigma_texels": sharpen.SIGMA, "periodic": bool(periodic), "chosen_by": chosen_by,
-            "rule": "rows + (gain - 1) (rows - Gaussian(rows)) per factor, over the target", **(extra or {})}
+    result = Extrapolation(out, index_map, distance, record)
+    if K is not None and p.blend_sharpen is not None and p.blend_sharpen != 1.0:
+        from .sharpen import sharpen_result
+        sharpen_result(result, p.blend_sharpen, periodic=p.tileable, chosen_by="given")
+    return result
 
 
 def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed):

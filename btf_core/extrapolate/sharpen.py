@@ -30,6 +30,7 @@ Example
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -74,13 +75,32 @@ def sharpen_btf(btf, gain: float, *, wrap: bool = False):
     return replace(btf, factors=fs)
 
 
+def sharpen_result(result, gain: float, *, periodic: bool, chosen_by: str, extra: dict | None = None) -> None:
+    """Sharpen an :class:`~.engine.Extrapolation` of ``--blend`` in place (its BTF; gain 1: unchanged)
+    and record it under ``blend.sharpen`` (how the gain was chosen, ``extra`` beside it) and the
+    time under ``timing_s.sharpen_s``."""
+    t0 = time.perf_counter()
+    if gain != 1.0:
+        result.btf = sharpen_btf(result.btf, gain, wrap=periodic)
+    result.record["blend"]["sharpen"] = {
+        "gain": float(gain), "sigma_texels": SIGMA, "periodic": bool(periodic), "chosen_by": chosen_by,
+        "rule": "rows + (gain - 1) (rows - Gaussian(rows)) per factor, over the target", **(extra or {})}
+    result.record.setdefault("timing_s", {})["sharpen_s"] = round(time.perf_counter() - t0, 3)
+
+
+def _central(btf):
+    """``btf``'s central window of at most :data:`WINDOW` texels (itself if it is no larger)."""
+    from ..evaluate import central_window
+    x0, y0, n = central_window(btf.width, btf.height, WINDOW)
+    return btf.crop(x0, y0, n, n) if (n, n) != (btf.width, btf.height) else btf
+
+
 def top_view_contrast(btf) -> float:
     """The top view's fine contrast of ``btf``'s central window (at most :data:`WINDOW` texels): the
     mean over ``btf evaluate``'s contrast lights of the luminance's high-pass standard deviation."""
-    from ..evaluate import HIGHPASS_SIGMA, central_window, contrast_pairs
+    from ..evaluate import HIGHPASS_SIGMA, contrast_pairs
     from ..metrics import highpass_std, luminance
-    x0, y0, n = central_window(btf.width, btf.height, WINDOW)
-    win = btf.crop(x0, y0, n, n) if (n, n) != (btf.width, btf.height) else btf
+    win = _central(btf)
     lights, view = contrast_pairs(win)
     lum = np.stack([luminance(win.decode_image(int(li), view)) for li in lights])
     return float(np.mean(highpass_std(lum, HIGHPASS_SIGMA)))
@@ -90,13 +110,18 @@ def choose_gain(reference, out, gains=GAINS, *, wrap: bool = False) -> tuple[flo
     """The gain of :data:`GAINS` whose sharpened ``out`` (a materialised BTF) has the top-view contrast
     nearest ``reference``'s (the first of equals; the nearest-texel copy of the same target for
     ``--auto``); and a record of the contrasts tried."""
-    from ..evaluate import central_window
     target = top_view_contrast(reference)
-    x0, y0, n = central_window(out.width, out.height, WINDOW)
-    win = out.crop(x0, y0, n, n) if (n, n) != (out.width, out.height) else out
+    win = _central(out)
     tried = {float(g): top_view_contrast(sharpen_btf(win, g, wrap=wrap and win is out)) for g in gains}
     gain = min(tried, key=lambda g: (abs(tried[g] / target - 1.0), g))
     return gain, {"gain": gain, "reference_contrast": target,
                   "contrast_ratio_by_gain": {f"{g:g}": round(c / target, 4) for g, c in tried.items()},
                   "meaning": "the gain whose output's top-view contrast (central window) comes nearest the "
                              "reference's"}
+
+
+def choose_gain_for(sample, result, *, wrap: bool = False) -> tuple[float, dict]:
+    """:func:`choose_gain` for a ``--blend`` :class:`~.engine.Extrapolation` of ``sample``: against the
+    copy of its own nearest texels (its index map), what ``--auto`` does."""
+    H, W = result.index_map.shape
+    return choose_gain(sample.with_index_map(result.index_map.reshape(-1), W, H), result.btf, wrap=wrap)

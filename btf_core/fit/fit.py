@@ -241,21 +241,17 @@ def _unpack(theta, sheen):
     return b, slopes, r, lev, (theta[:, 7] if sheen else None)
 
 
-def _clip(theta, sheen):
-    theta[:, 0:3] = np.clip(theta[:, 0:3], 0.0, 1.0)
-    theta[:, 3:5] = np.clip(theta[:, 3:5], -_SLOPE, _SLOPE)
-    theta[:, 5] = np.clip(theta[:, 5], _R_MIN, _R_MAX)
-    theta[:, 6] = np.clip(theta[:, 6], 0.0, 1.0)
-    if sheen:
-        theta[:, 7] = np.clip(theta[:, 7], 0.0, 1.0)
-    return theta
-
-
 def _bounds(p):
-    """Lower and upper bounds (p,) of the parameters (those :func:`_clip` applies)."""
+    """Lower and upper bounds (p,) of the parameters."""
     lo = np.array([0.0, 0.0, 0.0, -_SLOPE, -_SLOPE, _R_MIN, 0.0, 0.0])[:p]
     hi = np.array([1.0, 1.0, 1.0, _SLOPE, _SLOPE, _R_MAX, 1.0, 1.0])[:p]
     return lo, hi
+
+
+def _luminance(x):
+    """Rec. 709 luminance (...) of RGB values (..., 3), in their own precision."""
+    r, g, b = metrics.LUMA_709
+    return r * x[..., 0] + g * x[..., 1] + b * x[..., 2]
 
 
 def _log_residual(P, Q, b, lobs, eps):
@@ -273,7 +269,7 @@ def _start(obs, L, V, model, sheen, eps, grid=None):
     pairs the roughness and level grid is scored on, and ``model`` the model on those pairs
     (default: all pairs)."""
     n = obs.shape[0]
-    lum = 0.2126 * obs[..., 0] + 0.7152 * obs[..., 1] + 0.0722 * obs[..., 2]
+    lum = _luminance(obs)
     Hm = L + V
     Hm /= np.linalg.norm(Hm, axis=1, keepdims=True)
     diffuse = (V[:, 2] > np.cos(np.radians(35))) & (L[:, 2] > np.cos(np.radians(70))) & (Hm[:, 2] < np.cos(np.radians(12)))
@@ -300,7 +296,7 @@ def _start(obs, L, V, model, sheen, eps, grid=None):
 
     # the grid is scored on the luminance: a third of the logarithms for the same choice of lobe
     # (the base colour is solved per channel at the chosen point)
-    o = (0.2126 * obs[..., 0] + 0.7152 * obs[..., 1] + 0.0722 * obs[..., 2])[..., None]
+    o = _luminance(obs)[..., None]
     lobs = np.log(np.maximum(o, 0.0) + eps)
     best = np.full(n, np.inf)
     for r in (0.15, 0.3, 0.5, 0.7, 0.9):
@@ -421,9 +417,7 @@ def _lm(obs, theta, model, sheen, iterations, eps, tol=0.0, cancel=None, trace=N
         # a non-finite step (an overflowing observation, single precision's range) is one that cannot
         # be taken: the texel keeps its last parameters rather than carrying NaN into the tables
         delta[~np.isfinite(delta).all(axis=1)] = 0.0
-        trial = _clip(th + delta, sheen)
-        if r_floor is not None:
-            trial[:, 5] = np.maximum(trial[:, 5], lo[:, 5])
+        trial = np.clip(th + delta, lo, hi)
         if steps is not None:
             steps[rows] += 1
         ok = np.zeros(rows.size, bool)
@@ -512,8 +506,7 @@ def _fit_rows(btf, rows, train, hold, opts, sheen, sheen_roughness, progress=Non
     out = np.empty((rows.size, p))
     rtrain, rhold = _Residuals(opts.eps), _Residuals(opts.eps)
     rtrain.steps = np.zeros(rows.size, np.int64)  # LM steps per texel, for the record
-    guarded = np.zeros(rows.size, bool)
-    rtrain.guarded = guarded
+    rtrain.guarded = np.zeros(rows.size, bool)  # texels the peak guard fitted again
     probe, min_cos = _peak_probes(btf)
     for s in range(0, rows.size, int(opts.block)):
         if cancel is not None and cancel():
@@ -530,25 +523,10 @@ def _fit_rows(btf, rows, train, hold, opts, sheen, sheen_roughness, progress=Non
         brightest = np.max(obs.mean(axis=2), axis=1)
         if hobs is not None:
             brightest = np.maximum(brightest, np.max(hobs.mean(axis=2), axis=1))
-        spikes = np.arange(blk.size)
-        for _ in range(_PEAK_ROUNDS):  # a refit may move the normal or the level: check it again
-            peak = _peak(theta[spikes], sheen, sheen_roughness, probe, min_cos)
-            high = peak > PEAK_RATIO * brightest[spikes]
-            spikes, peak = spikes[high], peak[high]
-            if spikes.size == 0:
-                break
-            floor = _peak_floor(theta[spikes], sheen, sheen_roughness, probe, min_cos, PEAK_RATIO * brightest[spikes])
-            refit = np.empty((spikes.size, *obs.shape[1:]), model.dtype)
-            extra = np.zeros(spikes.size, np.int64)
-            th_g, cost_g = _lm(obs[spikes], theta[spikes], model, sheen, opts.iterations, opts.eps, _TOL, cancel,
-                               steps=extra, values=refit, r_floor=floor)
-            rtrain.steps[s + spikes] += extra
-            # only where the pairs cannot tell the spike from the broader lobe: a glossy lobe whose
-            # shoulders they sample keeps its roughness
-            ok = (cost_g <= (1.0 + PEAK_COST_TOLERANCE) * cost[spikes]) | (peak > PEAK_LIMIT * brightest[spikes])
-            spikes, th_g, refit = spikes[ok], th_g[ok], refit[ok]
-            theta[spikes], fitted[spikes], cost[spikes] = th_g, refit, cost_g[ok]
-            guarded[s + spikes] = True
+        refitted, extra = _guard_peaks(obs, brightest, theta, cost, fitted, model, sheen, sheen_roughness, probe,
+                                       min_cos, opts, cancel)
+        rtrain.guarded[s:s + blk.size] = refitted
+        rtrain.steps[s:s + blk.size] += extra
         out[s:s + blk.size] = theta
         rtrain.add(obs, fitted)
         if hold.size:
@@ -572,6 +550,35 @@ PEAK_RATIO = 8.0
 PEAK_COST_TOLERANCE = 0.05
 PEAK_LIMIT = 100.0
 _PEAK_ROUNDS = 3
+
+
+def _guard_peaks(obs, brightest, theta, cost, fitted, model, sheen, sheen_roughness, probe, min_cos, opts, cancel):
+    """The peak guard (:data:`PEAK_RATIO`) on a fitted block: ``theta``, ``cost`` and ``fitted`` (the
+    model values) are updated in place where a texel is fitted again and kept. Returns (n,) bool, the
+    texels kept refitted, and (n,) int, the LM steps the refits took."""
+    n = obs.shape[0]
+    guarded = np.zeros(n, bool)
+    extra = np.zeros(n, np.int64)
+    spikes = np.arange(n)
+    for _ in range(_PEAK_ROUNDS):  # a refit may move the normal or the level: check it again
+        peak = _peak(theta[spikes], sheen, sheen_roughness, probe, min_cos)
+        high = peak > PEAK_RATIO * brightest[spikes]
+        spikes, peak = spikes[high], peak[high]
+        if spikes.size == 0:
+            break
+        floor = _peak_floor(theta[spikes], sheen, sheen_roughness, probe, min_cos, PEAK_RATIO * brightest[spikes])
+        refit = np.empty((spikes.size, *obs.shape[1:]), model.dtype)
+        steps = np.zeros(spikes.size, np.int64)
+        th_g, cost_g = _lm(obs[spikes], theta[spikes], model, sheen, opts.iterations, opts.eps, _TOL, cancel,
+                           steps=steps, values=refit, r_floor=floor)
+        extra[spikes] += steps
+        # only where the pairs cannot tell the spike from the broader lobe: a glossy lobe whose
+        # shoulders they sample keeps its roughness
+        ok = (cost_g <= (1.0 + PEAK_COST_TOLERANCE) * cost[spikes]) | (peak > PEAK_LIMIT * brightest[spikes])
+        spikes = spikes[ok]
+        theta[spikes], fitted[spikes], cost[spikes] = th_g[ok], refit[ok], cost_g[ok]
+        guarded[spikes] = True
+    return guarded, extra
 
 
 def _peak_probes(btf):
