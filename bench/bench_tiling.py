@@ -99,12 +99,14 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
         row = {"overlap_texels": rec["overlap_texels"], "size": rec["size_texels"],
                "tiling_s": tile.record["timing_s"].get("tiling_s"), "extrapolate_tileable_s": round(t_tile, 2),
                "wrap_plain": tl.wrap_ratio(img_p), "wrap_tile": tl.wrap_ratio(img_t),
-               "seams": tl.seam_ratio(img_t, plan.source, W),
+               "seams": tl.seam_ratio(img_t, plan.source, W), "seams_reported": rec["seams"],
                "seams_plain": tl.seam_ratio(img_p, np.arange(H * W).reshape(H, W), W),
                "interior_log_ratio": {k: ev["log_ratio_to_oracle"][k] for k in inner},
                "interior_contrast": {"tile": contrast(img_t[y0:y1, x0:x1]), "plain": contrast(img_p[y0:y1, x0:x1])},
                "contrast": {"tile": contrast(img_t), "plain": contrast(img_p)},
                "cut_cost": rec["cut_cost"], "warp": rec.get("warp") or {}}
+        # what btf extrapolate reports is this measurement (the record's), not the cut's own estimate
+        assert all(np.isclose(rec["seams"][k], row["seams"][k], rtol=1e-6) for k in ("columns", "rows", "ratio"))
         if label == "paper":
             t0 = time.perf_counter()
             fr = fit_btf(tile.btf, QUICK_FIT)
@@ -137,10 +139,10 @@ def write_picture(path: Path, plain, tile, scale: int = 1):
 
 def table(results: dict) -> str:
     f2 = lambda x: f"{x:.2f}"  # noqa: E731
-    lines = ["| material | method | seams plain | seams tileable (cols / rows) | bent: step (share of pairs) | "
-             "bend: max shift, slope (axis) | wrap tileable cols / rows (rank) | "
+    lines = ["| material | method | seams plain | seams tileable (cols / rows) | the cut's own estimate (cols / rows) | "
+             "bent: step (share of pairs) | bend: max shift, slope (axis) | wrap tileable cols / rows (rank) | "
              "interior log RMSE / oracle: tile (plain) | contrast tile / plain | tiling s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for mat, rows in results.items():
         for label, r in rows.items():
             sp, st, wt = r["seams_plain"], r["seams"], r["wrap_tile"]
@@ -150,7 +152,8 @@ def table(results: dict) -> str:
             bend = ", ".join(f"{w['max_shift_texels']}, {w['max_slope']:.2f} ({axis})"
                              for axis, w in (r.get("warp") or {}).items()) or "straight"
             lines.append(f"| {mat} | {label} | {f2(sp['ratio'])} | {f2(st['ratio'])} ({f2(st['columns'])} / "
-                         f"{f2(st['rows'])}) | {bent} | {bend} | {f2(wt['columns'])} / {f2(wt['rows'])} "
+                         f"{f2(st['rows'])}) | {f2(r['cut_cost']['seam_step_ratio_x'])} / "
+                         f"{f2(r['cut_cost']['seam_step_ratio_y'])} | {bent} | {bend} | {f2(wt['columns'])} / {f2(wt['rows'])} "
                          f"({f2(wt['columns_rank'])}, "
                          f"{f2(wt['rows_rank'])}) | {f2(r['interior_log_ratio']['tile'])} "
                          f"({f2(r['interior_log_ratio']['plain'])}) | "
@@ -162,7 +165,10 @@ def table(results: dict) -> str:
         m = rows["paper"]["maps"]
         lines.append(f"| {mat} | " + " | ".join(f"{f2(m[k]['seams'])} ({f2(m[k]['columns'])} / {f2(m[k]['rows'])})"
                                                 for k in keys) + " |")
-    lines += ["", "Seams: cut pairs only (bent pairs apart, their share of all the repeat's neighbour pairs); "
+    lines += ["", "Seams: cut pairs only (bent pairs apart, their share of all the repeat's neighbour pairs), on the "
+              "top view under the four matching lights; `btf extrapolate --tileable` reports these (the record's "
+              "`tiling.seams`). The cut's own estimate compares the texels' log features (`tiling.cut_cost`), "
+              "which the tool reported before; "
               "wrap: one pair of edges, a sample of the spread inside (rank), and on the wood the rings run along "
               "its rows, so one row step can be the largest. Measured on a 2-core machine; tiling s: the wall "
               "time of the tile's planning."]

@@ -241,9 +241,10 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                       lines=lines, seconds=time.perf_counter() - t0, data=data)
 
 
-#: a tile's seams: steps across them above this many times a neighbour step are said (``btf
-#: extrapolate --tileable``); the synthetic leather and fibre join at 0.9-1.1, a wood's grain bent into
-#: itself at 1.2-1.4 (2-6 straight)
+#: a tile's seams: steps across them (its top view under the matching lights, ``tiling.seams``) above
+#: this many times a neighbour step are said (``btf extrapolate --tileable``); the synthetic families
+#: join at 0.13-1.24 per axis, a wood's rings bent into themselves at 1.37 (2.76 with --blend 4, 5.63
+#: joined straight)
 TILE_SEAM_WARN = 1.5
 
 
@@ -311,11 +312,12 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
         lines.append(f"blend sharpen: the blend's fine detail times {sharpened['gain']:g} ({sharpened['chosen_by']})")
     if r.get("tiling"):
         t = r["tiling"]
-        sx, sy = t["cut_cost"]["seam_step_ratio_x"], t["cut_cost"]["seam_step_ratio_y"]
+        sx, sy = t["seams"]["columns"], t["seams"]["rows"]
         figures.update(tile_seam_step_ratio=[sx, sy])
         lines.append(f"tileable: {t['size_texels'][0]} x {t['size_texels'][1]} texels, edges joined through "
                      f"{t['overlap_texels'][0]} x {t['overlap_texels'][1]} texels; steps across the seams "
-                     f"{sx:.2f} (columns) and {sy:.2f} (rows) times a neighbour step")
+                     f"{sx:.2f} (columns) and {sy:.2f} (rows) times a neighbour step (top view under the "
+                     f"matching lights)")
         for axis, wp in (t.get("warp") or {}).items():
             lines.append(f"tileable: the {axis}' seam bends the material by up to {wp['max_shift_texels']} texels "
                          f"(slope {wp['max_slope']:.2f}) so that its structure continues across the edges")

@@ -173,8 +173,14 @@ def test_engine_tile(parts, blend):
         img = np.stack([np.asarray(res.btf.decode_image(li, view), np.float64) for li in lights], -1)
         r = tl.wrap_ratio(img.reshape(*img.shape[:2], -1))
         if name == "tile":  # every seam of the repeat, the cuts included, like any neighbours' step
-            H2, W2 = res.index_map.shape
-            assert tl.seam_ratio(img, _source_of(res, plain, btf), W)["ratio"] < 1.2
+            source = _source_of(res, plain, btf)
+            seams = tl.seam_ratio(img, source, W)
+            assert seams["ratio"] < 1.2
+            # what the record says is this measurement of the output itself, not the cut's own estimate
+            assert np.array_equal(res.tile_source, source)
+            for key in ("columns", "rows", "ratio", "bent_ratio"):
+                assert res.record["tiling"]["seams"][key] == pytest.approx(seams[key], rel=1e-6, nan_ok=True)
+            assert res.record["tiling"]["seams"]["pairs"] == seams["pairs"] > 0
         for axis in ("columns", "rows"):
             if name == "tile":  # a step like those between neighbours inside (one pair: a sample of them)
                 assert r[axis] <= 1.2 * r[axis + "_max"] and r[axis] < 2.0, r
@@ -206,7 +212,9 @@ def test_cli_and_evaluate(capture, tmp_path):
     rec = json.loads(side_paths(out)["record"].read_text())
     assert rec["params"]["tileable"] and rec["tiling"]["overlap_texels"] == [30, 30]
     assert "tileable: " in r.stdout and "warning" not in r.stderr
-    assert rec["tiling"]["cut_cost"]["seam_step_ratio_x"] < 1.5 > rec["tiling"]["cut_cost"]["seam_step_ratio_y"]
+    seams = rec["tiling"]["seams"]
+    assert seams["columns"] < 1.5 > seams["rows"]
+    assert f"{seams['columns']:.2f} (columns) and {seams['rows']:.2f} (rows)" in r.stdout
     full = read(out)
     assert [full.width, full.height] == rec["tiling"]["size_texels"]
     r = subprocess.run([sys.executable, "-m", "btf_core", "evaluate", str(out), "--truth", str(capture),
@@ -220,11 +228,25 @@ def test_cli_and_evaluate(capture, tmp_path):
                        text=True)
     assert r.returncode == 0 and "warning: a repeat of this tile will show its seams" in r.stderr, r.stderr
     assert "--tile-overlap may help" in r.stderr and "tileable: " in r.stdout
-    rec = json.loads(side_paths(tmp_path / "thin.btf")["record"].read_text())["tiling"]["cut_cost"]
-    assert max(rec["seam_step_ratio_x"], rec["seam_step_ratio_y"]) > 1.5
+    rec = json.loads(side_paths(tmp_path / "thin.btf")["record"].read_text())["tiling"]["seams"]
+    assert max(rec["columns"], rec["rows"]) > 1.5
     r = subprocess.run([*cmd[:-4], "--tile-overlap", "9", "-o", str(tmp_path / "big.btf")], capture_output=True,
                        text=True)
     assert r.returncode == 2 and "tile overlap 90 texels" in r.stderr and not (tmp_path / "big.btf").exists()
+
+
+def test_a_sharpened_tile_reports_the_seams_of_its_sharpened_texels(parts):
+    btf, ss = parts
+    kw = dict(blend=2, tileable=True, tile_overlap_mm=1.6)
+    soft = extrapolate(btf, ss, ExtrapolationParams(**kw))
+    sharp = extrapolate(btf, ss, ExtrapolationParams(**kw, blend_sharpen=1.5))
+    assert np.array_equal(soft.tile_source, sharp.tile_source)
+    lights, view = sharp.record["matching_lights"]["lights"], sharp.record["matching_lights"]["view"]
+    W = sharp.record["tiling"]["from_size_texels"][0]
+    for res in (soft, sharp):
+        img = np.concatenate([np.asarray(res.btf.decode_image(li, view), np.float64) for li in lights], -1)
+        assert res.record["tiling"]["seams"]["ratio"] == pytest.approx(tl.seam_ratio(img, res.tile_source, W)["ratio"])
+    assert sharp.record["tiling"]["seams"]["ratio"] != soft.record["tiling"]["seams"]["ratio"]
 
 
 def test_auto_keeps_tileable(parts):

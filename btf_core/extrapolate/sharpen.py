@@ -78,13 +78,16 @@ def sharpen_btf(btf, gain: float, *, wrap: bool = False):
 def sharpen_result(result, gain: float, *, periodic: bool, chosen_by: str, extra: dict | None = None) -> None:
     """Sharpen an :class:`~.engine.Extrapolation` of ``--blend`` in place (its BTF; gain 1: unchanged)
     and record it under ``blend.sharpen`` (how the gain was chosen, ``extra`` beside it) and the
-    time under ``timing_s.sharpen_s``."""
+    time under ``timing_s.sharpen_s``; a tile's measured seams (``tiling.seams``) are measured again."""
     t0 = time.perf_counter()
     if gain != 1.0:
         result.btf = sharpen_btf(result.btf, gain, wrap=periodic)
     result.record["blend"]["sharpen"] = {
         "gain": float(gain), "sigma_texels": SIGMA, "periodic": bool(periodic), "chosen_by": chosen_by,
         "rule": "rows + (gain - 1) (rows - Gaussian(rows)) per factor, over the target", **(extra or {})}
+    if gain != 1.0 and getattr(result, "tile_source", None) is not None:
+        from .engine import measure_tile_seams
+        measure_tile_seams(result)  # what a repeat shows is now the sharpened texels' steps
     result.record.setdefault("timing_s", {})["sharpen_s"] = round(time.perf_counter() - t0, 3)
 
 

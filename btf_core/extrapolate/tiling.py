@@ -453,8 +453,10 @@ def seam_ratio(image, source, width: int) -> dict:
     """The steps a repeat of the tile shows where its texels were not neighbours in the extrapolation
     (along the cuts, the wrap-around included), over the steps between texels that were.
 
-    image : (H', W') or (H', W', c), a map of the tile; source : :attr:`TilePlan.source` (H', W');
-    width : W, the extrapolation's width. Pairs are taken periodically (the tile repeated). A pair is
+    image : (H', W') or (H', W', c), a map of the tile, or a sequence of such (a top view under several
+        lights, decoded one at a time: a step is then the mean over all of their channels); source :
+        :attr:`TilePlan.source` (H', W'); width : W, the extrapolation's width. Pairs are taken
+        periodically (the tile repeated). A pair is
     *natural* where the second texel's source is the first's neighbour in that direction; *bent* where
     it is within one texel of that neighbour (a warp moved it along the seam: a diagonal neighbour, the
     same texel, or one texel further on); a *seam* pair otherwise. Returns ``ratio`` (mean squared step
@@ -462,16 +464,23 @@ def seam_ratio(image, source, width: int) -> dict:
     axis (``columns``, ``rows``), and for the bent pairs ``bent_pairs`` and ``bent_ratio`` (their mean
     step over the natural pairs', what a bend adds across the rings or stripes it bends).
     """
-    a = np.asarray(image, np.float64)
-    a = a.reshape(a.shape[0], a.shape[1], -1)
+    images = (image,) if isinstance(image, np.ndarray) else image
     src = np.asarray(source, np.int64)
     sy, sx = np.divmod(src, int(width))
+    steps = {"columns": np.zeros(src.shape), "rows": np.zeros(src.shape)}
+    channels = 0
+    for img in images:  # one at a time: a 2048^2 top view under four lights would be 200 MB at once
+        a = np.asarray(img)
+        a = (a if a.dtype in (np.float32, np.float64) else a.astype(np.float64)).reshape(*a.shape[:2], -1)
+        channels += a.shape[2]
+        for axis, name in ((1, "columns"), (0, "rows")):
+            steps[name] += np.sum(np.square(np.roll(a, -1, axis=axis) - a, dtype=np.float64), axis=2)
     out = {"pairs": 0, "bent_pairs": 0}
     sums = {"seam": [0.0, 0], "natural": [0.0, 0], "bent": [0.0, 0]}
     for axis, (ey, ex), name in ((1, (0, 1), "columns"), (0, (1, 0), "rows")):
         dy = np.roll(sy, -1, axis=axis) - sy - ey
         dx = np.roll(sx, -1, axis=axis) - sx - ex
-        d = np.mean((np.roll(a, -1, axis=axis) - a) ** 2, axis=2)
+        d = steps[name] / max(channels, 1)
         natural = (dy == 0) & (dx == 0)
         bent = ~natural & (np.abs(dy) <= 1) & (np.abs(dx) <= 1)
         seam = ~natural & ~bent
