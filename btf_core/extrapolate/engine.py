@@ -48,7 +48,7 @@ class Extrapolation:
     distance : (H, W) float32, Euclidean distance of the constraint vectors matched (a confidence).
     record : parameters, matched lights, colour factors, statistics, search method and timings.
     tile_source : with ``tileable``, :attr:`.tiling.TilePlan.source` (where each tile texel lies in the
-        extrapolation before it was made a tile), for :func:`measure_tile_seams`; else None.
+        extrapolation before it was made a tile), for :func:`.tiling.measure_seams`; else None.
     """
 
     btf: object
@@ -264,28 +264,12 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         record["calibration"] = calibration.to_json()
     result = Extrapolation(out, index_map, distance, record, tile_source if tiling is not None else None)
     if tiling is not None:
-        measure_tile_seams(result)
+        from .tiling import measure_seams
+        measure_seams(result)
     if K is not None and p.blend_sharpen is not None and p.blend_sharpen != 1.0:
         from .sharpen import sharpen_result
         sharpen_result(result, p.blend_sharpen, periodic=p.tileable, chosen_by="given")
     return result
-
-
-def measure_tile_seams(result: Extrapolation) -> dict:
-    """The seams a repeat of the tile shows, measured on the output itself and recorded as the record's
-    ``tiling.seams``: :func:`.tiling.seam_ratio` of its top view under the matching lights (the scans'
-    lamps). The cut's own figure (``tiling.cut_cost``) compares the texels' log features, and under-read
-    these steps by 5-25 % on the synthetic families (a 1.5 there was 1.8-2 here).
-
-    Measured again by :func:`.sharpen.sharpen_result`, which changes the texels."""
-    from . import tiling as tl
-    rec = result.record
-    lights, view = rec["matching_lights"]["lights"], rec["matching_lights"]["view"]
-    seams = tl.seam_ratio((result.btf.decode_image(li, view) for li in lights), result.tile_source,
-                          rec["tiling"]["from_size_texels"][0])
-    seams["measured_on"] = f"the tile's top view under the {len(lights)} matching lights, repeated"
-    rec["tiling"]["seams"] = seams
-    return seams
 
 
 def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed):

@@ -86,8 +86,8 @@ def sharpen_result(result, gain: float, *, periodic: bool, chosen_by: str, extra
         "gain": float(gain), "sigma_texels": SIGMA, "periodic": bool(periodic), "chosen_by": chosen_by,
         "rule": "rows + (gain - 1) (rows - Gaussian(rows)) per factor, over the target", **(extra or {})}
     if gain != 1.0 and getattr(result, "tile_source", None) is not None:
-        from .engine import measure_tile_seams
-        measure_tile_seams(result)  # what a repeat shows is now the sharpened texels' steps
+        from .tiling import measure_seams
+        measure_seams(result)  # what a repeat shows is now the sharpened texels' steps
     result.record.setdefault("timing_s", {})["sharpen_s"] = round(time.perf_counter() - t0, 3)
 
 

@@ -495,3 +495,20 @@ def seam_ratio(image, source, width: int) -> dict:
     out["bent_ratio"] = float(mean["bent"] / mean["natural"]) if sums["bent"][1] and sums["natural"][1] \
         else float("nan")
     return out
+
+
+def measure_seams(result) -> dict:
+    """The seams a repeat of the tile shows, measured on the output itself and recorded as the record's
+    ``tiling.seams``: :func:`seam_ratio` of its top view under the matching lights (the scans' lamps).
+
+    result : an :class:`~.engine.Extrapolation` made ``tileable`` (its ``tile_source`` set). Measured
+    again by :func:`.sharpen.sharpen_result`, which changes the texels. The cut's own figure
+    (``tiling.cut_cost``) compares the texels' log features, and under-read these steps on the
+    synthetic families: 0.02 for 0.15 (wallpaper), 0.64 for 0.87 (leather), 1.15 for 1.37 (wood)."""
+    rec = result.record
+    lights, view = rec["matching_lights"]["lights"], rec["matching_lights"]["view"]
+    seams = seam_ratio((result.btf.decode_image(li, view) for li in lights), result.tile_source,
+                       rec["tiling"]["from_size_texels"][0])
+    seams["measured_on"] = f"the tile's top view under the {len(lights)} matching lights, repeated"
+    rec["tiling"]["seams"] = seams
+    return seams
