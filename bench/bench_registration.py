@@ -9,7 +9,8 @@ self-check is honest when the residual is at least half the true worst error, an
 never accepted with a true error above one output texel.
 
     python bench/bench_registration.py [--families leather,wallpaper,wood,cloth,fibre] [--dpis 300[,600,...]]
-                                       [--size 256] [--relief 40] [--seeds 0[,1,...]] [--work DIR] [--json FILE]
+                                       [--size 256] [--relief 40] [--seeds 0[,1,...]] [--skew DEG] [--work DIR]
+                                       [--json FILE]
 
 More than one resolution (``--dpis 300,508,600,1200``: 508 is 2 pixels per texel, the others no
 whole multiple) repeats every case at each, and more than one seed (another piece of each material,
@@ -62,11 +63,14 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
         tag += f"-{dpi:g}dpi"
     if seed:
         tag += f"-seed{seed}"
+    if a.skew:
+        tag += f"-skew{a.skew:g}"
     d = work / tag
     if not (d / "truth.json").is_file():
         cmd = [PY, "-m", "btf_core", "synth", family, "-o", d, "--size", f"{a.size}x{a.size}", "--sample-size",
                f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", "8", "--dpi", dpi,
-               "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", seed]
+               "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", seed,
+               "--axis-skew", a.skew]
         cmd += ["--fill"] if fill else []
         cmd += ["--fiducial"] if carrier else []
         r = subprocess.run(list(map(str, cmd)), capture_output=True, text=True)
@@ -108,6 +112,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=256, help="side of the whole sample, texels of 0.1 mm")
     ap.add_argument("--relief", type=float, default=40.0, help="slope of the relief cases, degrees")
     ap.add_argument("--seeds", default="0", help="synthesis seeds, comma-separated")
+    ap.add_argument("--skew", type=float, default=0.0,
+                    help="the scanner's carriage this many degrees off square (btf synth --axis-skew)")
     ap.add_argument("--work", default="build/bench_registration")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None, help="also write the table of docs/registration.md here")

@@ -233,12 +233,29 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     lines = [f"{ss.shape[1]} x {ss.shape[0]} texels at {ss.pitch_mm:g} mm"]
     lines += [f"{Path(n).name}: {g['method']}, residual {g['residual_px']:.3f} px, correlation "
               f"{g['correlation']:.3f}" for n, g in zip(scans, r["registration"]) if g.get("method") != "reference"]
+    rig = r["quality"].get("rigid") or {}
+    if rig.get("applied"):
+        figures.update(scanner_axis_scale=rig["axis_scale"], scanner_axis_skew_deg=rig["axis_skew_deg"])
+    if rigid_line(r):
+        lines.append(rigid_line(r))
     if "colour_max_dL" in figures:
         lines.append(f"colour: {r['colour'].get('reference')} greys, max dL* {figures['colour_max_dL']:.2f}")
     else:
         lines.append(f"colour: {r['colour']['method']}")
     return StepResult(outputs={"scans": str(out), "record": str(out / "scanset.json")}, figures=figures,
                       lines=lines, seconds=time.perf_counter() - t0, data=data)
+
+
+def rigid_line(record: dict) -> str | None:
+    """What ``btf prepare`` says of the three affines as one rigid set (``quality.rigid``), or None."""
+    rig = record.get("quality", {}).get("rigid") or {}
+    if rig.get("applied"):
+        return (f"one rigid sample: the scanner's axes differ in scale by {100 * rig['axis_scale']:+.2f} % and "
+                f"stand {rig['axis_skew_deg']:+.3f} deg off square; the free affines were up to "
+                f"{rig['misfit_texels']:.2f} texel from that set")
+    if rig.get("why_not"):
+        return f"own affine per scan: {rig['why_not']}"
+    return None
 
 
 #: a tile's seams: steps across them (its top view under the matching lights, ``tiling.seams``) above

@@ -69,11 +69,12 @@ def test_a_relief_registers_and_its_residual_bounds_the_error(relief):
     for k in (1, 2, 3):
         _, worst = true_error(truth, rec, k)
         reported = rec["registration"][k]["residual_px"]
-        # the opposite scan, onto its prediction, within a quarter texel; the side scans, still onto
-        # scan 0, within half a texel (0.27-0.30 measured: issue 20 wants a quarter)
-        assert worst / texel <= (0.25 if k == 2 else 0.5), (k, worst / texel)
+        # within a quarter texel: the side scans onto scan 0 were 0.27-0.30 texel off with their own
+        # affines, 0.03 and 0.10 as one rigid set (rigid.py; 0.025 the opposite scan)
+        assert worst / texel <= 0.25, (k, worst / texel)
         assert reported >= 0.5 * worst, (k, reported, worst)
         assert rec["registration"][k]["correlation"] >= 0.6
+        assert rec["registration"][k]["details"]["rigid"]["applied"]
 
 
 def test_an_untrustworthy_registration_is_refused_with_what_to_do_and_max_residual_accepts_it(relief, tmp_path):
@@ -84,7 +85,11 @@ def test_an_untrustworthy_registration_is_refused_with_what_to_do_and_max_residu
     assert len(err.splitlines()) == 1 and "residual" in err and "--max-residual" in err and "--region" in err, err
     r = subprocess.run(base + ["-o", str(tmp_path / "b"), "--max-residual", "5"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert json.loads((tmp_path / "b" / "scanset.json").read_text())["quality"]["max_residual_px"] == 5.0
+    rec = json.loads((tmp_path / "b" / "scanset.json").read_text())
+    assert rec["quality"]["max_residual_px"] == 5.0
+    # the three affines were taken as one rigid set, and the scanner's axis scale it found is said
+    rig = rec["quality"]["rigid"]
+    assert rig["applied"] and f"differ in scale by {100 * rig['axis_scale']:+.2f} %" in r.stdout, r.stdout
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
@@ -173,6 +178,8 @@ def test_a_glossy_leather_filling_the_scan_is_refused_rightly(tmp_path):
     texel = rec["quality"]["source_px_per_texel"]
     assert max(true_error(truth, rec, k)[1] for k in (1, 2, 3)) / texel > 1.0
     assert rec["crop_px"]["coverage"]["lid_visible"] is False
+    # taken as one rigid set or not, it is said
+    assert ("own affine per scan" if not rec["quality"]["rigid"]["applied"] else "one rigid sample") in r.stdout
 
 
 def test_a_relief_on_a_printed_carrier_registers_on_the_carrier(tmp_path):
@@ -206,11 +213,12 @@ def test_the_lamp_displacement_is_fitted_from_the_two_estimates():
         np.testing.assert_allclose(M, true[k], atol=1e-9)
 
 
-@pytest.mark.parametrize("dpi,axis_scale", [(508.0, 0.006), (450.0, 0.0), (300.0, -0.004)])
-def test_resolutions_and_axis_scales_of_the_scanner_register(tmp_path, dpi, axis_scale):
-    """508 dpi is 2 pixels per 0.1 mm texel, 450 none; the scanner's axes differ by 0.6 % or -0.4 %."""
+@pytest.mark.parametrize("dpi,axis_scale,skew", [(508.0, 0.006, 0.0), (450.0, 0.0, 0.3), (300.0, -0.004, -0.2)])
+def test_resolutions_and_axis_scales_of_the_scanner_register(tmp_path, dpi, axis_scale, skew):
+    """508 dpi is 2 pixels per 0.1 mm texel, 450 none; the scanner's axes differ by 0.6 % or -0.4 %, and
+    stand 0.3 or -0.2 degrees off square."""
     cap = make_capture(tmp_path / "wallpaper", "wallpaper", size=(128, 128), sample_size=(32, 32), dpi=dpi,
-                       axis_scale=axis_scale)
+                       axis_scale=axis_scale, axis_skew_deg=skew)
     truth = json.loads((cap / "truth.json").read_text())
     assert truth["scanner"]["misregistration"]["axis_scale"] == axis_scale
     rec = json.loads((cap / "prepared" / "scanset.json").read_text())
@@ -218,4 +226,26 @@ def test_resolutions_and_axis_scales_of_the_scanner_register(tmp_path, dpi, axis
     assert texel == pytest.approx(dpi / 254.0)
     for k in (1, 2, 3):
         worst = true_error(truth, rec, k)[1]
-        assert worst / texel <= 0.5 and rec["registration"][k]["residual_px"] >= 0.5 * worst, (k, worst / texel)
+        assert worst / texel <= 0.25 and rec["registration"][k]["residual_px"] >= 0.5 * worst, (k, worst / texel)
+    # the rigid set's grid is the scanner's
+    assert rec["quality"]["rigid"]["axis_scale"] == pytest.approx(axis_scale, abs=0.001)
+    assert rec["quality"]["rigid"]["axis_skew_deg"] == pytest.approx(skew, abs=0.06)
+
+
+@pytest.mark.parametrize("lid", [True, False])
+def test_turns_found_wrong_are_named_and_without_a_lid_what_to_do(lid):
+    """Scan 1 registers as not turned (here: it is scan 0 shifted, past the checks that catch a scan
+    taken again): the turns found are said; without a lid the message adds that the material alone may
+    not show the turn (a glossy leather filling the scan was found not turned)."""
+    import cv2
+    rng = np.random.default_rng(0)
+    a = cv2.GaussianBlur(rng.random((120, 120, 3)).astype(np.float32), (0, 0), 2.0)
+    lin = [a, np.roll(a, 3, axis=1), np.rot90(a, 2).copy(), np.rot90(a, 1).copy()]
+    outline = np.zeros((120, 120), bool) if lid else None
+    if lid:
+        outline[5:15] = True
+    with pytest.raises(BTFValueError) as e:
+        lamp_matched.register_series(lin, ["s0", "s90", "s180", "s270"], outline=outline)
+    msg = str(e.value)
+    assert "s90 0 degrees" in msg and "expected one scan each at 90 and 270" in msg, msg
+    assert ("this material alone does not show the turn" in msg) != lid, msg

@@ -229,6 +229,28 @@ def test_rotation_turns_image_counter_clockwise():
     assert np.abs(s[1] - np.rot90(s[0], -1)).max() > 0.05  # not clockwise
 
 
+def test_a_skewed_scanner_images_a_point_where_its_transform_says():
+    """The carriage 2 degrees off square: a dark dot lands at column x + tan(2 deg) y of the platen, as
+    the recorded transform says; the grid is the same in every scan."""
+    u0, v0 = 3.0, 5.5
+    m = dataclasses.replace(ScannerModel(dpi=200, noise=False),
+                            misregistration=Misregistration(rotation_deg=0.0, shift_mm=0.0, axis_scale=0.0,
+                                                            axis_skew_deg=2.0))
+    mat = Lambert(size=(10.0, 8.0), albedo=dot(u0, v0))
+    for k in (0, 1):
+        r = scan(mat, k, m, seed=3, margin_mm=3.0)
+        square = scan(mat, k, m, seed=3, misregistration=False, margin_mm=3.0)
+        bg = correct_response(r.image, m)[..., 1]
+        wgt = np.clip(0.8 - bg, 0, None) * (r.labels == LABEL_MATERIAL)
+        wgt[wgt < 0.02] = 0
+        yy, xx = np.indices(wgt.shape)
+        found = np.array([(wgt * xx).sum(), (wgt * yy).sum()]) / wgt.sum()
+        assert np.hypot(*(found - np.array(r.material_to_pixel(u0, v0)))) < 0.05
+        a, a0 = r.transform[:2, :2], square.transform[:2, :2]
+        np.testing.assert_allclose(a, np.array([[1.0, np.tan(np.radians(2.0))], [0.0, 1.0]]) @ a0, atol=1e-9)
+        assert r.misregistration["axis_skew_deg"] == 2.0
+
+
 @pytest.mark.parametrize("warp", [None, Warp(amplitude_mm=0.2)])
 def test_stored_transform_is_the_one_used(warp):
     """A dark dot at a known material point appears where result.material_to_pixel puts it."""

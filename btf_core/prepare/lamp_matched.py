@@ -48,7 +48,7 @@ import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFValueError
 from ..util import map_threads
-from . import precision
+from . import precision, rigid
 from . import register as reg_mod
 
 __all__ = ["prediction", "opposite_and_sides", "register_onto_prediction", "lamp_matched_figures", "accept",
@@ -286,13 +286,16 @@ def _unchecked(reference, image, errors: dict, key, **kw):
 
 
 def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: float = 90.0, allow_mirror=False,
-                    cancel=None, min_correlation=reg_mod.MIN_CORRELATION, max_residual_px=None, threads=None, **kw):
+                    cancel=None, min_correlation=reg_mod.MIN_CORRELATION, max_residual_px=None, threads=None,
+                    px_per_texel: float | None = None, **kw):
     """Register scans 1..3 onto scan 0 (the lamp-matched series; module notes).
 
     ``outline``: (H, W) bool band around the sample's outline against the lid in scan 0: the side
     scans are also registered on it alone, and the lamp's displacement of the texture is fitted and
     removed (:func:`lamp_displacement`); None where no lid is visible.
     ``lamp_azimuth_deg``: scan 0's lamp azimuth (x right, y up).
+    ``px_per_texel``: reference pixels per output texel; given, the three affines are replaced by their
+    rigid form where it fits (:func:`~btf_core.prepare.rigid.apply_rigid`) before they are judged.
 
     Returns ``(registrations, warped, valid)``: four entries each (None, scan 0, all-true first).
     Raises BTFValueError naming the scan and the figures when a registration cannot be trusted.
@@ -309,8 +312,13 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
             raise BTFValueError(f"{names[i]}: registration onto {names[0]} failed: {errors[i]}")
         turns = ", ".join(f"{names[i]} {90 * ((-r.rotation_k) % 4)} degrees"
                           for i, r in enumerate(regs) if r is not None)
+        # Without a lid nothing but the texture tells the turn, and a glossy one's highlights move with
+        # the lamp (a leather filling the scan, seed 2 of the bench, was found not turned at all).
+        hint = ("" if outline is not None else
+                "; if it was turned so, this material alone does not show the turn: scan with some lid or a "
+                "printed carrier around the sample")
         raise BTFValueError(f"the scans were found turned {turns} clockwise from {names[0]}; expected one scan "
-                            f"each at 90 and 270 degrees (the sample turned a quarter turn between scans)")
+                            f"each at 90 and 270 degrees (the sample turned a quarter turn between scans){hint}")
     opposite, sides = roles
     if outline is not None:
         regs = _remove_lamp_displacement(lin, regs, sides, outline if mask is None else outline & mask,
@@ -333,6 +341,12 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
         regs[opposite] = dataclasses.replace(regs[opposite], details={**regs[opposite].details,
                                                                       "lamp_matched_failed": str(e)})
     warped[opposite], valid[opposite] = reg_mod.warp(lin[opposite], regs[opposite], shape)
+    if px_per_texel is not None:
+        held = np.logical_and.reduce(valid)  # anchored where the registration was made: --region's part
+        regs = rigid.apply_rigid(regs, held if mask is None else held & mask, px_per_texel)
+        if regs[1].details["rigid"]["applied"]:
+            for i in range(1, 4):
+                warped[i], valid[i] = reg_mod.warp(lin[i], regs[i], shape)
     # A second estimate of each side scan, onto its prediction: where no outline anchors the fit (a
     # material filling the scans), the lamp displaces the texture of every scan, which the corner
     # boxes cannot tell from a shift of the sample. The two estimates are biased differently: a

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
 from ..util import map_threads, one_blas_thread
-from . import checks, colour_fit, register, resample
+from . import checks, colour_fit, register, resample, rigid
 from . import lamp_matched as lamp_matched_mod
 # the scan-area geometry, here for the callers that import it from the pipeline
 from .masks import (LID_BORDER_FRACTION, lamp_azimuth_in_reference, largest_rectangle,  # noqa: F401
@@ -178,6 +178,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     ref = lin[0]
     warped = [ref]
     valid = [np.ones(ref.shape[:2], bool)]
+    px_per_texel = pitch_mm * dpis[0] / 25.4
     registration_region = region  # ("region" below is the crop's)
     reg_mask = None if region is None else checks.region_mask(region, ref.shape[:2], dpis[0], names[0])
     fid = register.detect_fiducial(ref)
@@ -215,7 +216,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
             lin, names, mask=reg_mask, outline=outline_band(ref, dpis[0]) if lid_seen else None,
             lamp_azimuth_deg=lamp_azimuth_deg,
             allow_mirror=allow_mirror, cancel=cancel, max_residual_px=max_residual_px,
-            threads=register.scan_threads(3, ref.shape))
+            threads=register.scan_threads(3, ref.shape), px_per_texel=px_per_texel)
         step(3, total, None)
     else:
         regs = [None] + map_threads(register_one, range(1, 4), threads=register.scan_threads(3, ref.shape),
@@ -256,6 +257,12 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         for w, v in map_threads(lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4)):
             warped.append(w)
             valid.append(v)
+        if not nonrigid:  # one rigid sample through one scanner (rigid.py); a flow keeps its own affine
+            held = np.logical_and.reduce(valid)  # anchored where the registration was made: --region's part
+            regs = rigid.apply_rigid(regs, held if reg_mask is None else held & reg_mask, px_per_texel)
+            if regs[1].details["rigid"]["applied"]:
+                warped[1:], valid[1:] = map(list, zip(*map_threads(
+                    lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4))))
         regs = lamp_matched_mod.accept(regs, warped, valid, names, mask=reg_mask, lamp_matched_residual=False,
                                        carrier=fid, precision_floor=not nonrigid, max_residual_px=max_residual_px)
 
@@ -329,6 +336,9 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                     "source_px_per_texel": texel_px,
                     "worst_residual_texels": max(r.residual_px for r in regs[1:]) / texel_px,
                     "worst_correlation": min(r.correlation for r in regs[1:]),
+                    "rigid": {k: v for k, v in regs[1].details.get("rigid", {}).items()
+                              if k in ("applied", "axis_scale", "axis_skew_deg", "rotations_deg", "misfit_texels",
+                                       "why_not")},
                     "nonrigid": (regs[1].details.get("lamp_model") if nonrigid else None),
                     "flow_spacing_mm": float(flow_spacing_mm) if nonrigid else None},
     }

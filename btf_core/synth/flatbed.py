@@ -44,7 +44,7 @@ class ScanResult:
     lamp_azimuth_deg : float
         Azimuth of the lamp in the material frame for this scan: ``phi0 - 90 k - rotation``.
     misregistration : dict
-        ``rotation_deg`` (CCW), ``shift_mm`` (platen x right, y down), ``axis_scale``.
+        ``rotation_deg`` (CCW), ``shift_mm`` (platen x right, y down), ``axis_scale``, ``axis_skew_deg``.
     labels : (H, W) uint8 ndarray
         LABEL_MATERIAL, LABEL_CARRIER or LABEL_LID at each pixel centre.
     size_mm, margin_mm, fiducial, model, seed
@@ -135,7 +135,8 @@ def _image_size(size_mm, ext, margin, k, ppm):
 
 def _auto_margin(size_mm, ext, mis: Misregistration, warp: Warp | None):
     half_diag = 0.5 * math.hypot(size_mm[0] + 2 * ext, size_mm[1] + 2 * ext)
-    move = mis.shift_mm * math.sqrt(2) + half_diag * (math.sin(math.radians(mis.rotation_deg)) + abs(mis.axis_scale))
+    move = mis.shift_mm * math.sqrt(2) + half_diag * (math.sin(math.radians(mis.rotation_deg)) + abs(mis.axis_scale)
+                                                      + abs(math.tan(math.radians(mis.axis_skew_deg))))
     return 1.0 + move + (warp.amplitude_mm if warp is not None else 0.0)
 
 
@@ -265,7 +266,8 @@ def scan(material, rotation_index: int, model: ScannerModel | None = None, *, se
     wpx, hpx = _image_size(size, ext, margin, k, ppm)
     cx, cy = (wpx - 1) / 2.0, (hpx - 1) / 2.0
     theta = math.radians(90.0 * k + delta)
-    scale = np.diag([ppm, ppm * (1.0 + mis.axis_scale)])
+    skew = math.tan(math.radians(mis.axis_skew_deg))
+    scale = np.array([[ppm, ppm * skew], [0.0, ppm * (1.0 + mis.axis_scale)]])
     a2 = scale @ _rot_ccw_ydown(theta)
     t2 = np.array([cx, cy]) + scale @ shift - a2 @ np.array([W / 2, H / 2])
     T = np.eye(3)
@@ -314,8 +316,9 @@ def scan(material, rotation_index: int, model: ScannerModel | None = None, *, se
         """Linear values (m, 3) of material points seen at pixel positions (px, py)."""
         nonlocal evaluations
         # Position along the (fixed) lamp: platen mm with y up, relative to the image centre.
-        xp = (px - cx) / ppm
-        yp = -(py - cy) / (ppm * (1.0 + mis.axis_scale))
+        y_down = (py - cy) / (ppm * (1.0 + mis.axis_scale))
+        xp = (px - cx) / ppm - skew * y_down
+        yp = -y_down
         along = xp * t_img[0] + yp * t_img[1] + model.lamp_centre_offset_mm
         beta, wts = _lamp_beta(model, along)  # (N, m)
         rot = theta + (wfield.rotation(u, v) if wfield is not None else 0.0)
@@ -379,7 +382,7 @@ def scan(material, rotation_index: int, model: ScannerModel | None = None, *, se
         lamp_directions=dirs, lamp_weights=wts,
         lamp_azimuth_deg=float((model.lamp_azimuth_deg - math.degrees(theta) + 180.0) % 360.0 - 180.0),
         misregistration={"rotation_deg": float(delta), "shift_mm": [float(shift[0]), float(shift[1])],
-                         "axis_scale": mis.axis_scale},
+                         "axis_scale": mis.axis_scale, "axis_skew_deg": mis.axis_skew_deg},
         labels=labels, size_mm=size, margin_mm=margin, fiducial=fid, model=model, seed=seed,
         evaluations=evaluations, elapsed_s=time.perf_counter() - t_start)
 

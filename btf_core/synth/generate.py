@@ -86,6 +86,10 @@ class SynthOptions:
                               metavar="FRACTION",
                               help="the scanner's carriage axis samples 1 + FRACTION times as many pixels per "
                                    "mm as its CCD axis")
+    axis_skew_deg: float = param(0.0, key="axis_skew", label="Axis skew", unit="deg", minimum=-5.0, maximum=5.0,
+                                 metavar="DEG",
+                                 help="the scanner's carriage runs DEG degrees off the perpendicular to its CCD "
+                                      "line (a skewed pixel grid, the same in every scan)")
     material_overrides: dict = field(default_factory=dict)
 
     def validate(self):
@@ -106,6 +110,8 @@ class SynthOptions:
             raise BTFValueError(f"relief {self.relief_slope_deg:g} degrees; expected 0 (flat) to {mat.RELIEF_MAX_DEG:g}")
         if not -0.1 <= self.axis_scale <= 0.1:
             raise BTFValueError(f"axis scale {self.axis_scale}; expected a fraction in [-0.1, 0.1] (0.003: 0.3 %)")
+        if not -5.0 <= self.axis_skew_deg <= 5.0:
+            raise BTFValueError(f"axis skew {self.axis_skew_deg} degrees; expected -5 to 5 (0: a square pixel grid)")
         if self.fill and self.fiducial:
             raise BTFValueError("fill and fiducial together; expected one of them (a scan inside the sample "
                                 "cannot show the carrier around it)")
@@ -193,7 +199,8 @@ def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progr
     t0 = time.perf_counter()
     model = scn.ScannerModel(dpi=o.dpi, lamp_angle_deg=o.lamp_angle_deg, supersampling=o.supersample,
                              lamp_samples=o.lamp_samples, noise=o.noise,
-                             misregistration=scn.Misregistration(axis_scale=o.axis_scale))
+                             misregistration=scn.Misregistration(axis_scale=o.axis_scale,
+                                                                 axis_skew_deg=o.axis_skew_deg))
     scans = []
     for r, name in enumerate(SCAN_NAMES):
         res = scn.scan(material, r, model, seed=o.seed, warp=scn.Warp() if o.warp else None,

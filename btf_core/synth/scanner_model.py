@@ -64,6 +64,10 @@ class Misregistration:
         as its CCD (x) axis. A fixed property of the scanner, the same in every scan, which is why a
         90-degree-turned pair cannot be aligned by a rigid or similarity transform
         (docs/sources.md, scanner photometry 1.3: 0.6 % measured on an Epson V200).
+    axis_skew_deg : float
+        The carriage runs this many degrees off the perpendicular to the CCD line: a platen point
+        ``(x, y)`` (mm, y along the carriage) is imaged at column ``x + tan(skew) y``. Also a fixed
+        property of the scanner; 0 (the default) is a square grid.
 
     Examples
     --------
@@ -74,9 +78,11 @@ class Misregistration:
     rotation_deg: float = 1.5
     shift_mm: float = 1.0
     axis_scale: float = 0.003
+    axis_skew_deg: float = 0.0
 
     def __post_init__(self):
-        for name, lo, hi in (("rotation_deg", 0.0, 45.0), ("shift_mm", 0.0, None), ("axis_scale", -0.1, 0.1)):
+        for name, lo, hi in (("rotation_deg", 0.0, 45.0), ("shift_mm", 0.0, None), ("axis_scale", -0.1, 0.1),
+                             ("axis_skew_deg", -5.0, 5.0)):
             object.__setattr__(self, name, _num(name, getattr(self, name), lo=lo, hi=hi, owner="Misregistration"))
 
     @classmethod
