@@ -13,16 +13,17 @@ Five numbers where the three free affines have twelve. Each affine's linear part
 gradient features whose lamp, shading and noise differ between the scans, and a shear or a scale
 that the texture fits is there in one scan only: the model takes it out. Measured on
 ``bench/bench_registration.py`` (every family x {flat, relief} x {lid, fill} x {carrier, none}, 300 dpi):
-the worst accepted scan from 0.35 to 0.18 texel (a wood filling the scan, its opposite scan), and the
-leather's 270-degree scan with a lid, whose shear both its estimates shared, from 0.28 to 0.19.
+the worst accepted scan from 0.35 texel (a wood filling the scan, its opposite scan; now under 0.17)
+to 0.19 (the leather's 270-degree scan with a lid, whose shear both its estimates shared, 0.28 before).
 
 Each scan's mapping is kept where the registration fixes it best, at the centre of the material
 they share (``anchor``); only its linear part changes around it.
 
 Where the free affines are further from any such set than :data:`MAX_MISFIT_TEXELS` at a corner of
-the material (the sample stretched or slipped between scans, or a registration is wrong: a glossy
-leather filling the scan, whose texture registration the lamp biases, measured 0.7-1.6 texel), they
-are kept as they are and the misfit is recorded: the residual check decides then. Mirrored scans
+the material (the sample stretched or slipped between scans, or a registration is wrong: glossy
+leather and wood filling the scan, whose texture registration the lamp biases, measured 0.26-1.5
+texel), they are kept as they are and the misfit is recorded: the residual check decides then, as it
+does for those made rigid (the glossy ones under half a texel are refused by their residuals). Mirrored scans
 and non-rigid flows keep their own affines (a flow is relative to its affine).
 """
 
@@ -36,7 +37,7 @@ from scipy.optimize import least_squares
 __all__ = ["MAX_MISFIT_TEXELS", "RigidFit", "fit_rigid", "apply_rigid"]
 
 #: the largest distance (output texels) at a corner of the material between a free affine and its
-#: rigid form for which the rigid set is taken; the accepted bench cases were 0.02-0.23 apart
+#: rigid form for which the rigid set is taken; the accepted bench cases were 0.01-0.40 apart
 MAX_MISFIT_TEXELS = 0.5
 
 
