@@ -110,7 +110,8 @@ def test_region_registers_on_part_of_scan_0_and_is_recorded(relief, tmp_path):
     rec = json.loads((tmp_path / "p" / "scanset.json").read_text())
     assert rec["quality"]["registration_region"][:4] == [float(v) for v in region.split(",")]
     texel = rec["quality"]["source_px_per_texel"]
-    assert all(true_error(truth, rec, k)[1] / texel <= 0.5 for k in (1, 2, 3))
+    errs = [true_error(truth, rec, k)[1] / texel for k in (1, 2, 3)]
+    assert max(errs) <= 0.25, errs  # 0.18-0.23 measured, the rigid set anchored on the region
 
 
 @pytest.mark.parametrize("text,message", [("1,2,3", "X,Y,W,H"), ("0,0,-5,10", "positive"), ("a,b,c,dmm", "X,Y,W,H")])
