@@ -236,8 +236,7 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     rig = r["quality"].get("rigid") or {}
     if rig.get("applied"):
         figures.update(scanner_axis_scale=rig["axis_scale"], scanner_axis_skew_deg=rig["axis_skew_deg"])
-    if rigid_line(r):
-        lines.append(rigid_line(r))
+    lines += [line for line in (rigid_line(r),) if line]
     if "colour_max_dL" in figures:
         lines.append(f"colour: {r['colour'].get('reference')} greys, max dL* {figures['colour_max_dL']:.2f}")
     else:

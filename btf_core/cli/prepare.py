@@ -41,8 +41,9 @@ def cmd_prepare(args) -> int:
             print(f"  {name}: turned {90 * reg.get('rotation_k', 0)} deg, {reg['method']}, residual "
                   f"{reg['residual_px']:.3f} px ({reg['residual_px'] / texel_px:.3f} texel), correlation "
                   f"{reg['correlation']:.3f}, lamp azimuth {az:.1f} deg")
-    if workflow.rigid_line(r):
-        print(f"  {workflow.rigid_line(r)}")
+    rigid = workflow.rigid_line(r)
+    if rigid:
+        print(f"  {rigid}")
     c = r["colour"]
     if c["method"] == "colorchecker":
         print(f"  colour: fitted on {c.get('reference')} greys, max dL* {c.get('max_dL', float('nan')):.2f}")

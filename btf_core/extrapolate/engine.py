@@ -205,7 +205,7 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         tick(y1 - y0)
     timings.update(target_vectors_s=t_vec, search_s=t_search, pass_s=time.perf_counter() - t0)
 
-    tiling = None
+    tiling = tile_source = None
     if p.tileable:
         t0 = time.perf_counter()
         index_map, distance, blended, tiling, tile_source = _make_tileable(
@@ -262,13 +262,13 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
                            "output": "materialised eigentextures (no index map); index map and distance: the nearest"}
     if calibration is not None:
         record["calibration"] = calibration.to_json()
-    result = Extrapolation(out, index_map, distance, record, tile_source if tiling is not None else None)
-    if tiling is not None:
-        from .tiling import measure_seams
-        measure_seams(result)
+    result = Extrapolation(out, index_map, distance, record, tile_source)
     if K is not None and p.blend_sharpen is not None and p.blend_sharpen != 1.0:
         from .sharpen import sharpen_result
-        sharpen_result(result, p.blend_sharpen, periodic=p.tileable, chosen_by="given")
+        sharpen_result(result, p.blend_sharpen, periodic=p.tileable, chosen_by="given")  # measures a tile too
+    elif tiling is not None:
+        from .tiling import measure_seams
+        measure_seams(result)
     return result
 
 

@@ -342,11 +342,8 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
                                                                       "lamp_matched_failed": str(e)})
     warped[opposite], valid[opposite] = reg_mod.warp(lin[opposite], regs[opposite], shape)
     if px_per_texel is not None:
-        held = np.logical_and.reduce(valid)  # anchored where the registration was made: --region's part
-        regs = rigid.apply_rigid(regs, held if mask is None else held & mask, px_per_texel)
-        if regs[1].details["rigid"]["applied"]:
-            for i in range(1, 4):
-                warped[i], valid[i] = reg_mod.warp(lin[i], regs[i], shape)
+        regs, warped, valid = rigid.apply_rigid_warped(lin, regs, warped, valid, px_per_texel, mask=mask,
+                                                       threads=threads)
     # A second estimate of each side scan, onto its prediction: where no outline anchors the fit (a
     # material filling the scans), the lamp displaces the texture of every scan, which the corner
     # boxes cannot tell from a shift of the sample. The two estimates are biased differently: a

@@ -258,11 +258,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
             warped.append(w)
             valid.append(v)
         if not nonrigid:  # one rigid sample through one scanner (rigid.py); a flow keeps its own affine
-            held = np.logical_and.reduce(valid)  # anchored where the registration was made: --region's part
-            regs = rigid.apply_rigid(regs, held if reg_mask is None else held & reg_mask, px_per_texel)
-            if regs[1].details["rigid"]["applied"]:
-                warped[1:], valid[1:] = map(list, zip(*map_threads(
-                    lambda i: register.warp(lin[i], regs[i], ref.shape[:2]), range(1, 4))))
+            regs, warped, valid = rigid.apply_rigid_warped(lin, regs, warped, valid, px_per_texel, mask=reg_mask)
         regs = lamp_matched_mod.accept(regs, warped, valid, names, mask=reg_mask, lamp_matched_residual=False,
                                        carrier=fid, precision_floor=not nonrigid, max_residual_px=max_residual_px)
 

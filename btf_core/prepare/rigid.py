@@ -34,7 +34,10 @@ import dataclasses
 import numpy as np
 from scipy.optimize import least_squares
 
-__all__ = ["MAX_MISFIT_TEXELS", "RigidFit", "fit_rigid", "apply_rigid"]
+from ..util import map_threads
+from . import register as reg_mod
+
+__all__ = ["MAX_MISFIT_TEXELS", "RigidFit", "fit_rigid", "apply_rigid", "apply_rigid_warped"]
 
 #: the largest distance (output texels) at a corner of the material between a free affine and its
 #: rigid form for which the rigid set is taken; the accepted bench cases were 0.01-0.40 apart
@@ -147,3 +150,19 @@ def apply_rigid(regs, cover, px_per_texel: float, *, limit_texels: float = MAX_M
         residual = max(r.residual_px, fit.misfit_px[k]) if applied else r.residual_px
         regs[k] = dataclasses.replace(r, matrix=matrix, residual_px=float(residual), details=details)
     return regs
+
+
+def apply_rigid_warped(lin, regs, warped, valid, px_per_texel: float, *, mask=None, threads=None):
+    """:func:`apply_rigid` on scans resampled into the reference frame: ``warped`` / ``valid`` (four
+    entries, scan 0 first) give the cover, ``mask`` (the registration's region, or None) narrows it,
+    and where the rigid set is taken scans 1..3 of ``lin`` are resampled again through it. Returns
+    ``(regs, warped, valid)`` as new lists."""
+    held = np.logical_and.reduce(valid)  # anchored where the registration was made: --region's part
+    regs = apply_rigid(regs, held if mask is None else held & mask, px_per_texel)
+    warped, valid = list(warped), list(valid)
+    if regs[1].details["rigid"]["applied"]:
+        shape = np.shape(valid[0])
+        for i, (w, v) in zip(range(1, 4), map_threads(lambda i: reg_mod.warp(lin[i], regs[i], shape), range(1, 4),
+                                                       threads=threads)):
+            warped[i], valid[i] = w, v
+    return regs, warped, valid
