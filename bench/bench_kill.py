@@ -51,12 +51,12 @@ def temporaries(folder: Path) -> list:
 
 
 def set_state(folder: Path, name: str, old: dict | None) -> str:
-    """"old", "new", "pending" (committed, not finished), "none" or "mixed"."""
+    """"old", "new", "pending" (committed, not finished: the manifest's "publishing"), "none" or "mixed"."""
     v = verify(folder, name)
     if v.state == "complete":
         files = {k: e["sha256"] for k, e in v.files.items()}
         return "old" if old is not None and files == old else "new"
-    return v.state
+    return "pending" if v.state == "publishing" else v.state
 
 
 def hashes(folder: Path, name: str) -> dict:

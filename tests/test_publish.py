@@ -138,6 +138,10 @@ def test_a_kill_at_every_rename_leaves_the_old_set_or_one_the_next_run_completes
             assert texts == {f"{k}.txt": "old" for k in "abcd"}
         else:
             assert state == "publishing"
+            # the kill bench counts it as a set the next run completes (a KeyError there once failed CI)
+            sys.path.insert(0, str(ROOT / "bench"))
+            import bench_kill
+            assert bench_kill.set_state(out, "s", None) == "pending"
         recover(out)
         assert verify(out, "s").state == "complete" and temporaries(out) == []
         texts = {p.name: p.read_text() for p in out.iterdir() if p.is_file() and not p.name.startswith(".")}
