@@ -88,11 +88,16 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
         # the same texels, by construction (decoded, blended rows may differ in the last bits: BLAS blocks
         # by position)
         assert np.allclose(img_t[y0:y1, x0:x1], img_p[y0:y1, x0:x1], rtol=1e-5, atol=1e-7)
-        if plain.btf.index_map is not None:  # the engine's features: the sample's texels through the map
+        # the engine's features, in the space it kept: the sample's texels through the map, or the blend's own
+        space = rec["features"]["chosen"]
+        matching = (lights, view)
+        if plain.btf.index_map is not None:
             feat = (lambda idx, res=plain: tl.appearance_features(
-                btf, np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)]).reshape(*idx.shape, -1))
+                btf, np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)], space, matching
+            ).reshape(*idx.shape, -1))
         else:
-            feat = (lambda idx, res=plain: tl.appearance_features(res.btf, idx.reshape(-1)).reshape(*idx.shape, -1))
+            feat = (lambda idx, res=plain: tl.appearance_features(res.btf, idx.reshape(-1), space, matching
+                                                                  ).reshape(*idx.shape, -1))
         plan = tl.tile_plan(feat, tl.requested_overlap(rec), width=W, height=H, seed=0)
         inner = {"tile": tile.btf.crop(x0, y0, x1 - x0, y1 - y0), "plain": plain.btf.crop(x0, y0, x1 - x0, y1 - y0)}
         ev = evaluate(btf, inner, truth, u[y0:y1, x0:x1], v[y0:y1, x0:x1], n_texels=texels)
@@ -104,7 +109,7 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
                "interior_log_ratio": {k: ev["log_ratio_to_oracle"][k] for k in inner},
                "interior_contrast": {"tile": contrast(img_t[y0:y1, x0:x1]), "plain": contrast(img_p[y0:y1, x0:x1])},
                "contrast": {"tile": contrast(img_t), "plain": contrast(img_p)},
-               "cut_cost": rec["cut_cost"], "warp": rec.get("warp") or {}}
+               "cut_cost": rec["cut_cost"], "warp": rec.get("warp") or {}, "features": rec["features"]}
         # what btf extrapolate reports is this measurement (the record's), not the cut's own estimate
         assert all(np.isclose(rec["seams"][k], row["seams"][k], rtol=1e-6) for k in ("columns", "rows", "ratio"))
         if label == "paper":
@@ -141,14 +146,17 @@ def table(results: dict) -> str:
     f2 = lambda x: f"{x:.2f}"  # noqa: E731
     lines = ["| material | method | seams plain | seams tileable (cols / rows) | the cut's own estimate (cols / rows) | "
              "bent: step (share of pairs) | bend: max shift, slope (axis) | wrap tileable cols / rows (rank) | "
-             "interior log RMSE / oracle: tile (plain) | contrast tile / plain | tiling s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "interior log RMSE / oracle: tile (plain) | contrast tile / plain | features kept (what each showed) | "
+             "tiling s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for mat, rows in results.items():
         for label, r in rows.items():
             sp, st, wt = r["seams_plain"], r["seams"], r["wrap_tile"]
             n_pairs = 2 * r["size"][0] * r["size"][1]
             bent = (f"{f2(st['bent_ratio'])} ({100 * st['bent_pairs'] / n_pairs:.1f} %)"
                     if st.get("bent_pairs") else "none")
+            ft = r["features"]
+            feats = f"{ft['chosen']} (" + " / ".join(f"{k} {f2(v['seam_figure'])}" for k, v in ft["tried"].items()) + ")"
             bend = ", ".join(f"{w['max_shift_texels']}, {w['max_slope']:.2f} ({axis})"
                              for axis, w in (r.get("warp") or {}).items()) or "straight"
             lines.append(f"| {mat} | {label} | {f2(sp['ratio'])} | {f2(st['ratio'])} ({f2(st['columns'])} / "
@@ -157,7 +165,7 @@ def table(results: dict) -> str:
                          f"({f2(wt['columns_rank'])}, "
                          f"{f2(wt['rows_rank'])}) | {f2(r['interior_log_ratio']['tile'])} "
                          f"({f2(r['interior_log_ratio']['plain'])}) | "
-                         f"{r['contrast']['tile'] / r['contrast']['plain']:.3f} | {r['tiling_s']:.2f} |")
+                         f"{r['contrast']['tile'] / r['contrast']['plain']:.3f} | {feats} | {r['tiling_s']:.2f} |")
     keys = ("basecolor", "normal", "roughness", "specular", "height", "ao")
     lines += ["", "Fitted maps of the tile (paper's defaults; a quick fit), seams ratio (wrap columns / rows):", "",
               "| material | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
@@ -167,8 +175,10 @@ def table(results: dict) -> str:
                                                 for k in keys) + " |")
     lines += ["", "Seams: cut pairs only (bent pairs apart, their share of all the repeat's neighbour pairs), on the "
               "top view under the four matching lights; `btf extrapolate --tileable` reports these (the record's "
-              "`tiling.seams`). The cut's own estimate compares the texels' log features (`tiling.cut_cost`), "
-              "which the tool reported before; "
+              "`tiling.seams`). The cut's own estimate compares the texels' features in the space kept "
+              "(`tiling.cut_cost`), which the tool reported before; features: the cuts are planned with the log top "
+              "view (log) and the square root of the top view under the matching lights (sqrt), and the tile whose "
+              "repeat shows the smaller mean step over its seam and bent pairs is kept (`tiling.features`); "
               "wrap: one pair of edges, a sample of the spread inside (rank), and on the wood the rings run along "
               "its rows, so one row step can be the largest. Measured on a 2-core machine; tiling s: the wall "
               "time of the tile's planning."]

@@ -189,16 +189,45 @@ def test_engine_tile(parts, blend):
 
 
 def _source_of(tile, plain, sample):
-    """Where each tile texel sits in the plain extrapolation (the engine's plan, planned again)."""
+    """Where each tile texel sits in the plain extrapolation (the engine's plan, planned again in the
+    feature space it kept)."""
     H, W = plain.index_map.shape
+    rec = tile.record
+    space = rec["tiling"]["features"]["chosen"]
+    matching = (rec["matching_lights"]["lights"], rec["matching_lights"]["view"])
     if plain.btf.index_map is not None:  # copies: the sample's texels through the index map
-        feat = lambda idx: tl.appearance_features(sample, plain.index_map.reshape(-1)[idx.reshape(-1)]  # noqa
-                                                  ).reshape(*idx.shape, -1)
+        feat = lambda idx: tl.appearance_features(sample, plain.index_map.reshape(-1)[idx.reshape(-1)], space,  # noqa
+                                                  matching).reshape(*idx.shape, -1)
     else:  # blended: the plain output's own eigentextures
-        feat = lambda idx: tl.appearance_features(plain.btf, idx.reshape(-1)).reshape(*idx.shape, -1)  # noqa
-    plan = tl.tile_plan(feat, tl.requested_overlap(tile.record["tiling"]), width=W, height=H, seed=0)
+        feat = lambda idx: tl.appearance_features(plain.btf, idx.reshape(-1), space,  # noqa
+                                                  matching).reshape(*idx.shape, -1)
+    plan = tl.tile_plan(feat, tl.requested_overlap(rec["tiling"]), width=W, height=H, seed=0)
     assert np.array_equal(plain.index_map.reshape(-1)[plan.source], tile.index_map)  # the engine used this plan
     return plan.source
+
+
+def test_the_tile_kept_is_the_one_whose_repeat_shows_less(parts):
+    """Both feature spaces are tried; the record says what each one's repeat showed, and the kept one
+    showed no more than the other (its figure is the reported seams' own)."""
+    btf, ss = parts
+    res = extrapolate(btf, ss, ExtrapolationParams(tileable=True))
+    f = res.record["tiling"]["features"]
+    assert set(f["tried"]) == set(tl.FEATURE_SPACES) and f["chosen"] in tl.FEATURE_SPACES
+    figures = {k: v["seam_figure"] for k, v in f["tried"].items()}
+    assert figures[f["chosen"]] == min(figures.values())
+    seams = res.record["tiling"]["seams"]
+    assert tl.seam_figure(seams) == pytest.approx(figures[f["chosen"]], rel=1e-5)
+    assert seams["columns"] == pytest.approx(f["tried"][f["chosen"]]["columns"], rel=1e-5)
+    assert res.record["tiling"]["overlap_texels"] == f["tried"][f["chosen"]]["overlap_texels"]
+
+
+def test_seam_figure_weighs_seam_and_bent_pairs():
+    assert tl.seam_figure({"pairs": 3, "ratio": 2.0, "bent_pairs": 1, "bent_ratio": 6.0}) == pytest.approx(3.0)
+    assert tl.seam_figure({"pairs": 4, "ratio": 0.5, "bent_pairs": 0, "bent_ratio": float("nan")}) == 0.5
+    with pytest.raises(BTFValueError, match="feature space 'cubic'"):
+        tl.appearance_features(None, np.arange(3), "cubic")
+    with pytest.raises(BTFValueError, match="matching lights"):
+        tl.appearance_features(None, np.arange(3), "sqrt")
 
 
 def test_cli_and_evaluate(capture, tmp_path):

@@ -209,18 +209,12 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     if p.tileable:
         t0 = time.perf_counter()
         index_map, distance, blended, tiling, tile_source = _make_tileable(
-            btf, index_map, distance, blended if K else None, p.tile_overlap_mm, scans.pitch_mm, p.seed)
+            btf, index_map, distance, blended if K else None, p.tile_overlap_mm, scans.pitch_mm, p.seed, match)
         H, W = index_map.shape
         timings["tiling_s"] = time.perf_counter() - t0
         tick(0, f"tileable: {W} x {H} texels, edges joined through {tiling['overlap_texels']} texels (x, y)")
 
-    if K is None:
-        out = btf.with_index_map(index_map.reshape(-1), W, H)
-    else:
-        from dataclasses import replace
-        from ..model import Factor
-        out = replace(btf, factors=[Factor(fct.U, rows, fct.S) for fct, rows in zip(btf.factors, blended)],
-                      width=W, height=H, index_map=None, sample_width=None, sample_height=None, source=None)
+    out = _output_btf(btf, index_map, blended if K is not None else None)
     counts = np.zeros(btf.n_sample_texels, np.int64)
     for y0 in range(0, H, band):  # in bands: bincount would copy the whole map to int64
         counts += np.bincount(index_map[y0:y0 + band].reshape(-1), minlength=btf.n_sample_texels)
@@ -272,10 +266,23 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     return result
 
 
-def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed):
+def _output_btf(btf, index_map, blended):
+    """The output BTF: the sample through ``index_map`` (H, W), or the ``blended`` rows materialised."""
+    H, W = index_map.shape
+    if blended is None:
+        return btf.with_index_map(index_map.reshape(-1), W, H)
+    from dataclasses import replace
+    from ..model import Factor
+    return replace(btf, factors=[Factor(fct.U, rows, fct.S) for fct, rows in zip(btf.factors, blended)],
+                   width=W, height=H, index_map=None, sample_width=None, sample_height=None, source=None)
+
+
+def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed, match):
     """The tile of the extrapolation (:mod:`.tiling`): index map, distance, blended rows (or None)
     and the record's ``tiling``. The cut's features are those of the texels' own coefficient rows:
-    the sample's rows through the index map, or the blended rows."""
+    the sample's rows through the index map, or the blended rows, in each of the tiling's feature
+    spaces; the tile whose repeat shows the smaller steps under the matching lights is kept (what
+    :func:`.tiling.measure_seams` then reports)."""
     from . import tiling as tl
     H, W = index_map.shape
     if overlap_mm:
@@ -283,16 +290,26 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     else:  # searched: half to twice the default, so that a weave or a print can join in phase
         d = tl.default_overlap(W, H)
         m = (max(2, d // 2), max(2, min(2 * d, tl.MAX_SEARCHED_OVERLAP, (min(W, H) - 1) // 2)))
-    if blended is None:
-        feat = lambda idx: tl.appearance_features(btf, index_map.reshape(-1)[idx])  # noqa: E731
-    else:
-        from dataclasses import replace
-        from ..model import Factor
-        own = replace(btf, factors=[Factor(f.U, rows, f.S) for f, rows in zip(btf.factors, blended)],
-                      width=W, height=H, index_map=None, sample_width=None, sample_height=None)
-        feat = lambda idx: tl.appearance_features(own, idx)  # noqa: E731
-    plan = tl.tile_plan(lambda idx: feat(idx.reshape(-1)).reshape(*idx.shape, -1), m, width=W, height=H,
-                        seed=seed)
+    plain = _output_btf(btf, index_map, blended)
+    # copies: the sample's rows through the index map; blended: the output's own rows
+    feat_btf, texels = (btf, index_map.reshape(-1)) if blended is None else (plain, None)
+    matching = (list(match.lights), match.view)
+    tried = {}
+    for space in tl.FEATURE_SPACES:
+        def feat(idx, space=space):
+            rows = idx.reshape(-1) if texels is None else texels[idx.reshape(-1)]
+            return tl.appearance_features(feat_btf, rows, space, matching).reshape(*idx.shape, -1)
+        plan = tl.tile_plan(feat, m, width=W, height=H, seed=seed)
+        src = plan.source.reshape(-1)
+        Ht, Wt = plan.shape
+        # the candidate's top view is the plain one's texels gathered (decoding is per texel), one light
+        # at a time: no copy of the blended rows, and two images in memory however large the target
+        tops = (plain.decode_image(li, match.view).reshape(H * W, -1)[src].reshape(Ht, Wt, -1)
+                for li in match.lights)
+        seams = tl.seam_ratio(tops, plan.source, W)
+        tried[space] = (tl.seam_figure(seams), plan, seams)
+    chosen = min(tl.FEATURE_SPACES, key=lambda k: tried[k][0])  # ties: the first
+    plan = tried[chosen][1]
     src = plan.source.reshape(-1)
     Ht, Wt = plan.shape
     index_map = index_map.reshape(-1)[src].reshape(Ht, Wt)
@@ -302,6 +319,12 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     rec = plan.to_json()
     rec["overlap_mm"] = [float(v * pitch_mm) for v in plan.overlap]
     rec["from_size_texels"] = [W, H]
+    rec["features"] = {"chosen": chosen,
+                       "tried": {k: {"seam_figure": round(v[0], 6), "overlap_texels": list(v[1].overlap),
+                                     "columns": round(v[2]["columns"], 6), "rows": round(v[2]["rows"], 6)}
+                                 for k, v in tried.items()},
+                       "rule": "the cuts planned in each feature space; kept: the tile whose repeat shows the "
+                               "smaller mean step over its seam and bent pairs (top view, matching lights)"}
     return index_map, distance, blended, rec, plan.source
 
 

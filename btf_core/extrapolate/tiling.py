@@ -21,8 +21,9 @@ cut chooses between two texels, so the material keeps its contrast.
 A cut's cost is Kwatra et al.'s (2003): how much the texels on either side of the seam differ from
 those that would have been there, for the pairs it puts side by side and, where it moves a column
 from one row to the next, one above the other; two texels differ by the squared difference of their
-log top views under scanner-like lights (:func:`appearance_features`; :func:`texel_features`, the
-ABRDF's own L2 difference, is dominated by a glossy material's highlights). Without an overlap given, each axis searches half to twice the
+top views under scanner-like lights (:func:`appearance_features`, in two spaces, each tried, the tile
+whose repeat shows less kept; :func:`texel_features`, the ABRDF's own L2 difference, is dominated by
+a glossy material's highlights). Without an overlap given, each axis searches half to twice the
 default one and keeps the overlap whose cut costs least (the smallest within 5 %), so a weave or a
 print joins in phase.
 
@@ -42,7 +43,8 @@ import numpy as np
 
 from ..errors import BTFValueError
 
-__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "appearance_features", "interior",
+__all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "appearance_features", "FEATURE_SPACES",
+           "seam_figure", "interior",
            "requested_overlap",
            "wrap_ratio",
            "seam_ratio"]
@@ -112,20 +114,49 @@ def texel_features(factors, texels) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
-def appearance_features(btf, texels) -> np.ndarray:
-    """Per texel, what a seam is seen by: the log of its top view under the sampled lights nearest the
-    scanner-like directions (:func:`btf_core.evaluate.contrast_pairs`), (n, lights x channels) float32.
+#: The spaces a tile's cuts are planned in (:func:`appearance_features`): each is tried and the tile
+#: whose repeat shows the smaller steps (:func:`seam_figure`, measured as :func:`measure_seams` does)
+#: is kept. "log": the log top view under the sampled lights nearest 37.5 deg at four azimuths and the
+#: normal, which joins a wood's dim grain and a print's stripes; "sqrt": the square root of the top
+#: view under the matching lights (the scans' lamps), which weighs the bright strands of a chaotic
+#: fibre as the measured steps do (its seams 1.16 / 1.10 neighbour steps in the log space, 0.94 / 0.92
+#: in this one; the wallpaper's bends 0.96 against 2.06 the other way).
+FEATURE_SPACES = ("log", "sqrt")
+
+
+def appearance_features(btf, texels, space: str = "log", matching=None) -> np.ndarray:
+    """Per texel, what a seam is seen by: its top view under a few lights, (n, lights x channels)
+    float32, in one of :data:`FEATURE_SPACES`.
 
     btf : a BTF without index map (the sample, or materialised eigentextures); texels : (n,) its texels.
+    space : "log" (the log of the top view under the sampled lights nearest the scanner-like
+        directions, :func:`btf_core.evaluate.contrast_pairs`) or "sqrt" (the square root of the top
+        view under ``matching``, (lights, view) indices: the extrapolation's matching lights).
     The ABRDF's L2 difference over all directions (:func:`texel_features`) is the highlights' on a
     glossy material: on a wood it found joins a hundredth of a neighbour step that showed as seams
     14 times one in the top view (the grain's colour).
     """
     from ..evaluate import contrast_pairs, decode_pairs
     from ..metrics import LOG_EPS
-    lights, view = contrast_pairs(btf)
-    v = decode_pairs(btf, np.asarray(texels, np.int64), view * btf.n_lights + lights)
-    return np.log(np.maximum(v, 0.0) + LOG_EPS).reshape(len(v), -1).astype(np.float32)
+    if space == "log":
+        lights, view = contrast_pairs(btf)
+    elif space == "sqrt":
+        if matching is None:
+            raise BTFValueError("appearance features in the 'sqrt' space need the matching lights (lights, view)")
+        lights, view = np.asarray(matching[0], np.int64), int(matching[1])
+    else:
+        raise BTFValueError(f"appearance feature space {space!r}; expected one of {', '.join(FEATURE_SPACES)}")
+    v = np.maximum(decode_pairs(btf, np.asarray(texels, np.int64), view * btf.n_lights + lights), 0.0)
+    v = np.log(v + LOG_EPS) if space == "log" else np.sqrt(v)
+    return v.reshape(len(v), -1).astype(np.float32)
+
+
+def seam_figure(seams: dict) -> float:
+    """One figure for what a repeat shows, from :func:`seam_ratio`'s result: the mean step over every
+    pair that was not a natural neighbour (seam and bent pairs together) over the natural pairs'."""
+    n_s, n_b = int(seams["pairs"]), int(seams.get("bent_pairs", 0))
+    total = (seams["ratio"] * n_s if n_s else 0.0) + (seams["bent_ratio"] * n_b if n_b else 0.0)
+    return float(total / (n_s + n_b)) if n_s + n_b else 0.0
 
 
 def _cut(cost: np.ndarray, lo: int, hi: int, up=None, down=None, *, closed: bool = False) -> np.ndarray:
@@ -503,8 +534,9 @@ def measure_seams(result) -> dict:
 
     result : an :class:`~.engine.Extrapolation` made ``tileable`` (its ``tile_source`` set). Measured
     again by :func:`.sharpen.sharpen_result`, which changes the texels. The cut's own figure
-    (``tiling.cut_cost``) compares the texels' log features, and under-read these steps on the
-    synthetic families: 0.02 for 0.15 (wallpaper), 0.64 for 0.87 (leather), 1.15 for 1.37 (wood)."""
+    (``tiling.cut_cost``) compares the texels' features, and under-read these steps on the synthetic
+    families (the log features: 0.02 for 0.15 on the wallpaper, 0.64 for 0.87 on the leather, 1.15 for
+    1.37 on the wood)."""
     rec = result.record
     lights, view = rec["matching_lights"]["lights"], rec["matching_lights"]["view"]
     seams = seam_ratio((result.btf.decode_image(li, view) for li in lights), result.tile_source,
