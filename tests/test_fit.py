@@ -244,6 +244,25 @@ def test_geometry_lobes_derivatives_match_central_differences(sheen, bump):
             assert np.quantile(err, 0.999) < 1e-5 and np.median(err) < 1e-7, (k, np.quantile(err, 0.999))
 
 
+def test_a_view_in_the_plane_of_the_normals_azimuth_keeps_the_derivatives_finite():
+    """The start's slopes clipped to (-1.4, 1.4) and a Dome view at azimuth 45 deg: the corrected normal's
+    derivative is singular there (1e291 in double precision, inf in single), which left three texels of a
+    fibre's quick fit at their start; those pairs' derivatives are now 0 and the texel's step is finite."""
+    N = np.array([[-1.4, 1.4, 1.0]]) / np.linalg.norm([-1.4, 1.4, 1.0])
+    V = np.array([[0.35355339178866846, 0.353553407242979, 0.8660253964992068],
+                  [0.0, 0.0, 1.0]])
+    L = np.array([[-2.6609807839592801e-08, -0.60876141981435528, 0.79335334734631935],
+                  [0.5, 0.0, 0.8660254037844386]])
+    for dt in (np.float32, np.float64):
+        geo = pm.pair_geometry(N, L, V, dtype=dt, slopes=True)
+        _, _, dP, dQ = pm.geometry_lobes(geo, np.array([0.5]), np.array([0.5]), derivatives=True)
+        assert np.isfinite(dP).all() and np.isfinite(dQ).all()
+        assert np.all(np.abs(geo.d_sv) <= pm.CORRECTED_DERIVATIVE_MAX)
+        # the regular pair's derivatives are the double-precision ones, untouched
+        ref = pm.pair_geometry(N, L[1:], V[1:], dtype=np.float64, slopes=True)
+        assert np.allclose(geo.d_sv[:, :, 1], ref.d_sv[:, :, 0], rtol=1e-5, atol=1e-7)
+
+
 def test_early_stopping_stops_only_texels_whose_cost_no_longer_falls():
     from btf_core.fit import fit as F
     btf, _ = model_btf(6, 4, seed=4)

@@ -432,6 +432,10 @@ def pair_cosines(normals, light, view, *, sheen: bool = False) -> dict:
 
 # ---- the fit's fast path: the geometry once per normal, the lobes and their derivatives per material
 
+#: Largest derivative of a corrected specular cosine with respect to a slope that :func:`pair_geometry`
+#: keeps; beyond it (the correction's singular points) the derivative is taken as 0.
+CORRECTED_DERIVATIVE_MAX = 1e6
+
 #: Specular IOR Level below which :func:`geometry_lobes` takes the level derivatives at this level:
 #: at 0 the layer is absent and its derivatives (through ``sqrt(F0)``) are infinite, while the fit
 #: needs the slope of the layer appearing (the right derivative).
@@ -694,7 +698,11 @@ def pair_geometry(normals, light, view, *, sheen_roughness=None, bump=BUMP_TERMI
             (cl, cv, ch), (dl, dv, dh), fixed = _corrected_cosines(N, L, V, H, i, j, slopes=True)
             fi, fj = i[fixed], j[fixed]
             for dst, src in ((d_sl, dl), (d_sv, dv), (d_sh, dh)):
-                dst[:, fi, fj] = src[:, fixed]
+                # where the view lies in the plane of the normal's azimuth, the corrected tilt has a
+                # square-root singularity: its derivative (1e291 seen) would make the texel's whole step
+                # non-finite and leave it at its start; those pairs' derivatives count as 0
+                d = src[:, fixed]
+                dst[:, fi, fj] = np.where(np.abs(d) <= CORRECTED_DERIVATIVE_MAX, d, 0.0)
         else:
             cl, cv, ch = _corrected_cosines(N, L, V, H, i, j)
         sl, sv, sh = nl.copy(), nv.copy(), sh.copy()
