@@ -12,8 +12,8 @@ metric (``btf_core.evaluate.image_metrics`` at the reference's preview exposure)
 * **the same fit, the BTF's filtering**: the Principled model evaluated at the four texels around a
   point and blended with the bilinear weights, as the reference blends the BTF's ABRDFs. The gap to
   the line above is what filtering the parameters instead of the reflectance costs when a 32-texel
-  sample is magnified to 6 pixels a texel; the figure is the ceiling of any per-texel fit of this
-  model.
+  sample is magnified to 6 pixels a texel; the figure is what this very fit would score if it
+  were filtered as the BTF is.
 * **anisotropic specular**: each texel fitted again with Principled's Anisotropic and Anisotropic
   Rotation as Cycles maps them (``svm/closure.h``: ``alpha_x = r^2 / aspect``, ``alpha_y = r^2 *
   aspect``, ``aspect = sqrt(1 - 0.9 anisotropic)``, the tangent rotated about the normal; anisotropic
@@ -34,7 +34,8 @@ Usage::
         [--size 192x192] [--no-docs]
 
 Sample BTFs are read from (or written to) ``--work/<material>/sample.btf`` with bench_fidelity's
-settings. Writes ``docs/fit_levers_table.md``.
+settings. Writes ``docs/fit_levers_table.md``. About 5 minutes a family on this 2-core machine, most of
+it the anisotropic refits (forward differences: a measurement, not a fit to ship).
 """
 
 from __future__ import annotations
