@@ -91,13 +91,9 @@ def run(folder: Path, texels: int, picture: Path | None) -> dict:
         # the engine's features, in the space it kept: the sample's texels through the map, or the blend's own
         space = rec["features"]["chosen"]
         matching = (lights, view)
-        if plain.btf.index_map is not None:
-            feat = (lambda idx, res=plain: tl.appearance_features(
-                btf, np.asarray(res.btf.index_map).reshape(-1)[idx.reshape(-1)], space, matching
-            ).reshape(*idx.shape, -1))
-        else:
-            feat = (lambda idx, res=plain: tl.appearance_features(res.btf, idx.reshape(-1), space, matching
-                                                                  ).reshape(*idx.shape, -1))
+        copies = plain.btf.index_map is not None
+        feat = tl.feature_function(btf if copies else plain.btf,
+                                   np.asarray(plain.btf.index_map).reshape(-1) if copies else None, space, matching)
         plan = tl.tile_plan(feat, tl.requested_overlap(rec), width=W, height=H, seed=0)
         inner = {"tile": tile.btf.crop(x0, y0, x1 - x0, y1 - y0), "plain": plain.btf.crop(x0, y0, x1 - x0, y1 - y0)}
         ev = evaluate(btf, inner, truth, u[y0:y1, x0:x1], v[y0:y1, x0:x1], n_texels=texels)

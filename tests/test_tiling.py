@@ -195,12 +195,9 @@ def _source_of(tile, plain, sample):
     rec = tile.record
     space = rec["tiling"]["features"]["chosen"]
     matching = (rec["matching_lights"]["lights"], rec["matching_lights"]["view"])
-    if plain.btf.index_map is not None:  # copies: the sample's texels through the index map
-        feat = lambda idx: tl.appearance_features(sample, plain.index_map.reshape(-1)[idx.reshape(-1)], space,  # noqa
-                                                  matching).reshape(*idx.shape, -1)
-    else:  # blended: the plain output's own eigentextures
-        feat = lambda idx: tl.appearance_features(plain.btf, idx.reshape(-1), space,  # noqa
-                                                  matching).reshape(*idx.shape, -1)
+    copies = plain.btf.index_map is not None  # the sample's texels through the index map, or the blend's own
+    feat = tl.feature_function(sample if copies else plain.btf, plain.index_map.reshape(-1) if copies else None,
+                               space, matching)
     plan = tl.tile_plan(feat, tl.requested_overlap(rec["tiling"]), width=W, height=H, seed=0)
     assert np.array_equal(plain.index_map.reshape(-1)[plan.source], tile.index_map)  # the engine used this plan
     return plan.source

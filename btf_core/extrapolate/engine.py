@@ -260,9 +260,6 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     if K is not None and p.blend_sharpen is not None and p.blend_sharpen != 1.0:
         from .sharpen import sharpen_result
         sharpen_result(result, p.blend_sharpen, periodic=p.tileable, chosen_by="given")  # measures a tile too
-    elif tiling is not None:
-        from .tiling import measure_seams
-        measure_seams(result)
     return result
 
 
@@ -281,8 +278,8 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     """The tile of the extrapolation (:mod:`.tiling`): index map, distance, blended rows (or None)
     and the record's ``tiling``. The cut's features are those of the texels' own coefficient rows:
     the sample's rows through the index map, or the blended rows, in each of the tiling's feature
-    spaces; the tile whose repeat shows the smaller steps under the matching lights is kept (what
-    :func:`.tiling.measure_seams` then reports)."""
+    spaces; the tile whose repeat shows the smaller steps under the matching lights is kept, and
+    those steps are its record's ``seams`` (as :func:`.tiling.measure_seams` would measure them)."""
     from . import tiling as tl
     H, W = index_map.shape
     if overlap_mm:
@@ -296,10 +293,7 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     matching = (list(match.lights), match.view)
     tried = {}
     for space in tl.FEATURE_SPACES:
-        def feat(idx, space=space):
-            rows = idx.reshape(-1) if texels is None else texels[idx.reshape(-1)]
-            return tl.appearance_features(feat_btf, rows, space, matching).reshape(*idx.shape, -1)
-        plan = tl.tile_plan(feat, m, width=W, height=H, seed=seed)
+        plan = tl.tile_plan(tl.feature_function(feat_btf, texels, space, matching), m, width=W, height=H, seed=seed)
         src = plan.source.reshape(-1)
         Ht, Wt = plan.shape
         # the candidate's top view is the plain one's texels gathered (decoding is per texel), one light
@@ -319,6 +313,8 @@ def _make_tileable(btf, index_map, distance, blended, overlap_mm, pitch_mm, seed
     rec = plan.to_json()
     rec["overlap_mm"] = [float(v * pitch_mm) for v in plan.overlap]
     rec["from_size_texels"] = [W, H]
+    # what the repeat shows, measured on these very texels; sharpening measures its own again
+    rec["seams"] = tl.seams_measured(tried[chosen][2], len(match.lights))
     rec["features"] = {"chosen": chosen,
                        "tried": {k: {"seam_figure": round(v[0], 6), "overlap_texels": list(v[1].overlap),
                                      "columns": round(v[2]["columns"], 6), "rows": round(v[2]["rows"], 6)}

@@ -44,7 +44,7 @@ import numpy as np
 from ..errors import BTFValueError
 
 __all__ = ["TilePlan", "default_overlap", "tile_plan", "texel_features", "appearance_features", "FEATURE_SPACES",
-           "seam_figure", "interior",
+           "feature_function", "seam_figure", "seams_measured", "measure_seams", "interior",
            "requested_overlap",
            "wrap_ratio",
            "seam_ratio"]
@@ -149,6 +149,22 @@ def appearance_features(btf, texels, space: str = "log", matching=None) -> np.nd
     v = np.maximum(decode_pairs(btf, np.asarray(texels, np.int64), view * btf.n_lights + lights), 0.0)
     v = np.log(v + LOG_EPS) if space == "log" else np.sqrt(v)
     return v.reshape(len(v), -1).astype(np.float32)
+
+
+def feature_function(btf, texels, space: str = "log", matching=None):
+    """The features :func:`tile_plan` takes, as a function of target indices: ``idx`` (any shape) ->
+    (``idx.shape + (d,)``) :func:`appearance_features` of ``btf``'s rows ``texels[idx]`` (the sample's
+    rows through an index map), or of its rows ``idx`` themselves (``texels`` None: materialised
+    eigentextures)."""
+    def feat(idx):
+        rows = idx.reshape(-1) if texels is None else texels[idx.reshape(-1)]
+        return appearance_features(btf, rows, space, matching).reshape(*idx.shape, -1)
+    return feat
+
+
+def seams_measured(seams: dict, n_lights: int) -> dict:
+    """:func:`seam_ratio`'s result as the record's ``tiling.seams`` holds it."""
+    return {**seams, "measured_on": f"the tile's top view under the {n_lights} matching lights, repeated"}
 
 
 def seam_figure(seams: dict) -> float:
@@ -541,6 +557,5 @@ def measure_seams(result) -> dict:
     lights, view = rec["matching_lights"]["lights"], rec["matching_lights"]["view"]
     seams = seam_ratio((result.btf.decode_image(li, view) for li in lights), result.tile_source,
                        rec["tiling"]["from_size_texels"][0])
-    seams["measured_on"] = f"the tile's top view under the {len(lights)} matching lights, repeated"
-    rec["tiling"]["seams"] = seams
+    rec["tiling"]["seams"] = seams = seams_measured(seams, len(lights))
     return seams
