@@ -46,7 +46,8 @@ from btf_core.prepare.pipeline import read_scanset  # noqa: E402
 from btf_core.synth.truth import load_truth  # noqa: E402
 from study import MATERIALS, make_data, sample_size  # noqa: E402
 
-GOAL = 1.25
+GOAL = 1.0  # issue 22: below the copy oracle's log error
+CONTRAST_GOAL = (0.95, 1.05)  # ... with the contrast within this of the truth's
 
 
 def run(folder: Path, blend: int, texels: int, render: int = 256) -> dict:
@@ -56,20 +57,26 @@ def run(folder: Path, blend: int, texels: int, render: int = 256) -> dict:
     t0 = time.perf_counter()
     methods["paper"] = extrapolate(btf, ss, ExtrapolationParams()).btf
     times["paper"] = time.perf_counter() - t0
-    for name, K in (("auto", None), (f"auto blend {blend}", blend)):
+    for name, K, off in (("auto, no appearance", None, True), ("auto", None, False),
+                         (f"auto blend {blend}, no appearance", blend, True), (f"auto blend {blend}", blend, False)):
         t0 = time.perf_counter()
-        # the blend as it was (no sharpening); its sharpened form, --auto --blend's default, below
-        res = auto_extrapolate(btf, ss, ExtrapolationParams(blend_sharpen=1.0) if K else None, blend=K)
+        # the blend as it was (no sharpening); its sharpened form, --auto --blend's default, below.
+        # "no appearance": the search without the learned appearance term (as before 2026-12-25)
+        given = {**({"blend_sharpen": 1.0} if K else {}), **({"appearance_weight": 0.0} if off else {})}
+        res = auto_extrapolate(btf, ss, ExtrapolationParams(**given), blend=K)
         times[name] = time.perf_counter() - t0
-        methods[name] = res.btf
+        if not (K and off):
+            methods[name] = res.btf  # the unsharpened blend without the term: in the table before
         if K:
             t1 = time.perf_counter()
             gain, srec = choose_gain_for(btf, res)
-            methods[f"{name} sharpened"] = sharpen_btf(res.btf, gain)
-            times[f"{name} sharpened"] = times[name] + time.perf_counter() - t1
-            records[f"{name} sharpened"] = {"gain": gain, "contrast_ratio_by_gain": srec["contrast_ratio_by_gain"]}
+            sharp = f"auto blend {blend} sharpened" + (", no appearance" if off else "")
+            methods[sharp] = sharpen_btf(res.btf, gain)
+            times[sharp] = times[name] + time.perf_counter() - t1
+            records[sharp] = {"gain": gain, "contrast_ratio_by_gain": srec["contrast_ratio_by_gain"]}
         a = res.record["auto"]
         records[name] = {"chosen": a.get("chosen"), "held_out_log_rmse": a.get("held_out_log_rmse"),
+                         "appearance": a.get("appearance"),
                          "paper_held_out_log_rmse": a.get("paper_defaults_held_out_log_rmse"),
                          "fallback": a["fallback"], "timing_s": a["timing_s"],
                          "location": {k: a["location"].get(k) for k in ("found", "score", "margin", "rotation_deg")},
@@ -107,7 +114,8 @@ def _get(d: dict, *keys, fmt: str = ".2f") -> str:
 
 
 def table(results: dict, blend: int) -> str:
-    names = ["paper", "auto", f"auto blend {blend}", f"auto blend {blend} sharpened"]
+    names = ["paper", "auto, no appearance", "auto", f"auto blend {blend}",
+             f"auto blend {blend} sharpened, no appearance", f"auto blend {blend} sharpened"]
     cols = names + ["tiled"]
     lines = ["| material | oracle RMSE / log RMSE / contrast | "
              + " | ".join(f"{n}: ratio / log ratio / contrast" for n in cols)
@@ -115,15 +123,21 @@ def table(results: dict, blend: int) -> str:
              "|" + "---|" * (len(cols) + 3)]
     for mat, r in results.items():
         def log_cell(x):
-            return f"**{x:.2f}**" if x <= GOAL else f"{x:.2f}"
+            return f"**{x:.2f}**" if x < GOAL else f"{x:.2f}"
+
+        def contrast_cell(n):
+            c = r.get("methods", {}).get(n, {}).get("contrast")
+            return "-" if c is None else (f"**{c:.2f}**" if CONTRAST_GOAL[0] <= c <= CONTRAST_GOAL[1] else f"{c:.2f}")
         cells = [f"{_get(r, 'ratio_to_oracle', n)} / "
                  + (log_cell(r['log_ratio_to_oracle'][n]) if n in r["log_ratio_to_oracle"] else "-")
-                 + f" / {_get(r, 'methods', n, 'contrast')}" for n in cols]
+                 + f" / {contrast_cell(n)}" for n in cols]
         lines.append(f"| {mat} ({r['sample_size']}^2 sample) | {r['oracle']['rmse']:.4f} / "
                      f"{r['oracle']['log_rmse']:.3f} / {_get(r, 'oracle', 'contrast')} | " + " | ".join(cells) + " | "
                      + " / ".join(f"{r['time_s'][n]:.1f}" for n in names) + " |")
-    lines += ["", f"Log ratios at or below the goal ({GOAL}) in bold. Contrast: the top view's high-passed "
-              "luminance std / the truth's (`btf evaluate`; 1: the truth's, below: flatter).", "",
+    lines += ["", f"In bold: log ratios below the copy oracle's ({GOAL:g}) and contrasts within {CONTRAST_GOAL[0]:g}-"
+              f"{CONTRAST_GOAL[1]:g} of the truth's, issue 22's goal. Contrast: the top view's high-passed "
+              "luminance std / the truth's (`btf evaluate`; 1: the truth's, below: flatter). \"no appearance\": "
+              "`--appearance-weight 0`, the search without the learned term.", "",
               "| material (cylinder rendering) | "
               + " | ".join(f"{n}: PSNR / SSIM / MS-SSIM / contrast" for n in cols) + " |",
               "|" + "---|" * (len(cols) + 1)]
@@ -147,9 +161,11 @@ def table(results: dict, blend: int) -> str:
             f"| {mat} | yes ({loc['score']:.2f}, {loc['rotation_deg']:.2f} deg) | {cal['blur_sigma']:g} | "
             f"{cal['colour_model']} ({cal['colour_held_out_rmse'][cal['colour_model']]:.4f}; "
             f"{cal['colour_held_out_rmse']['paper']:.4f}) | {cal['descriptor_model'][c['descriptor']]} | "
-            f"R {c['R']}, ws {c['ws']:g}, wc {c['wc']:g}, {c['descriptor']} ({a['held_out_log_rmse']:.4f}; "
+            f"R {c['R']}, ws {c['ws']:g}, wc {c['wc']:g}, {c['descriptor']}, appearance "
+            f"{c.get('appearance_weight', 0):g} ({a['held_out_log_rmse']:.4f}; "
             f"{a['paper_held_out_log_rmse']:.4f}) | R {cb['R']}, ws {cb['ws']:g}, wc {cb['wc']:g}, "
             f"{cb['descriptor']}, K {cb['blend']}, bandwidth {cb['blend_bandwidth']:g}"
+            + f", appearance {cb.get('appearance_weight', 0):g}"
             + (f", sharpen {r['auto'][f'auto blend {blend} sharpened']['gain']:g}"
                if f"auto blend {blend} sharpened" in r["auto"] else "") + " |")
     lines += ["", "| material | auto: locate / calibrate / choose / extrapolate (s) | auto blend: the same (s) |",
@@ -185,7 +201,7 @@ def main():
         r = results[m]
         print(f"{m}: " + "; ".join(f"{n} {r['ratio_to_oracle'][n]:.2f} / log {r['log_ratio_to_oracle'][n]:.2f} "
                                    f"/ contrast {r['methods'][n]['contrast']:.2f} ({r['time_s'][n]:.1f} s)"
-                                   for n in r["time_s"])
+                                   for n in r["time_s"] if n in r["methods"])
               + f"  [data {t_data:.0f} s, evaluation {r['evaluate_s']:.0f} s, renderings {r.get('render_s', 0):.0f} s]",
               flush=True)
     results = {m: results[m] for m in MATERIALS if m in results}

@@ -16,7 +16,7 @@ Example
 >>> ap = argparse.ArgumentParser()
 >>> add_arguments(ap, ExtrapolationParams, keys=("wc", "theta"))
 >>> from_namespace(ExtrapolationParams, ap.parse_args(["--theta", "30"]))
-ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0, blend_sharpen=None, tileable=False, tile_overlap_mm=None)
+ExtrapolationParams(ws=1.0, wc=10.0, R=1, theta_deg=30.0, descriptor='difference', search='auto', nprobe=None, seed=0, blend=None, blend_bandwidth=1.0, blend_sharpen=None, appearance_weight=None, tileable=False, tile_overlap_mm=None)
 """
 
 from __future__ import annotations
@@ -248,6 +248,9 @@ class ExtrapolationParams:
     blend_sharpen : the gain of the fine detail given back to a blend (:mod:`.extrapolate.sharpen`);
         None: chosen by ``--auto`` (K >= 2) to match the contrast of the nearest texels' copy, none
         otherwise; 1: none.
+    appearance_weight : the share alpha of the learned appearance term in the search's distance
+        (:mod:`.extrapolate.appearance`): None: chosen by ``--auto``, which learns the term on the overlap,
+        none otherwise; 0: the paper's search; > 0 needs ``--auto``.
     tileable : join the output's opposite edges (:mod:`.extrapolate.tiling`); the output is smaller by
         the overlap on each axis.
     tile_overlap_mm : the overlap band's width in mm; None or 0: searched per axis around
@@ -287,6 +290,14 @@ class ExtrapolationParams:
                                              "coefficients' residual from a 1-texel Gaussian times GAIN; default: "
                                              "--auto chooses it (1 to 1.5) to match the top-view contrast of the "
                                              "nearest texels' copy, none without --auto; 1: none")
+    appearance_weight: float | None = param(None, key="appearance_weight", label="Appearance weight", minimum=0.0,
+                                            maximum=0.95, metavar="ALPHA",
+                                            help="with --auto: search by what the scans predict of each "
+                                                 "texel's appearance too, learned on the overlap (the nearest "
+                                                 "real texel is still copied); ALPHA is the term's share of "
+                                                 "the distance; default: --auto chooses it from 0, 0.25, 0.5, "
+                                                 "0.75 and 0.9 by held-out error among those whose copy keeps "
+                                                 "the texture's contrast; 0: the paper's search")
     tileable: bool = param(False, key="tileable", label="Tileable",
                            help="make the output tile seamlessly: minimum-error cuts join its opposite edges "
                                 "through an overlap band, which the output is smaller by, bending a grain or "
@@ -324,6 +335,9 @@ class ExtrapolationParams:
         if self.blend_sharpen is not None and self.blend_sharpen != 1.0 and self.blend is None:
             raise BTFValueError(f"blend sharpen gain {self.blend_sharpen} without --blend; expected --blend K (it "
                                 "sharpens the blended coefficients; a copy keeps the sample's own detail)")
+        if self.appearance_weight is not None and not (0.0 <= self.appearance_weight <= 0.95):
+            raise BTFValueError(f"appearance weight {self.appearance_weight}; expected 0 <= ALPHA <= 0.95 (0: the "
+                                "paper's search)")
         if self.tile_overlap_mm is not None and not (math.isfinite(self.tile_overlap_mm) and self.tile_overlap_mm >= 0):
             raise BTFValueError(f"tile overlap {self.tile_overlap_mm} mm; expected a finite width >= 0 (0: the default)")
         check_ranges(self)

@@ -322,6 +322,10 @@ def extrapolate(btf, scans, output, params=None, *, auto: bool = False, format: 
              f"wc = {params.wc:g}, {params.descriptor})",
              f"match distance median {figures['distance_median']:.3f}, p95 {figures['distance_p95']:.3f}; "
              f"{figures['distinct_sample_texels']} sample texels used"]
+    if r.get("appearance"):
+        figures["appearance_weight"] = r["appearance"]["weight"]
+        lines.append(f"searched by predicted appearance too (weight {r['appearance']['weight']:g}, learned on the "
+                     "overlap)")
     sharpened = (r.get("blend") or {}).get("sharpen")
     if sharpened:
         figures["blend_sharpen"] = sharpened["gain"]

@@ -5,6 +5,7 @@ and never beats the chosen one, and ``--auto`` reports, streams, cancels and fal
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -87,7 +88,8 @@ def test_auto_extrapolate_reports_streams_and_cancels(parts, tmp_path):
     assert seen[-1][0] == seen[-1][1] and all(a[0] <= b[0] for a, b in zip(seen, seen[1:]))
     a = res.record["auto"]
     assert not a["fallback"] and a["location"]["found"]
-    assert set(a["chosen"]) == {"ws", "wc", "R", "descriptor"} and np.isfinite(a["held_out_log_rmse"])
+    assert set(a["chosen"]) == {"ws", "wc", "R", "descriptor", "appearance_weight"}
+    assert np.isfinite(a["held_out_log_rmse"])
     assert res.record["params"]["R"] == a["chosen"]["R"] and "calibration" in res.record
     assert set(a["timing_s"]) == {"locate_s", "calibrate_s", "choose_s", "extrapolate_s"}
     calls = []
@@ -126,3 +128,86 @@ def test_cli_auto(capture, tmp_path):
     assert f"auto: chosen ws = {c['ws']:g}, wc = {c['wc']:g}, R = {c['R']}, descriptor {c['descriptor']}" in r.stdout
     assert f"held-out score (log RMSE) {rec['auto']['held_out_log_rmse']:.4f}" in r.stdout
     assert c["blend"] == 2 and rec["blend"]["K"] == 2 and read(out).index_map is None
+
+
+def test_the_appearance_weight_is_chosen_by_error_among_those_that_keep_the_contrast(parts):
+    btf, ss, loc, cal = parts
+    plain = choose_parameters(btf, ss, loc, cal, n_queries=200, rows=64, appearance_weights=(0.0,))
+    res = choose_parameters(btf, ss, loc, cal, n_queries=200, rows=64)
+    a = res.record["appearance"]
+    scores = {float(k): v for k, v in a["scores_by_weight"].items()}
+    assert set(scores) == {0.0, 0.25, 0.5, 0.75, 0.9}
+    # weight 0 is the paper's search on the same queries: the two folds hold every held-out query
+    assert scores[0.0]["log_rmse"] == pytest.approx(plain.score, abs=1e-4)
+    c0 = abs(scores[0.0]["copy_contrast"] - 1)
+    eligible = [w for w, v in scores.items() if abs(v["copy_contrast"] - 1) <= c0]
+    assert a["weight"] == min(eligible, key=lambda w: (scores[w]["log_rmse"], w))
+    assert res.params.appearance_weight == a["weight"]
+    assert res.score == pytest.approx(scores[a["weight"]]["log_rmse"], abs=1e-5)
+    assert (res.appearance is None) == (a["weight"] == 0)
+    assert "appearance" not in plain.record and plain.params.appearance_weight is None
+
+
+def test_a_given_appearance_weight_is_learned_and_searched(parts):
+    btf, ss, _, _ = parts
+    res = auto_extrapolate(btf, ss, ExtrapolationParams(appearance_weight=0.5), n_queries=128)
+    a = res.record["auto"]["appearance"]
+    assert a["weight"] == 0.5 and a["chosen_by"] == "given" and set(a["scores_by_weight"]) == {"0", "0.5"}
+    assert res.record["params"]["appearance_weight"] == 0.5 and res.record["appearance"]["weight"] == 0.5
+    assert res.record["auto"]["held_out_log_rmse"] == pytest.approx(a["scores_by_weight"]["0.5"]["log_rmse"],
+                                                                    abs=1e-5)
+    assert a["training_pairs"] > 1000
+    off = auto_extrapolate(btf, ss, ExtrapolationParams(appearance_weight=0.0), n_queries=128)
+    assert "appearance" not in off.record and "appearance" not in off.record["auto"]
+    assert not np.array_equal(res.index_map, off.index_map)
+
+
+def test_the_engine_searches_the_joined_vectors(parts):
+    """A model that predicts one texel's features for every scan texel, weighted far above the
+    constraint vectors, makes every target texel copy that texel; at weight 0 nothing changes."""
+    from btf_core.extrapolate import appearance as apm
+    from btf_core.extrapolate.engine import extrapolate
+    btf, ss, _, _ = parts
+    p = ExtrapolationParams(R=0, search="exact")
+    rng = np.random.default_rng(0)
+    feats = rng.normal(size=(btf.n_texels, 4)).astype(np.float32)
+    star = btf.n_texels // 2 + btf.width // 2
+    model = apm.AppearanceModel(0.5, 1e4, np.zeros(14, np.float32), np.zeros((14, 4), np.float32), feats[star],
+                                feats)
+    got = extrapolate(btf, ss, replace(p, appearance_weight=0.5), appearance=model)
+    assert np.all(got.index_map == star) and got.record["appearance"]["weight"] == 0.5
+    zero = apm.AppearanceModel(0.5, 0.0, model.x_mean, model.coef, model.y_mean, feats)
+    plain = extrapolate(btf, ss, p)
+    np.testing.assert_array_equal(extrapolate(btf, ss, replace(p, appearance_weight=0.5), appearance=zero).index_map,
+                                  plain.index_map)
+    with pytest.raises(BTFValueError, match="needs --auto"):
+        extrapolate(btf, ss, replace(p, appearance_weight=0.5))
+    with pytest.raises(BTFValueError, match="0 <= ALPHA <= 0.95"):
+        extrapolate(btf, ss, replace(p, appearance_weight=1.0))
+
+
+def test_cli_appearance_weight_without_auto_is_refused(capture, tmp_path):
+    out = tmp_path / "full.btf"
+    r = subprocess.run([sys.executable, "-m", "btf_core", "extrapolate", "--btf", str(capture / "sample.btf"),
+                        "--scans", str(capture / "prepared"), "--appearance-weight", "0.5", "-o", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "needs --auto" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_the_overlap_contrast_is_one_for_the_truth_and_zero_for_one_texel(parts):
+    from btf_core.extrapolate.autoparams import _block, _copy_contrast
+    btf = parts[0]
+    jj, ii = np.mgrid[5:21, 7:23]
+    truth = jj * btf.width + ii  # a 16 x 16 block of the sample
+    assert _copy_contrast(btf, truth, truth) == pytest.approx(1.0)
+    assert _copy_contrast(btf, np.full_like(truth, truth[3, 3]), truth) == pytest.approx(0.0, abs=1e-9)
+    assert 0.2 < _copy_contrast(btf, truth[::-1, ::-1], truth) < 5  # another arrangement, its own contrast
+    # the blocks lie in one half of the sample's columns, as the folds' queries do
+    h, w = 40, 30
+    ti = np.tile(np.arange(w), h)
+    grid = np.arange(h * w).reshape(h, w)
+    for left in (True, False):
+        b = _block(grid, ti, w // 2, left, 48)
+        assert b is not None and b.shape[0] == b.shape[1] >= 8
+        assert np.all((ti[b] < w // 2) == left)

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:Port .* is already in use")  # t
 QUICK_FIT = "[material.fit]\npairs = 96\nholdout = 48\niterations = 4\n"
 #: record fields that say when and how long, or where the staging folder was: not the result
 VOLATILE = {"timing_s", "seconds", "core_seconds", "built", "written", "mtime_ns", "build_s", "write_s", "search_s",
-            "per_texel_ms", "output_bytes", "file"}
+            "per_texel_ms", "output_bytes", "file", "time_s"}
 
 
 @pytest.fixture(scope="module")
@@ -84,6 +84,17 @@ def test_extrapolation_on_a_cluster_is_the_in_process_one(capture, big_scans, lo
     assert here.data["record"]["target"]["size_texels"] == [512, 512]
     assert_same_tree(tmp_path / "here", tmp_path / "there")
     assert set(there.outputs) == set(here.outputs)
+
+
+def test_auto_with_the_appearance_term_on_a_cluster_is_the_in_process_one(capture, local_cluster, tmp_path):
+    """The learned model travels with the search's index to the workers."""
+    btf, scans = capture / "sample.btf", capture / "prepared"
+    p = {"appearance_weight": 0.5, "blend": 2}
+    here = workflow.extrapolate(btf, scans, tmp_path / "here" / "full.btf", p, auto=True, band_texels=4096)
+    workflow.extrapolate(btf, scans, tmp_path / "there" / "full.btf", p, auto=True, band_texels=4096,
+                         scheduler=local_cluster.scheduler_address)
+    assert here.data["record"]["appearance"]["weight"] == 0.5
+    assert_same_tree(tmp_path / "here", tmp_path / "there")
 
 
 def _kill_a_busy_worker(client, key_part: str, delay_s: float) -> str:

@@ -60,6 +60,15 @@ def cmd_extrapolate(args) -> int:
                   + f"; held-out score (log RMSE) {a['held_out_log_rmse']:.4f} (the paper's defaults "
                   f"{a['paper_defaults_held_out_log_rmse']:.4f}) over {a['queries']} overlap texels, exclusion "
                   f"{a['exclusion_texels']} texels")
+            ap = a.get("appearance")
+            if ap and "scores_by_weight" in ap:
+                sc = ap["scores_by_weight"]
+                print(f"  auto: appearance weight {ap['weight']:g} ({ap['chosen_by']}); held-out log RMSE and copy "
+                      "contrast by weight: " + ", ".join(
+                          f"{k}: {v['log_rmse']:.4f}" + (f" / {v['copy_contrast']:.3f}" if "copy_contrast" in v else "")
+                          for k, v in sc.items()))
+            elif ap:
+                print(f"  auto: appearance term not learned ({ap.get('skipped')})")
         print(f"  auto: {', '.join(f'{k} {v:.1f} s' for k, v in a['timing_s'].items())}")
     print(f"  index map {paths['index']}, distance {paths['distance']}, record {paths['record']}")
     print(f"  to look at: {paths['index_view']} (the source's column and row as red and green), {paths['distance_view']}")

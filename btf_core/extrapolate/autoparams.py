@@ -40,6 +40,7 @@ import numpy as np
 from ..errors import BTFCancelled, BTFValueError
 from ..util import one_blas_thread
 from ..metrics import log_error
+from . import appearance as apm
 from . import blend as bl
 from . import constraints as con
 from . import descriptors as desc
@@ -51,6 +52,8 @@ BANDWIDTHS = (0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4)
 EXCLUSION = 8
 N_QUERIES = 512
 N_ROWS = 512
+CONTRAST_BLOCK = 48  # side (texels) of each fold's block for the copy's contrast
+TRAINING_PAIRS = 32768  # at most this many overlap pairs fit the appearance term's regression
 
 
 @dataclass
@@ -62,6 +65,7 @@ class AutoResult:
     table : every set scored: dicts with descriptor, R, ratio, ws, wc, log_rmse, rmse (sorted, best first).
     retrieved : {(descriptor, R, ratio): (n_queries, K) sample texel indices retrieved} (for tests).
     truth_texels : (n_queries,) the queries' true sample texels; exclusion : the neighbourhood radius.
+    appearance : the learned term of the distance (:mod:`.appearance`) where its chosen weight is > 0.
     """
 
     params: object
@@ -72,6 +76,7 @@ class AutoResult:
     truth_texels: np.ndarray | None = field(repr=False, default=None)
     exclusion: int = EXCLUSION
     record: dict = field(default_factory=dict)
+    appearance: apm.AppearanceModel | None = field(repr=False, default=None)
 
 
 def _weights(ratio: float) -> tuple[float, float]:
@@ -90,8 +95,8 @@ def _scan_box(scans, location, h, w, halo):
 
 def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RADII, kinds=desc.KINDS,
                       ratios=RATIOS, n_queries: int = N_QUERIES, exclusion: int = EXCLUSION, rows: int = N_ROWS,
-                      blend: int | None = None, bandwidths=BANDWIDTHS, seed: int = 0, progress=None,
-                      cancel=None) -> AutoResult:
+                      blend: int | None = None, bandwidths=BANDWIDTHS, appearance_weights=apm.WEIGHTS,
+                      seed: int = 0, progress=None, cancel=None) -> AutoResult:
     """Choose w_s, w_c, R and the descriptor by held-out retrieval on the overlap.
 
     Parameters
@@ -104,6 +109,10 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
     n_queries : overlap texels queried; exclusion : Chebyshev radius (texels) around each query's
         true texel that is not searched; rows : light-view pairs in the ABRDF score.
     blend : K to score K-blends (and choose their bandwidth), or None for plain copying.
+    appearance_weights : the weights of the learned appearance term tried with the chosen set
+        (:mod:`.appearance`; 0: the paper's search); ``base.appearance_weight``, where given, is the one
+        tried. Each is scored on the same queries in two folds, the overlap's left and right halves,
+        the regression fitted on the other half; the bandwidth is chosen again for each.
     progress, cancel : as the engine's.
     """
     from .engine import ExtrapolationParams
@@ -117,7 +126,7 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
     Rmax = max(radii)
     con.sample_candidates(w, h, Rmax)
     K = None if blend is None else int(blend)
-    steps = len(kinds) * len(radii) + 2
+    steps = len(kinds) * len(radii) + 3
     done = [0]
 
     def tick():
@@ -151,6 +160,7 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
         raise BTFValueError(f"choose_parameters: only {qy.size} overlap texels to query; expected at least 16")
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(qy.size, min(n_queries, qy.size), replace=False))
+    pairs = (qy, qx, ti, tj)  # every overlap texel: the appearance term's training pairs
     qy, qx, ti, tj = qy[pick], qx[pick], ti[pick], tj[pick]
     truth_tex = tj * w + ti
     row_sel = np.sort(rng.choice(btf.n_rows, min(rows, btf.n_rows), replace=False))
@@ -158,7 +168,7 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
     true_vals = decode.values(decode.coefficients(truth_tex[:, None], np.ones((truth_tex.size, 1), np.float32)))
     tick()
 
-    table, retrieved, best_blend = [], {}, None
+    table, retrieved, best_blend, descriptors = [], {}, None, {}
     for kind in kinds:
         raw_b = desc.raw_surface(B, kind, match.directions)
         mb = desc.Moments(2)
@@ -172,19 +182,16 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
             ms = desc.Moments(2)
             ms.add(raw_s)
             d_s = desc.standardise(raw_s, ms.mean, ms.std, name=f"scans: {kind} descriptor")
+        descriptors[kind] = (d_b, d_s)
         fb = con.texel_features(B, d_b, 1.0, 1.0)
         fs = con.texel_features(box, d_s, 1.0, 1.0)
         for R in radii:
             cand = con.sample_candidates(w, h, R)
             vb = con.sample_vectors(fb, R)
-            k = 2 * R + 1
-            # the query windows, straight from the box (all of them lie inside it)
-            offs = np.arange(-R, R + 1)
-            win = fs[qy[:, None, None] + offs[None, :, None], qx[:, None, None] + offs[None, None, :]]
-            vq = np.ascontiguousarray(win.reshape(qy.size, k * k * con.TEXEL_CHANNELS), np.float32)
+            vq = _windows(fs, qy, qx, R)  # the query windows, straight from the box
             surf = np.zeros(con.TEXEL_CHANNELS, bool)
             surf[:2] = True
-            surf = np.tile(surf, k * k)
+            surf = np.tile(surf, (2 * R + 1) ** 2)
             found = _held_out_knn(vb, vq, surf, cand % w, cand // w, ti, tj, exclusion, ratios, K or 1)
             for ratio, (idx, d2) in zip(ratios, found):
                 src = cand[idx]
@@ -216,6 +223,23 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
     else:
         score, linear = best["log_rmse"], best["rmse"]
     tick()
+    fixed = base.appearance_weight is not None
+    weights = (base.appearance_weight,) if fixed else tuple(appearance_weights)
+    model, app_record = None, None
+    if any(a > 0 for a in weights):
+        d_b, d_s = descriptors[chosen["descriptor"]]
+        model, app_record, found = _choose_appearance(
+            btf, con.texel_features(B, d_b, chosen["ws"], chosen["wc"]),
+            con.texel_features(box, d_s, chosen["ws"], chosen["wc"]), chosen["R"], pairs, pick, decode, true_vals,
+            exclusion, weights, K, bandwidths, fixed)
+        if found is None:  # too little overlap to learn it: the paper's search, and the record says why
+            chosen["appearance_weight"] = 0.0
+        else:
+            a, bw, score, linear = found
+            chosen["appearance_weight"] = a
+            if K:
+                chosen["blend_bandwidth"] = bw
+    tick()
     params = replace(base, **chosen)
     paper = next((r for r in table if r["descriptor"] == "difference" and r["R"] == 1 and r["ratio"] == 0.1), None)
     record = {"chosen": {k: (v if not isinstance(v, np.floating) else float(v)) for k, v in chosen.items()},
@@ -232,7 +256,149 @@ def choose_parameters(btf, scans, location, calibration, base=None, *, radii=RAD
               "time_s": round(time.perf_counter() - t_start, 3)}
     if K:
         record["bandwidth_scores"] = {f"{b:g}": [round(v[0], 5), round(v[1], 6)] for b, v in bw_scores.items()}
-    return AutoResult(params, float(score), float(linear), table, retrieved, truth_tex, exclusion, record)
+    if app_record is not None:
+        record["appearance"] = app_record
+    return AutoResult(params, float(score), float(linear), table, retrieved, truth_tex, exclusion, record, model)
+
+
+def _choose_appearance(btf, fb, fs, R, pairs, pick, decode, true_vals, exclusion, weights, K, bandwidths, fixed):
+    """The learned appearance term (:mod:`.appearance`) for the chosen set: each weight scored by the
+    held-out retrieval in two folds (queries in one half of the sample's columns, the regression
+    fitted on the pairs of the other half, ``exclusion`` columns apart), then the model fitted on
+    every pair (at most :data:`TRAINING_PAIRS`) for the weight taken.
+
+    fb, fs : the sample's and the box's texel features at the chosen weights; pairs : (qy, qx, ti, tj)
+    of every overlap texel; pick : the held-out queries among them; fixed : take the one weight given
+    (scored beside 0) instead of the best. Returns (model or None, record, (weight, bandwidth, log
+    RMSE, RMSE) of the weight taken, or None where the term could not be fitted).
+    """
+    t0 = time.perf_counter()
+    h, w = btf.height, btf.width
+    qy, qx, ti, tj = pairs
+    cand = con.sample_candidates(w, h, R)
+    vb = con.sample_vectors(fb, R)
+    pos = np.full(w * h, -1, np.int64)
+    pos[cand] = np.arange(cand.size)
+    truth_pos = pos[tj * w + ti]  # the true texel's candidate row, where its window lies in the sample
+    feats, kept = apm.sample_features(decode, w * h)
+    rng = np.random.default_rng(1)
+
+    def fit(rows):  # the regression on pairs ``rows`` (at most TRAINING_PAIRS of them) and its scales
+        if rows.size > TRAINING_PAIRS:
+            rows = np.sort(rng.choice(rows, TRAINING_PAIRS, replace=False))
+        x, y, v = _windows(fs, qy[rows], qx[rows], R), feats[cand[truth_pos[rows]]], vb[truth_pos[rows]]
+        fitted = apm.fit_map(x, y)
+        return fitted, apm.scales(x, y, v, fitted), rows.size
+
+    weights = sorted({float(a) for a in weights} | {0.0})
+    record = {"weights_tried": weights, "features": int(feats.shape[1]), "feature_variance_kept": round(kept, 5),
+              "ridge": apm.RIDGE, "folds": "the held-out queries in one half of the sample's columns, the "
+                                           "regression fitted on the overlap pairs of the other half"}
+    bws = tuple(bandwidths) if K else (None,)
+    sq = {(a, b): [0.0, 0.0] for a in weights for b in bws}  # pooled squared errors: log, linear
+    n_vals = 0
+    mid = w // 2
+    contrasts = {a: [] for a in weights}
+    grid = np.full((int(qy.max()) + 1, int(qx.max()) + 1), -1, np.int64)
+    grid[qy, qx] = np.arange(qy.size)
+    sb = np.hstack([feats[cand], vb]).astype(np.float32)  # the sample's joined vectors, features unscaled
+    surf = np.zeros(sb.shape[1], bool)
+    surf[:feats.shape[1]] = True
+    for test_left in (True, False):
+        test = np.flatnonzero((ti[pick] < mid) if test_left else (ti[pick] >= mid))
+        train = np.flatnonzero((truth_pos >= 0) & ((ti >= mid + exclusion) if test_left else (ti < mid - exclusion)))
+        if test.size == 0:
+            continue
+        if train.size < 16:
+            record["skipped"] = f"{train.size} training pairs in a fold; expected at least 16"
+            return None, record, None
+        (xm, coef, ym), (s_c, s_a), _ = fit(train)
+        gammas = [apm.gamma_for(a, s_c, s_a) for a in weights]  # the features' scale for each weight
+
+        def search(rows, K_):
+            q = _windows(fs, qy[rows], qx[rows], R)
+            return _held_out_knn(sb, np.hstack([(q - xm) @ coef + ym, q]).astype(np.float32), surf, cand % w,
+                                 cand // w, ti[rows], tj[rows], exclusion, gammas, K_)
+
+        tv = true_vals[test]
+        n_vals += tv.size
+        for a, (idx, d2) in zip(weights, search(pick[test], K or 1)):
+            src = cand[idx]
+            for b in bws:
+                wts = bl.blend_weights(d2, b) if K else np.ones((idx.shape[0], 1), np.float32)
+                lg, lin = decode.scores(decode.coefficients(src if K else src[:, :1], wts), tv)
+                sq[(a, b)][0] += lg * lg * tv.size
+                sq[(a, b)][1] += lin * lin * tv.size
+        # the fine contrast of the nearest texels' copy over a block of this half, against the truth's
+        block = _block(grid, ti, mid, test_left, CONTRAST_BLOCK)
+        if block is not None:
+            truth_block = tj[block] * w + ti[block]
+            for a, (idx, _) in zip(weights, search(block.reshape(-1), 1)):
+                contrasts[a].append(_copy_contrast(btf, cand[idx[:, 0]].reshape(block.shape), truth_block))
+    rmse = {key: (float(np.sqrt(v[0] / n_vals)), float(np.sqrt(v[1] / n_vals))) for key, v in sq.items()}
+    by_weight = {a: min(((rmse[(a, b)], b) for b in bws), key=lambda t: t[0][0]) for a in weights}
+    contrast = {a: float(np.mean(c)) for a, c in contrasts.items() if c}
+    record["scores_by_weight"] = {f"{a:g}": {"log_rmse": round(v[0][0], 5), "rmse": round(v[0][1], 6),
+                                             **({"blend_bandwidth": v[1]} if K else {}),
+                                             **({"copy_contrast": round(contrast[a], 4)} if a in contrast else {})}
+                                  for a, v in by_weight.items()}
+    # a weight whose copy strays further from the truth's contrast than the paper's search's is not
+    # taken: its retrieval drifting to typical texels flattens the texture (or sharpens it)
+    eligible = [a for a in weights if a == 0 or not contrast or abs(contrast[a] - 1) <= abs(contrast[0.0] - 1)]
+    best = next(a for a in weights if a > 0) if fixed else min(eligible, key=lambda a: (by_weight[a][0][0], a))
+    record["weight"] = best
+    record["chosen_by"] = ("given" if fixed else "held-out log RMSE among the weights whose copy's contrast is no "
+                           "further from the truth's than the paper's search's copy"
+                           + ("" if contrast else "; no block to measure the contrast on"))
+    (lg, lin), bw = by_weight[best]
+    if best == 0:
+        record["time_s"] = round(time.perf_counter() - t0, 3)
+        return None, record, (0.0, bw, lg, lin)
+    fitted, (s_c, s_a), n_train = fit(np.flatnonzero(truth_pos >= 0))
+    record.update(training_pairs=n_train, rms_constraint_distance=round(s_c, 6), rms_feature_error=round(s_a, 6),
+                  time_s=round(time.perf_counter() - t0, 3))
+    model = apm.AppearanceModel(best, apm.gamma_for(best, s_c, s_a), *fitted, feats, record)
+    return model, record, (best, bw, lg, lin)
+
+
+def _windows(features, qy, qx, R) -> np.ndarray:
+    """The constraint vectors (m, 14 (2R + 1)^2) float32 of the windows of radius R around box texels
+    ``(qy, qx)`` of ``features`` (all of them inside it)."""
+    offs = np.arange(-R, R + 1)
+    win = features[qy[:, None, None] + offs[None, :, None], qx[:, None, None] + offs[None, None, :]]
+    return np.ascontiguousarray(win.reshape(qy.size, (2 * R + 1) ** 2 * con.TEXEL_CHANNELS), np.float32)
+
+
+def _block(grid, ti, mid, left, size):
+    """A square of overlap texels (indices into the pairs, (n, n)) of side at most ``size`` whose true
+    texels all lie in one half of the sample's columns (``left``: below ``mid``), around that half's
+    middle; None where no square of at least 8 fits."""
+    half = np.where(grid >= 0, (ti[np.maximum(grid, 0)] < mid) == left, False)
+    ys, xs = np.nonzero(half)
+    if ys.size == 0:
+        return None
+    cy, cx = int(np.median(ys)), int(np.median(xs))
+    for n in range(size, 7, -4):
+        y0, x0 = cy - n // 2, cx - n // 2
+        if y0 >= 0 and x0 >= 0 and y0 + n <= grid.shape[0] and x0 + n <= grid.shape[1] and \
+                half[y0:y0 + n, x0:x0 + n].all():
+            return grid[y0:y0 + n, x0:x0 + n]
+    return None
+
+
+def _copy_contrast(btf, got, truth) -> float:
+    """The top view's fine contrast of sample texels ``got`` (n, n) over that of ``truth`` (n, n), as
+    ``btf evaluate`` measures it (its lights, view and high-pass; the mean ratio over the lights)."""
+    from ..evaluate import HIGHPASS_SIGMA, contrast_pairs
+    from ..metrics import highpass_std, luminance
+    lights, view = contrast_pairs(btf)
+    rows = btf.row(lights, np.full(lights.size, view))
+
+    def std(tex):
+        vals = btf.decode_sxv_rows(tex.reshape(-1), rows)  # (n*n, pairs, 3)
+        return highpass_std(luminance(np.moveaxis(vals.reshape(*tex.shape, rows.size, 3), 2, 0)), HIGHPASS_SIGMA)
+
+    return float(np.mean(std(got) / np.maximum(std(truth), 1e-12)))
 
 
 def _held_out_knn(vb, vq, surf, cx, cy, ti, tj, exclusion, ratios, K):
@@ -339,7 +505,7 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
     loc = locate_sample(B, scans, progress=stage(0, pre // 6), cancel=cancel)
     times["locate_s"] = round(time.perf_counter() - t0, 3)
     auto = {"location": loc.to_json()}
-    calibration = None
+    calibration = appearance = None
     run_params = replace(base, blend=blend if blend is not None else base.blend)
     if loc.found:
         say(f"sample found at ({loc.origin[0]:.2f}, {loc.origin[1]:.2f}), turned "
@@ -356,21 +522,27 @@ def auto_extrapolate(btf, scans, params=None, *, blend: int | None = None, progr
                                 exclusion=exclusion, progress=stage(pre // 3, pre - pre // 3), cancel=cancel,
                                 **grid)
         times["choose_s"] = round(time.perf_counter() - t0, 3)
-        run_params = res.params
+        run_params, appearance = res.params, res.appearance
         auto.update(res.record, fallback=False)
         say(f"chosen: R = {run_params.R}, ws = {run_params.ws:g}, wc = {run_params.wc:g}, {run_params.descriptor}"
             + (f", blend {run_params.blend} (bandwidth {run_params.blend_bandwidth:g})" if run_params.blend else "")
-            + f"; held-out log RMSE {res.score:.4f}")
+            + (f", appearance weight {run_params.appearance_weight:g}" if run_params.appearance_weight is not None
+               else "") + f"; held-out log RMSE {res.score:.4f}")
     else:
         auto.update(fallback=True, fallback_meaning="the sample was not found in the scans: the paper's method "
                                                     "(mean colour ratio, standardised descriptors) with the "
                                                     "parameters given")
         say(f"sample not found in the scans ({loc.reason}): the paper's method with the parameters given")
+        if run_params.appearance_weight:
+            say(f"appearance weight {run_params.appearance_weight:g} dropped: its term is learned where the sample "
+                "lies in the scans")
+        run_params = replace(run_params, appearance_weight=None)
     if progress is not None:
         progress(pre, total)
     t0 = time.perf_counter()
     result = extrapolate(btf, scans, run_params, progress=stage(pre, total - pre), cancel=cancel, log=log,
-                         band_texels=band_texels or BAND_TEXELS, calibration=calibration, bands=bands)
+                         band_texels=band_texels or BAND_TEXELS, calibration=calibration,
+                         appearance=appearance, bands=bands)
     times["extrapolate_s"] = round(time.perf_counter() - t0, 3)
     if (run_params.blend or 0) >= 2 and run_params.blend_sharpen is None:
         # the blend's fine detail back, as much as the copy of its nearest texels has at the same place

@@ -91,7 +91,8 @@ def check_compatible(btf, scans, params: ExtrapolationParams) -> None:
 
 @one_blas_thread
 def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progress=None, cancel=None,
-                log=None, band_texels: int = BAND_TEXELS, calibration=None, bands=None) -> Extrapolation:
+                log=None, band_texels: int = BAND_TEXELS, calibration=None, appearance=None,
+                bands=None) -> Extrapolation:
     """Extrapolate ``btf`` (the sample) to the whole sample seen by ``scans``.
 
     Parameters
@@ -110,6 +111,10 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
         own colour transform instead of the mean ratio of eq. 3-5, and, where its descriptor model is
         "affine", the scans' raw descriptors are mapped to the sample's and standardised with the
         sample's statistics. None: the paper's method, exactly.
+    appearance : optional :class:`~.appearance.AppearanceModel` learned on the overlap (``--auto``):
+        the search runs on the joined vectors ``[gamma a, v]``, the sample texels' appearance features
+        beside their constraint vectors against what the scans predict of them. It needs
+        ``params.appearance_weight`` > 0 (and that needs the model).
     bands : how pass 3 runs: ``bands(work, scans, ranges)`` yields a :class:`BandResult` for every
         ``(y0, y1)`` of ``ranges``, in any order, from :meth:`BandWork.run` (:func:`local_bands`, the
         default, runs them here one after another; :func:`btf_core.cluster.band_runner` as tasks of a
@@ -119,6 +124,10 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     p = params or ExtrapolationParams()
     p.validate()
     check_compatible(btf, scans, p)
+    if bool(p.appearance_weight) != (appearance is not None and appearance.weight > 0):
+        raise BTFValueError(f"appearance weight {p.appearance_weight} with {'a' if appearance else 'no'} learned "
+                            "model; expected --auto to learn the term on the overlap (--appearance-weight > 0 "
+                            "needs --auto), or 0")
     R = int(p.R)
     H, W = scans.shape
     band = max(1, band_texels // W)
@@ -177,6 +186,8 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     features_b = con.texel_features(B, d_b, p.ws, p.wc)
     candidates = con.sample_candidates(btf.width, btf.height, R)
     vectors_b = con.sample_vectors(features_b, R)
+    if appearance is not None:
+        vectors_b = appearance.sample_vectors(vectors_b, candidates)
     index = NearestSearch(vectors_b, p.search, nprobe=p.nprobe, seed=p.seed)
     K = None if p.blend is None else int(p.blend)
     if K is not None:
@@ -187,7 +198,7 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
     # 3. pass 3: target constraint vectors and the search, band by band (here, or as tasks of a
     # cluster: bands(work, scans, ranges) yields every band's result, in any order)
     work = BandWork(side, scan_stats, p.ws, p.wc, R, H, W, index, candidates, K, p.blend_bandwidth,
-                    None if K is None else [fct.SxV for fct in btf.factors])
+                    None if K is None else [fct.SxV for fct in btf.factors], appearance)
     ranges = [(y0, min(H, y0 + band)) for y0 in range(0, H, band)]
     t0 = time.perf_counter()
     index_map = np.empty((H, W), np.int32)
@@ -256,6 +267,9 @@ def extrapolate(btf, scans, params: ExtrapolationParams | None = None, *, progre
                            "output": "materialised eigentextures (no index map); index map and distance: the nearest"}
     if calibration is not None:
         record["calibration"] = calibration.to_json()
+    if appearance is not None:
+        record["appearance"] = {**appearance.to_json(), "distance": "the search's and the distance map's: over "
+                                "the joined vectors [gamma a, v] (appearance features, then the constraint vector)"}
     result = Extrapolation(out, index_map, distance, record, tile_source)
     if K is not None and p.blend_sharpen is not None and p.blend_sharpen != 1.0:
         from .sharpen import sharpen_result
@@ -376,6 +390,7 @@ class BandWork:
     K: int | None = None
     bandwidth: float = 1.0
     sxv: list | None = None
+    appearance: object = None
 
     def halo(self, y0: int, y1: int) -> tuple[int, int]:
         """The scan rows that band ``(y0, y1)`` reads: R rows of context each side."""
@@ -389,6 +404,8 @@ class BandWork:
         d_s = desc.standardise(self.side.raw(ims), *self.scan_stats, name=f"scans: {self.side.descriptor} descriptor")
         feats = con.texel_features(ims, d_s, self.ws, self.wc)
         q = con.target_vectors(feats, self.R, y0, y1, halo=(top, self.H))
+        if self.appearance is not None:
+            q = self.appearance.target_vectors(q)
         t_vec = time.perf_counter() - ts
         ts = time.perf_counter()
         rows = None
