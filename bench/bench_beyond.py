@@ -21,8 +21,14 @@ evaluation not included); and the cylinder renderings of each against the truth'
 --render``'s metrics: PSNR, SSIM, MS-SSIM, contrast). Writes ``docs/beyond_table.md`` (and
 ``beyond_results.json`` under --dir). Prints figures; never fails on a time.
 
+With ``--variants``, instead: captures the study does not make (other seeds, relief, a 64² sample,
+384² targets; :data:`VARIANTS`), each with ``--auto`` and ``--auto --blend 4``, with and without the
+appearance term, beside the copy's contrast that ``--auto``'s check read on the overlap: the
+self-check against the truth's contrast. Writes ``docs/beyond_variants.md``.
+
 Usage: python bench/bench_beyond.py [--dir build/bench_beyond (the study's build/paper_study shares its data)] [--materials leather,...] [--blend 4]
        [--texels 1024] [--render 256 (0: none)] [--table docs/beyond_table.md]
+       python bench/bench_beyond.py --variants [--dir build/bench_beyond_variants] [--table docs/beyond_variants.md]
 """
 
 from __future__ import annotations
@@ -46,6 +52,13 @@ from btf_core.prepare.pipeline import read_scanset  # noqa: E402
 from btf_core.synth.truth import load_truth  # noqa: E402
 from study import MATERIALS, make_data, sample_size  # noqa: E402
 
+#: name: (family, btf synth options), on 384^2 targets from raw 300 dpi scans
+VARIANTS = {"leather-relief-seed1": ("leather", {"relief_slope_deg": 40.0, "seed": 1}),
+            "wallpaper-seed2-sample64": ("wallpaper", {"seed": 2, "sample_size": (64, 64)}),
+            "cloth-seed1-sample128": ("cloth", {"seed": 1, "sample_size": (128, 128)}),
+            "fibre-seed1-relief25": ("fibre", {"seed": 1, "relief_slope_deg": 25.0}),
+            "wood-seed2": ("wood", {"seed": 2})}
+VARIANT_TARGET = 384
 GOAL = 1.0  # issue 22: below the copy oracle's log error
 CONTRAST_GOAL = (0.95, 1.05)  # ... with the contrast within this of the truth's
 
@@ -102,6 +115,70 @@ def run(folder: Path, blend: int, texels: int, render: int = 256) -> dict:
         out["rendering_settings"] = settings
         out["render_s"] = time.perf_counter() - t0
     return out
+
+
+def make_variant(folder: Path, material: str, options: dict) -> None:
+    """A variant capture: btf synth with ``options`` and btf prepare of its raw scans, cropped to
+    :data:`VARIANT_TARGET`^2 (as the study's data stage)."""
+    from btf_core.prepare.pipeline import ScanSet, prepare_scans, write_scanset
+    from btf_core.prepare.scans import load_scan
+    from btf_core.synth.generate import SynthOptions, synthesize
+    from study import SCAN_NAMES
+    if (folder / "prepared" / "scanset.json").exists():
+        return
+    n = VARIANT_TARGET
+    synthesize(material, folder, SynthOptions(**{"size": (n + 24, n + 24), "dpi": 300.0, "supersample": 1,
+                                                 "lamp_samples": 4, **options}), log=lambda *a: None)
+    scans = [load_scan(folder / name) for name in SCAN_NAMES]
+    cc, _, _ = load_scan(folder / "colorchecker.tif", 1.0)
+    ss = prepare_scans([a[0] for a in scans], [a[1] for a in scans], read(folder / "sample.btf").pitch_mm,
+                       colorchecker=cc)
+    n = min(n, *ss.shape)
+    write_scanset(ScanSet([im[:n, :n] for im in ss.images], ss.lamp_azimuths_deg, ss.lamp_angle_deg, ss.pitch_mm,
+                          dict(ss.record, size_texels=[n, n])), folder / "prepared")
+
+
+def run_variant(folder: Path, blend: int, texels: int) -> dict:
+    """Copy and blend with and without the appearance term: log ratio, contrast, the weight taken and
+    the copy contrast its check read on the overlap (plain search and the weight taken)."""
+    btf, ss, truth = read(folder / "sample.btf"), read_scanset(folder / "prepared"), load_truth(folder)
+    u, v = truth.target_positions_mm(ss.record)
+    methods, checks = {}, {}
+    for name, K, off in (("copy, no appearance", None, True), ("copy", None, False),
+                         ("blend, no appearance", blend, True), ("blend", blend, False)):
+        res = auto_extrapolate(btf, ss, ExtrapolationParams(**({"appearance_weight": 0.0} if off else {})), blend=K)
+        methods[name] = res.btf
+        if not off:
+            a = res.record["auto"].get("appearance") or {}
+            sc = a.get("scores_by_weight", {})
+            wt = a.get("weight", 0.0)
+            checks[name] = {"weight": wt, "overlap_contrast_plain": sc.get("0", {}).get("copy_contrast"),
+                            "overlap_contrast_taken": sc.get(f"{wt:g}", {}).get("copy_contrast"),
+                            "overlap_contrast_by_weight": {k: x.get("copy_contrast") for k, x in sc.items()}}
+    r = evaluate(btf, methods, truth, u, v, n_texels=texels)
+    return {"log_ratio_to_oracle": r["log_ratio_to_oracle"], "ratio_to_oracle": r["ratio_to_oracle"],
+            "contrast": {n: r["methods"][n]["contrast"] for n in methods}, "checks": checks,
+            "sample_size": [btf.width, btf.height], "target": list(ss.shape)}
+
+
+def variants_table(results: dict) -> str:
+    lines = ["| capture | copy: log ratio / contrast, without → with the term (weight) | overlap check of the copy: "
+             "without → with | blend 4 (sharpened): without → with (weight) | overlap check: without → with |",
+             "|---|---|---|---|---|"]
+    for name, r in results.items():
+        cells = []
+        for m in ("copy", "blend"):
+            lr, c, ch = r["log_ratio_to_oracle"], r["contrast"], r["checks"][m]
+            cells.append(f"{lr[m + ', no appearance']:.3f} / {c[m + ', no appearance']:.3f} → {lr[m]:.3f} / "
+                         f"{c[m]:.3f} ({ch['weight']:g})")
+            a, b = ch["overlap_contrast_plain"], ch["overlap_contrast_taken"]
+            cells.append("-" if a is None else f"{a:.3f} → {b:.3f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "Contrast: the top view's high-passed luminance std over the truth's (`btf evaluate`, central "
+              "32² window); the overlap check: the same for the copy of a held-out block of the overlap "
+              "(`auto.appearance.scores_by_weight`), which `--auto` requires to be no lower with the term "
+              "than without. Weight 0: the term not taken (then both columns are the same run)."]
+    return "\n".join(lines) + "\n"
 
 
 def _get(d: dict, *keys, fmt: str = ".2f") -> str:
@@ -185,8 +262,24 @@ def main():
     ap.add_argument("--blend", type=int, default=4)
     ap.add_argument("--texels", type=int, default=1024)
     ap.add_argument("--render", type=int, default=256, help="cylinder renderings of N x N px (0: none)")
-    ap.add_argument("--table", default=str(ROOT / "docs" / "beyond_table.md"))
+    ap.add_argument("--table", default=None, help="default: docs/beyond_table.md (docs/beyond_variants.md)")
+    ap.add_argument("--variants", action="store_true", help="the variant captures instead (VARIANTS)")
     args = ap.parse_args()
+    if args.variants:
+        base = Path(args.dir if args.dir != "build/bench_beyond" else "build/bench_beyond_variants")
+        results = {}
+        for name, (material, options) in VARIANTS.items():
+            make_variant(base / name, material, options)
+            results[name] = run_variant(base / name, args.blend, args.texels)
+            print(name, json.dumps({k: results[name][k] for k in ("log_ratio_to_oracle", "contrast", "checks")}),
+                  flush=True)
+        base.mkdir(parents=True, exist_ok=True)
+        (base / "variants_results.json").write_text(json.dumps(results, indent=1))
+        text = variants_table(results)
+        Path(args.table or ROOT / "docs" / "beyond_variants.md").write_text(text)
+        print(text)
+        return
+    args.table = args.table or str(ROOT / "docs" / "beyond_table.md")
     base = Path(args.dir)
     path = base / "beyond_results.json"
     results = json.loads(path.read_text()) if path.exists() else {}

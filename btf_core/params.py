@@ -296,8 +296,8 @@ class ExtrapolationParams:
                                                  "texel's appearance too, learned on the overlap (the nearest "
                                                  "real texel is still copied); ALPHA is the term's share of "
                                                  "the distance; default: --auto chooses it from 0, 0.25, 0.5, "
-                                                 "0.75 and 0.9 by held-out error among those whose copy keeps "
-                                                 "the texture's contrast; 0: the paper's search")
+                                                 "0.75 and 0.9 by held-out error among those whose copy is no "
+                                                 "flatter on the overlap; 0: the paper's search")
     tileable: bool = param(False, key="tileable", label="Tileable",
                            help="make the output tile seamlessly: minimum-error cuts join its opposite edges "
                                 "through an overlap band, which the output is smaller by, bending a grain or "

@@ -139,8 +139,8 @@ def test_the_appearance_weight_is_chosen_by_error_among_those_that_keep_the_cont
     assert set(scores) == {0.0, 0.25, 0.5, 0.75, 0.9}
     # weight 0 is the paper's search on the same queries: the two folds hold every held-out query
     assert scores[0.0]["log_rmse"] == pytest.approx(plain.score, abs=1e-4)
-    c0 = abs(scores[0.0]["copy_contrast"] - 1)
-    eligible = [w for w, v in scores.items() if abs(v["copy_contrast"] - 1) <= c0]
+    c0 = scores[0.0]["copy_contrast"]
+    eligible = [w for w, v in scores.items() if v["copy_contrast"] >= c0]
     assert a["weight"] == min(eligible, key=lambda w: (scores[w]["log_rmse"], w))
     assert res.params.appearance_weight == a["weight"]
     assert res.score == pytest.approx(scores[a["weight"]]["log_rmse"], abs=1e-5)

@@ -25,7 +25,7 @@ between a training pair's two vectors: ``gamma = sqrt(alpha / (1 - alpha)) s_c /
 the RMS constraint distance and ``s_a`` the RMS prediction error over the training pairs. 0 is the
 paper's search, exactly (nothing is added). ``--auto`` chooses alpha from :data:`WEIGHTS` by the
 held-out score on the overlap, with the regression fitted on the other half of it, among the
-weights whose copy keeps its contrast there (:func:`.autoparams.choose_parameters`).
+weights whose copy is no flatter there than the paper's search's (:func:`.autoparams.choose_parameters`).
 
 Measured (``bench/bench_beyond.py``, docs/beyond.md): taken on the leather, the wallpaper and the
 wood's copy, 3-13 % lower log error at a contrast within -0.01 to +0.03 of the paper's search's;

@@ -342,13 +342,14 @@ def _choose_appearance(btf, fb, fs, R, pairs, pick, decode, true_vals, exclusion
                                              **({"blend_bandwidth": v[1]} if K else {}),
                                              **({"copy_contrast": round(contrast[a], 4)} if a in contrast else {})}
                                   for a, v in by_weight.items()}
-    # a weight whose copy strays further from the truth's contrast than the paper's search's is not
-    # taken: its retrieval drifting to typical texels flattens the texture (or sharpens it)
-    eligible = [a for a in weights if a == 0 or not contrast or abs(contrast[a] - 1) <= abs(contrast[0.0] - 1)]
+    # a weight whose copy is flatter than the paper's search's is not taken: its retrieval drifts to
+    # typical texels. Only the direction counts: the overlap's level of contrast can be far from the
+    # target's (a leather with 40 deg wrinkles: 1.10 of the truth's there, 0.47 in the evaluation)
+    eligible = [a for a in weights if a == 0 or not contrast or contrast[a] >= contrast[0.0]]
     best = next(a for a in weights if a > 0) if fixed else min(eligible, key=lambda a: (by_weight[a][0][0], a))
     record["weight"] = best
-    record["chosen_by"] = ("given" if fixed else "held-out log RMSE among the weights whose copy's contrast is no "
-                           "further from the truth's than the paper's search's copy"
+    record["chosen_by"] = ("given" if fixed else "held-out log RMSE among the weights whose copy is no flatter than "
+                           "the paper's search's copy"
                            + ("" if contrast else "; no block to measure the contrast on"))
     (lg, lin), bw = by_weight[best]
     if best == 0:
