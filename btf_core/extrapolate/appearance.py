@@ -88,10 +88,11 @@ class AppearanceModel:
 
 def sample_features(decode, n_texels: int, n: int = N_FEATURES, chunk: int = 4096, basis_texels: int = 16384):
     """Appearance features of every sample texel: the first ``n`` principal components of
-    ``log(ABRDF + 0.01)`` over ``decode``'s rows (an :class:`.autoparams._Decoder`), in chunks of
-    ``chunk`` texels (nothing of size texels x rows is held). The components are those of an evenly
-    strided subset of at most ``basis_texels`` texels (a 256² sample's covariance from all of them
-    cost 4 s of the 2-core machine, for the same components).
+    ``log(ABRDF + 0.01)`` over ``decode``'s rows (an :class:`.autoparams._Decoder`). The components
+    are those of an evenly strided subset of at most ``basis_texels`` texels (a 256² sample's
+    covariance from all of them cost 4 s of the 2-core machine, for the same components); the
+    subset's log values are held once (float64: 200 MB at the defaults with 512 rows), every texel's
+    are projected in chunks of ``chunk`` texels.
 
     Returns (features (n_texels, n) float32, the share of the subset's log-ABRDF variance they keep).
     """
