@@ -162,7 +162,9 @@ def run_variant(folder: Path, blend: int, texels: int) -> dict:
 
 
 def variants_table(results: dict) -> str:
-    lines = ["| capture | copy: log ratio / contrast, without → with the term (weight) | overlap check of the copy: "
+    lines = ["# The appearance term on captures the bench does not make", "",
+             "`python bench/bench_beyond.py --variants` (`VARIANTS`: 384² targets from raw 300 dpi scans).", "",
+             "| capture | copy: log ratio / contrast, without → with the term (weight) | overlap check of the copy: "
              "without → with | blend 4 (sharpened): without → with (weight) | overlap check: without → with |",
              "|---|---|---|---|---|"]
     for name, r in results.items():
