@@ -80,6 +80,14 @@ def contrast_pairs(btf, theta_deg: float = CONTRAST_THETA_DEG,
     return lights, int(btf.views.nearest(np.array([0.0, 0.0, 1.0])))
 
 
+def top_view_highpass_std(vals, n: int, sigma: float = HIGHPASS_SIGMA) -> np.ndarray:
+    """The fine contrast of an n x n window's top views: linear values ``vals`` (n*n, pairs, 3) of its
+    texels (row-major) at :func:`contrast_pairs`' rows -> (pairs,) the high-pass standard deviation
+    of each pair's luminance image."""
+    vals = np.asarray(vals)
+    return highpass_std(luminance(np.moveaxis(vals.reshape(n, n, vals.shape[1], 3), 2, 0)), sigma)
+
+
 def central_window(width: int, height: int, size: int) -> tuple[int, int, int]:
     """(x0, y0, n): the central n x n texels of a W x H target, n = min(size, W, H)."""
     n = int(min(size, width, height))
@@ -275,13 +283,10 @@ def _top_view_contrast(sample, methods, truth, u_mm, v_mm, oracle, window, sigma
         if progress is not None:
             progress(min(s + chunk, win.size), win.size)
 
-    def images(vals):  # (n*n, pairs, 3) -> (pairs, n, n, 3)
-        return np.moveaxis(vals.reshape(n, n, rows.size, 3), 2, 0)
-
-    st = highpass_std(luminance(images(tvals)), sigma)  # (pairs,)
+    st = top_view_highpass_std(tvals, n, sigma)
 
     def record(vals):
-        sd = highpass_std(luminance(images(vals)), sigma)
+        sd = top_view_highpass_std(vals, n, sigma)
         per = [_ratio(float(a), float(b)) for a, b in zip(sd, st)]
         return {"contrast": float(np.mean(per)), "per_light": per, "highpass_std": [float(x) for x in sd]}
 

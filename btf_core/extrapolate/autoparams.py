@@ -286,7 +286,7 @@ def _choose_appearance(btf, fb, fs, R, pairs, pick, decode, true_vals, exclusion
     def fit(rows):  # the regression on pairs ``rows`` (at most TRAINING_PAIRS of them) and its scales
         if rows.size > TRAINING_PAIRS:
             rows = np.sort(rng.choice(rows, TRAINING_PAIRS, replace=False))
-        x, y, v = _windows(fs, qy[rows], qx[rows], R), feats[cand[truth_pos[rows]]], vb[truth_pos[rows]]
+        x, y, v = _windows(fs, qy[rows], qx[rows], R), feats[tj[rows] * w + ti[rows]], vb[truth_pos[rows]]
         fitted = apm.fit_map(x, y)
         return fitted, apm.scales(x, y, v, fitted), rows.size
 
@@ -390,14 +390,12 @@ def _block(grid, ti, mid, left, size):
 def _copy_contrast(btf, got, truth) -> float:
     """The top view's fine contrast of sample texels ``got`` (n, n) over that of ``truth`` (n, n), as
     ``btf evaluate`` measures it (its lights, view and high-pass; the mean ratio over the lights)."""
-    from ..evaluate import HIGHPASS_SIGMA, contrast_pairs
-    from ..metrics import highpass_std, luminance
+    from ..evaluate import contrast_pairs, top_view_highpass_std
     lights, view = contrast_pairs(btf)
     rows = btf.row(lights, np.full(lights.size, view))
 
     def std(tex):
-        vals = btf.decode_sxv_rows(tex.reshape(-1), rows)  # (n*n, pairs, 3)
-        return highpass_std(luminance(np.moveaxis(vals.reshape(*tex.shape, rows.size, 3), 2, 0)), HIGHPASS_SIGMA)
+        return top_view_highpass_std(btf.decode_sxv_rows(tex.reshape(-1), rows), tex.shape[0])
 
     return float(np.mean(std(got) / np.maximum(std(truth), 1e-12)))
 
