@@ -11,10 +11,17 @@ setting of issue 19), sends SIGINT at a seeded random moment of each run, then r
 once without a signal. Counts the exit codes, tracebacks, crashes (a signal as the exit status),
 runs whose stderr is not exactly one line, runs that left a temporary file (a name starting with a
 dot) behind, and resumes that did not complete or left one behind. What ``btf capture`` promises:
-exit 130, one line, no temporary, and a resume that completes. Run:
+exit 130, one line, no temporary, and a resume that completes.
+
+Hangs (``--hangs N``). N processes each scan the same small frame ``--scans`` times in a row through
+``Scanner.acquire``, once as it is and once without its wait for the backend's reader thread
+(``_wait_for_exit``, the guard against SANE's test backend cancelling its reader inside ``free``);
+a process that has not finished in 120 s hung and is killed. Counts hung processes and scans for both.
+Run:
 
     .venv/bin/python bench/bench_capture.py
     .venv/bin/python bench/bench_capture.py --sigint 60 --seed 0 [--window 0.8,1.9] [--dpi 1200 --mm 60]
+    .venv/bin/python bench/bench_capture.py --hangs 10 [--scans 20000]
 """
 
 from __future__ import annotations
@@ -177,6 +184,35 @@ def sigint(tries: int, seed: int, window: tuple[float, float], dpi: float, mm: f
     print(f"  longest wait from SIGINT to exit: {counts['_latency']:.2f} s")
 
 
+def _scan_loop(guard: bool, scans: int):
+    """One process of the hang bench: ``scans`` scans of a 78 x 39 colour frame (100 dpi, 20 x 10 mm)."""
+    if not guard:
+        acquire._wait_for_exit = lambda *a, **k: None
+    with acquire.Scanner("test:0") as sc:
+        sc.configure(acquire.ScanSettings(dpi=100, area_mm=(0, 0, 20, 10)))
+        t0 = time.perf_counter()
+        for _ in range(scans):
+            sc.acquire()
+    print(f"{(time.perf_counter() - t0) / scans * 1e3:.3f}")
+
+
+def hangs(procs: int, scans: int):
+    print(f"{procs} processes x {scans} scans of 78 x 39 px, 16-bit colour; a process hung if not done in 120 s")
+    print(f"{'reader wait':>12} {'hung':>5} {'processes':>10} {'scans':>9} {'ms/scan':>8} {'time':>6}")
+    for guard in (False, True):
+        hung, ms, t_start = 0, [], time.perf_counter()
+        for _ in range(procs):
+            cmd = [sys.executable, __file__, "--_loop", "on" if guard else "off", "--scans", str(scans)]
+            try:
+                r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+                ms.append(float(r.stdout.split()[-1]))
+            except subprocess.TimeoutExpired:
+                hung += 1  # subprocess.run has killed it
+        print(f"{'yes' if guard else 'no':>12} {hung:>5} {procs:>10} {procs * scans:>9} "
+              f"{(sum(ms) / len(ms) if ms else float('nan')):>8.3f} {time.perf_counter() - t_start:>5.0f}s",
+              flush=True)
+
+
 def _window(text: str) -> tuple[float, float]:
     lo, hi = (float(v) for v in text.split(","))
     return lo, hi
@@ -194,9 +230,16 @@ def main(argv=None):
                     help="the test backend's pause after each buffer it sends (1000-200000 us; default none), "
                          "to make the scans themselves slow, as a real scanner's are (scans a solid picture)")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per try")
+    ap.add_argument("--hangs", type=int, default=0, metavar="N", help="run the hang bench with N processes")
+    ap.add_argument("--scans", type=int, default=20000, help="scans per process of the hang bench")
+    ap.add_argument("--_loop", choices=("on", "off"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     try:
-        if args.sigint:
+        if args._loop:
+            _scan_loop(args._loop == "on", args.scans)
+        elif args.hangs:
+            hangs(args.hangs, args.scans)
+        elif args.sigint:
             sigint(args.sigint, args.seed, args.window, args.dpi, args.mm, args.read_delay, args.verbose)
         else:
             timing()

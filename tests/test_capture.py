@@ -194,6 +194,58 @@ def test_scanner_option_discovery_and_settings():
             sc.set_option("test-picture", "Plaid")
 
 
+def test_waiting_for_the_backends_reader_thread():
+    # What Scanner.acquire does before the frame's last bytes: wait until the threads sane_start
+    # started have ended (a real thread here), and never longer than the timeout for one that stays.
+    if acquire._thread_ids() is None:
+        pytest.skip("no /proc/self/task on this system: acquire waits a fixed 50 ms instead")
+    go, stay = threading.Event(), threading.Event()
+    ending = threading.Thread(target=go.wait)
+    staying = threading.Thread(target=stay.wait)
+    ending.start()
+    staying.start()
+    try:
+        assert {ending.native_id, staying.native_id} <= acquire._thread_ids()
+        threading.Timer(0.05, go.set).start()
+        acquire._wait_for_exit({ending.native_id}, timeout_s=30.0)
+        assert ending.native_id not in acquire._thread_ids()  # returned after the thread ended
+        acquire._wait_for_exit({staying.native_id}, timeout_s=0.05)
+        assert staying.is_alive()  # returned at the timeout
+        acquire._wait_for_exit(set())  # nothing to wait for
+    finally:
+        go.set()
+        stay.set()
+        ending.join()
+        staying.join()
+
+
+def test_a_scan_waits_for_the_test_backends_reader_before_its_last_bytes(monkeypatch):
+    # The guard against SANE's test backend cancelling its reader inside free() (acquire's
+    # _READER_DRAIN_BYTES): the wait runs once per frame, on the reader sane_start started, and only
+    # once what is left of the frame fits in the pipe.
+    if acquire._thread_ids() is None:
+        pytest.skip("no /proc/self/task on this system: acquire waits a fixed 50 ms instead")
+    calls = []
+    real = acquire._wait_for_exit
+
+    def recording(threads, *a, **k):
+        real(threads, *a, **k)
+        calls.append((set(threads), threads & acquire._thread_ids()))
+
+    monkeypatch.setattr(acquire, "_wait_for_exit", recording)
+    lines = []
+    with Scanner("test:0") as sc:
+        sc.configure(acquire.ScanSettings(dpi=300, area_mm=(0, 0, 40, 40)))  # 472 lines of 2.8 kB
+        img = sc.acquire(progress=lambda done, total: lines.append((done, total, len(calls))))
+    assert img.shape[0] == lines[-1][1] == len(lines)
+    assert len(calls) == 1
+    started, still_there = calls[0]
+    assert len(started) == 1 and not still_there  # the backend's one reader, and it had ended
+    waited_at = next(done for done, total, n in lines if n == 1)
+    assert (lines[-1][1] - waited_at) * img.shape[1] * 6 <= acquire._READER_DRAIN_BYTES
+    assert waited_at > lines[-1][1] // 2  # not at the start: the reader had most of the frame to write
+
+
 def test_unknown_device_names_what_sane_sees():
     with pytest.raises(ScannerError, match=r"nosuch:0: cannot be opened .*SANE sees: test:0, test:1"):
         Scanner("nosuch:0")

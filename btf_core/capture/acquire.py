@@ -439,10 +439,24 @@ class Scanner:
         self._check_open()
         if cancel is not None and cancel():
             raise BTFCancelled(f"{self.device}: scan cancelled before it started")
-        state = {"cancelled": False, "error": None}
+        state = {"cancelled": False, "error": None, "drained": False}
+        before = _thread_ids()
+        try:
+            self._dev.start()
+        except self._sane_error as e:
+            raise ScannerError(f"scanning failed: {_status(e)}", self.device, _status(e)) from None
+        readers = None if before is None else _thread_ids() - before  # what sane_start started
+        try:
+            line_bytes = int(self._dev.get_parameters()[4])
+        except self._sane_error:
+            line_bytes = 0
 
         def on_line(done, total):
             # Never raise here: python-sane 2.9.2 dereferences NULL when its callback raises.
+            if not state["drained"] and total and total > 0 and line_bytes > 0 \
+                    and (total - done) * line_bytes <= _READER_DRAIN_BYTES:
+                state["drained"] = True
+                _wait_for_exit(readers)
             try:
                 if progress is not None:
                     progress(int(done), int(total) if total and total > 0 else None)
@@ -455,7 +469,6 @@ class Scanner:
                 self._dev.cancel()
 
         try:
-            self._dev.start()
             image = _arr_snap(self._dev, on_line, self._sane_error)
         except self._sane_error as e:
             if state["error"] is not None:
@@ -505,6 +518,41 @@ class Scanner:
 #: (devices._preload_unwinder), 4 in 150 with only this (0.2 s), 2 in 150 with only the preload, 1 in
 #: 700 with both, none in 300 with both and 0.5 s.
 _CANCEL_GRACE_S = 0.5
+
+
+#: What is left of a frame, in bytes, when :meth:`Scanner.acquire` waits for the backend's reader
+#: thread to end. SANE's test backend (1.2.1) stops its reader with an asynchronous pthread_cancel
+#: inside the very sane_read that hands over the frame's last bytes, while the reader, just back from
+#: writing them, is freeing its buffer: cancelled holding the allocator's lock, it deadlocks on that
+#: lock as it exits, and python-sane joins it holding the GIL, in sane_test_read -> sanei_thread_waitpid
+#: (bench_capture.py --hangs: 5 of 20 processes of 20,000 small scans hung without this wait, none with
+#: it). Once the rest fits in the pipe (64 KiB on Linux) the reader can write it all without blocking
+#: and end before it is read.
+_READER_DRAIN_BYTES = 32 << 10
+#: The longest wait for the reader; a backend whose reader stays (it waits to be stopped) costs this.
+_READER_EXIT_WAIT_S = 1.0
+
+
+def _thread_ids() -> set[int] | None:
+    """This process's thread ids (Linux's /proc), or None where there is no such list."""
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except (OSError, ValueError):
+        return None
+
+
+def _wait_for_exit(threads: set[int] | None, timeout_s: float = _READER_EXIT_WAIT_S):
+    """Return once none of ``threads`` runs any more, or after ``timeout_s``. Without a list of
+    threads (not Linux), a short fixed wait that gives a reader on its way out time to end."""
+    if threads is None:
+        time.sleep(0.05)
+        return
+    end = time.monotonic() + timeout_s
+    while threads and time.monotonic() < end:
+        now = _thread_ids()
+        threads = threads & now if now is not None else set()
+        if threads:
+            time.sleep(0.001)
 
 
 def _arr_snap(dev, progress, sane_error) -> np.ndarray:
