@@ -41,9 +41,13 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-cfg = Path(tempfile.mkdtemp(prefix="btf-bench-sane-"))
-for name in ("dll.conf", "test.conf"):
-    shutil.copy(ROOT / "tests" / "data" / "sane" / name, cfg / name)
+#: the hang bench's worker processes use their parent's folder: a worker that hangs is killed, and
+#: would leave its own behind
+_PARENT_CFG = os.environ.get("BTF_BENCH_SANE_CONFIG")
+cfg = Path(_PARENT_CFG or tempfile.mkdtemp(prefix="btf-bench-sane-"))
+if not _PARENT_CFG:
+    for name in ("dll.conf", "test.conf"):
+        shutil.copy(ROOT / "tests" / "data" / "sane" / name, cfg / name)
 os.environ["SANE_CONFIG_DIR"] = str(cfg)  # before SANE is initialised
 
 from btf_core.capture import acquire  # noqa: E402
@@ -204,7 +208,8 @@ def hangs(procs: int, scans: int):
         for _ in range(procs):
             cmd = [sys.executable, __file__, "--_loop", "on" if guard else "off", "--scans", str(scans)]
             try:
-                r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+                r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                                   env=dict(os.environ, BTF_BENCH_SANE_CONFIG=str(cfg)))
                 ms.append(float(r.stdout.split()[-1]))
             except subprocess.TimeoutExpired:
                 hung += 1  # subprocess.run has killed it
@@ -244,7 +249,8 @@ def main(argv=None):
         else:
             timing()
     finally:
-        shutil.rmtree(cfg, ignore_errors=True)
+        if not _PARENT_CFG:
+            shutil.rmtree(cfg, ignore_errors=True)
 
 
 if __name__ == "__main__":
