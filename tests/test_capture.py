@@ -246,6 +246,48 @@ def test_a_scan_waits_for_the_test_backends_reader_before_its_last_bytes(monkeyp
     assert waited_at > lines[-1][1] // 2  # not at the start: the reader had most of the frame to write
 
 
+#: the test backend's ways of delivering the same frame, and their defaults (it keeps option values
+#: from one open to the next, so the test sets them back)
+BACKEND_BEHAVIOURS = {"read-limit": (True, False), "read-limit-size": (7, 1), "non-blocking": (True, False),
+                      "select-fd": (True, False), "fuzzy-parameters": (True, False)}
+
+
+def _scan_with(options, area=AREA):
+    lines = []
+    with Scanner("test:0") as sc:
+        try:
+            sc.configure(acquire.ScanSettings(dpi=DPI, area_mm=area, options={"test-picture": "Color pattern",
+                                                                              **options}))
+            return sc.acquire(progress=lambda done, total: lines.append(total)), lines
+        finally:
+            defaults = {**BACKEND_BEHAVIOURS, "three-pass": (True, False), "ppl-loss": (3, 0),
+                        "hand-scanner": (True, False)}
+            for name in reversed(options):  # an option may be active only while the one before is set
+                sc.set_option(name, defaults[name][1])
+
+
+def test_frames_however_the_backend_delivers_them():
+    plain, _ = _scan_with({})
+    assert plain.shape == (H, W, 3) and plain.std() > 0
+    # short reads, non-blocking reads, select() on the fd, parameters inexact before sane_start: the
+    # same bytes
+    for name, (value, _) in BACKEND_BEHAVIOURS.items():
+        got, _ = _scan_with({**({"read-limit": True} if name == "read-limit-size" else {}), name: value})
+        np.testing.assert_array_equal(got, plain, err_msg=name)
+    # a hand scanner: the length is known only at the end; every line delivered is in the frame
+    got, totals = _scan_with({"hand-scanner": True}, area=None)
+    assert got.shape[0] == len(totals) > 1 and set(totals) == {None}
+    # what python-sane 2.9.2 would read wrongly is refused before a line is read, and the device
+    # works afterwards
+    with pytest.raises(ScannerError, match=r"separate red, green and blue frames .*switch the scanner's "
+                                           r"three-pass mode off"):
+        _scan_with({"three-pass": True})
+    with pytest.raises(ScannerError, match=rf"lines of {W * 6} bytes for {W - 3} pixels of 16-bit colour; "
+                                           rf"expected {(W - 3) * 6} bytes"):
+        _scan_with({"ppl-loss": 3})
+    np.testing.assert_array_equal(_scan_with({})[0], plain)
+
+
 def test_unknown_device_names_what_sane_sees():
     with pytest.raises(ScannerError, match=r"nosuch:0: cannot be opened .*SANE sees: test:0, test:1"):
         Scanner("nosuch:0")

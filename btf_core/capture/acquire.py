@@ -9,9 +9,11 @@ what was read back and what the backend does not offer is returned, for the capt
 
 Frames come from python-sane's ``arr_snap`` path (:func:`_arr_snap`), which keeps 16-bit samples (its
 PIL ``scan()`` is wrong at 16 bits: it reinterprets the bytes as an 8-bit image twice as tall).
-python-sane 2.9.2 crashes the interpreter when its progress callback raises, so the callback here
-never raises: a cancel request calls ``sane_cancel`` (allowed at any time by the SANE standard) and the
-scan ends with SANE's "cancelled" status, which becomes :class:`btf_core.errors.BTFCancelled`.
+Its reader ignores padding at the end of lines (``bytes_per_line``) and misreads three-pass frames,
+so :func:`frame_problem` refuses both before a line is read. python-sane 2.9.2 crashes the
+interpreter when its progress callback raises, so the callback here never raises: a cancel request
+calls ``sane_cancel`` (allowed at any time by the SANE standard) and the scan ends with SANE's
+"cancelled" status, which becomes :class:`btf_core.errors.BTFCancelled`.
 
 Examples
 --------
@@ -447,9 +449,16 @@ class Scanner:
             raise ScannerError(f"scanning failed: {_status(e)}", self.device, _status(e)) from None
         readers = None if before is None else _thread_ids() - before  # what sane_start started
         try:
-            line_bytes = int(self._dev.get_parameters()[4])
+            params = self._dev.get_parameters()
         except self._sane_error:
-            line_bytes = 0
+            params = None  # snap asks again, and fails with SANE's own status
+        problem = None if params is None else frame_problem(params)
+        if problem is not None:
+            time.sleep(_CANCEL_GRACE_S)  # the reader has just started: see _CANCEL_GRACE_S
+            with contextlib.suppress(self._sane_error):
+                self._dev.cancel()
+            raise ScannerError(problem, self.device)
+        line_bytes = 0 if params is None else int(params[4])
 
         def on_line(done, total):
             # Never raise here: python-sane 2.9.2 dereferences NULL when its callback raises.
@@ -531,6 +540,35 @@ _CANCEL_GRACE_S = 0.5
 _READER_DRAIN_BYTES = 32 << 10
 #: The longest wait for the reader; a backend whose reader stays (it waits to be stopped) costs this.
 _READER_EXIT_WAIT_S = 1.0
+
+
+def frame_problem(params) -> str | None:
+    """Why python-sane 2.9.2's ``snap`` would return a wrong image for a frame with SANE parameters
+    ``params`` (``get_parameters()`` after ``sane_start``), or None when it reads it right.
+
+    ``snap`` takes lines of ``pixels_per_line`` samples and ignores ``bytes_per_line``: a backend
+    that pads its lines gives a sheared image (and one line short). Separate red, green and blue
+    frames (three-pass scanners) it reads as if each line held all three: two thirds of each
+    channel's lines are dropped and the rest of the buffer is left uninitialised.
+
+    >>> frame_problem(("color", 1, (469, 472), 16, 2814)) is None
+    True
+    >>> print(frame_problem(("color", 1, (469, 472), 16, 2832)))
+    sends lines of 2832 bytes for 469 pixels of 16-bit colour; expected 2814 bytes (python-sane 2.9.2 reads padded lines as a sheared image)
+    """
+    fmt, _last, (ppl, _lines), depth, bpl = params
+    if fmt not in ("gray", "color"):
+        return ("sends its colour as separate red, green and blue frames (a three-pass scan); expected one "
+                "RGB or grey frame, the only kinds python-sane 2.9.2 reads correctly: switch the scanner's "
+                "three-pass mode off (btf scanners --options DEVICE lists its options)"
+                if fmt in ("red", "green", "blue") else f"sends frames of format {fmt!r}; expected RGB or grey")
+    samples = 3 if fmt == "color" else 1
+    want = samples * ((ppl + 7) // 8) if depth == 1 else ppl * samples * (2 if depth == 16 else 1)
+    if bpl != want:
+        kind = f"{depth}-bit {'colour' if samples == 3 else 'grey'}"
+        return (f"sends lines of {bpl} bytes for {ppl} pixels of {kind}; expected {want} bytes "
+                "(python-sane 2.9.2 reads padded lines as a sheared image)")
+    return None
 
 
 def _thread_ids() -> set[int] | None:
