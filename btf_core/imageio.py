@@ -100,20 +100,35 @@ def read_image(path) -> tuple[np.ndarray, dict]:
 
 
 def dpi_from_attributes(attrs: dict) -> float | None:
-    """The resolution in dots per inch from OpenImageIO attributes, or None when absent."""
-    x = attrs.get("XResolution")
+    """The resolution in dots per inch from OpenImageIO attributes, or None when absent (along the
+    rows, ``XResolution``; :func:`dpi_xy_from_attributes` gives both axes)."""
+    xy = dpi_xy_from_attributes(attrs)
+    return None if xy is None else xy[0]
+
+
+def dpi_xy_from_attributes(attrs: dict) -> tuple[float, float] | None:
+    """``(x, y)`` dots per inch from OpenImageIO attributes (``XResolution``, ``YResolution``,
+    ``ResolutionUnit``), or None without a usable ``XResolution``; y is x where the file has none."""
     unit = str(attrs.get("ResolutionUnit", "")).lower()
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return None
-    if not np.isfinite(x) or x <= 0:
-        return None
     if unit in ("in", "inch", "inches", "2"):
-        return x
-    if unit in ("cm", "centimeter", "centimetre", "3"):
-        return x * 2.54
-    return None  # "none" or unknown: a pixel aspect only, not a physical size
+        per_inch = 1.0
+    elif unit in ("cm", "centimeter", "centimetre", "3"):
+        per_inch = 2.54
+    else:
+        return None  # "none" or unknown: a pixel aspect only, not a physical size
+
+    def value(name):
+        try:
+            v = float(attrs.get(name))
+        except (TypeError, ValueError):
+            return None
+        return v * per_inch if np.isfinite(v) and v > 0 else None
+
+    x = value("XResolution")
+    if x is None:
+        return None
+    y = value("YResolution")
+    return x, (x if y is None else y)
 
 
 def write_image_rows(path, width: int, height: int, channels: int, rows, *, dtype: str = "uint16",

@@ -475,7 +475,7 @@ class PrepareOptions:
                                          help="lamp angle from the normal, 0 to below 90 degrees (default: the "
                                               "capture folder's, else 30)")
     dpi: float | None = param(None, key="dpi", label="Resolution", minimum=50.0, maximum=25600.0,
-                              help="scan resolution, 50 to 25600 dpi, overriding the files' metadata")
+                              help="scan resolution, 50 to 25600 dpi, of both axes, overriding the files' metadata")
     nonrigid: bool = param(False, key="nonrigid", label="Non-rigid",
                            help="also fit a smooth non-rigid residual (cloth, leather)")
     mirror: bool = param(False, key="mirror", label="Mirror", help="also consider mirrored scans")

@@ -217,6 +217,14 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
                        names=[str(s) for s in scans], sample=sample, debug_dir=debug_dir,
                        max_residual_px=max_residual_px, region=region,
                        progress=progress, cancel=cancel, log=log)
+    # what was done to a file before it could be used: said, and kept in scanset.json
+    read_as = []
+    for path, (_, d, info) in zip(scans, loaded[:n]):
+        did = {"file": Path(path).name, "dpi": d, "orientation": info["orientation"]}
+        if "square_pixels_from_dpi" in info:
+            did["square_pixels_from_dpi"] = info["square_pixels_from_dpi"]
+        read_as.append(did)
+    ss.record["scan_files"] = read_as
     out = write_scanset(ss, output, inputs=[*scans, btf, *([colorchecker] if colorchecker else [])])
     r = ss.record
     data = {"record": r, "lamp_azimuths_deg": list(ss.lamp_azimuths_deg), "scans": scans,
@@ -231,6 +239,12 @@ def prepare(scans, btf, output, *, colorchecker=None, correction=None, reference
     if "max_dL" in r["colour"]:
         figures["colour_max_dL"] = float(r["colour"]["max_dL"])
     lines = [f"{ss.shape[1]} x {ss.shape[0]} texels at {ss.pitch_mm:g} mm"]
+    for did in read_as:
+        if did["orientation"] != 1:
+            lines.append(f"{did['file']}: turned as its TIFF Orientation {did['orientation']} says, as viewers show it")
+        if "square_pixels_from_dpi" in did:
+            dx, dy = did["square_pixels_from_dpi"]
+            lines.append(f"{did['file']}: {dx:g} x {dy:g} dpi resampled to square pixels at {did['dpi']:g} dpi")
     lines += [f"{Path(n).name}: {g['method']}, residual {g['residual_px']:.3f} px, correlation "
               f"{g['correlation']:.3f}" for n, g in zip(scans, r["registration"]) if g.get("method") != "reference"]
     rig = r["quality"].get("rigid") or {}

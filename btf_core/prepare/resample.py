@@ -220,6 +220,49 @@ def resample_to_pitch(image, dpi, pitch_mm, *, out_shape=None, origin_px=(0.0, 0
     return _apply_separable(a, _weights(cy, h, sigma, dt), _weights(cx, w, sigma, dt)).astype(dt, copy=False)
 
 
+def to_square_pixels(image, dpi_x, dpi_y, *, antialias: float = ANTIALIAS) -> tuple[np.ndarray, float]:
+    """Resample a scan whose pixels are not square (``dpi_x != dpi_y``, e.g. 1200 x 2400 dpi) to
+    square pixels at the lower of the two resolutions: the finer axis is sampled down with the same
+    anti-aliased kernel as :func:`resample_to_pitch`, the other is left as it is.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) array
+    dpi_x, dpi_y : float
+        Pixels per inch along the rows (across the columns) and down the columns.
+
+    Returns
+    -------
+    (image, dpi): the resampled image ((H', W) or (H, W'), every whole pixel of the new pitch that
+    fits) and its resolution, ``min(dpi_x, dpi_y)``.
+
+    Examples
+    --------
+    >>> img, dpi = to_square_pixels(np.ones((40, 10)), 300.0, 600.0)
+    >>> img.shape, dpi
+    ((20, 10), 300.0)
+    """
+    who = "to_square_pixels"
+    a, dt = _float_image(image, who)
+    dx, dy = float(dpi_x), float(dpi_y)
+    if not (math.isfinite(dx) and dx > 0 and math.isfinite(dy) and dy > 0):
+        raise BTFValueError(f"{who}: dpi {dpi_x!r} x {dpi_y!r}; expected positive finite resolutions")
+    aa = _check_antialias(antialias, who)
+    h, w = a.shape[:2]
+    low = min(dx, dy)
+
+    def axis(n, dpi):
+        if dpi == low:
+            return sparse.identity(n, dtype=dt, format="csr")
+        s = dpi / low
+        out = int(math.floor(n / s + 1e-9))
+        if out < 1:
+            raise BTFValueError(f"{who}: {n} pixels at {dpi:g} dpi hold no pixel at {low:g} dpi")
+        return _weights(texel_centres_px(out, dpi, MM_PER_INCH / low), n, prefilter_sigma(s, aa), dt)
+
+    return _apply_separable(a, axis(h, dy), axis(w, dx)).astype(dt, copy=False), low
+
+
 def _blur(a, sy, sx):
     """Gaussian blur, edges replicated, kernel radius 4 sigma."""
     if sy <= 0 and sx <= 0:

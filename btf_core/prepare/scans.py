@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import filenames
 from ..errors import BTFFormatError, BTFValueError
-from ..imageio import dpi_from_attributes
+from ..imageio import dpi_xy_from_attributes
 
 # Pixel formats a flatbed scanner or an image editor writes; anything else (32-bit integers,
 # 1-bit, double) is far more likely a mistake than a scan.
@@ -62,12 +62,25 @@ def find_scans(folder) -> tuple[list[Path], Path | None]:
                          "the angle", folder)
 
 
+#: TIFF/EXIF ``Orientation`` (TIFF 6.0: where the stored 0th row and 0th column are shown) -> what
+#: turns the stored pixels into the image as shown: 5 is the transpose, 7 the anti-transpose.
+ORIENTATIONS = {1: lambda a: a, 2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+                5: lambda a: a.transpose(1, 0, 2), 6: lambda a: np.rot90(a, -1),
+                7: lambda a: np.rot90(a, -1)[::-1], 8: lambda a: np.rot90(a, 1)}
+#: x and y resolutions closer than this (relative) are the same, as scanners round them
+SQUARE_PIXELS_TOLERANCE = 1e-3
+
+
 def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:
     """Read a scan (TIFF, PNG, EXR, ...; 8 or 16 bit or float) through OpenImageIO.
 
     Returns ``(image (H, W, 3) float32, dpi, info)``. ``dpi`` overrides the file's metadata; a
     file without a usable resolution and no ``dpi`` is an error that says so. Integer files are
-    scaled to [0, 1]; grey files are expanded to three channels; alpha is dropped.
+    scaled to [0, 1]; grey files are expanded to three channels; alpha is dropped. The image is
+    the one viewers show: a TIFF ``Orientation`` other than 1 is applied. Pixels that are not
+    square (``YResolution`` other than ``XResolution``, e.g. a 1200 x 2400 dpi scan) are resampled
+    to square ones at the lower resolution (:func:`btf_core.prepare.resample.to_square_pixels`);
+    ``info`` says what was done.
     """
     from ..imageio import read_image
     path = Path(path)
@@ -82,12 +95,30 @@ def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:
         img = np.repeat(img[:, :, :1], 3, axis=2)
     elif nch >= 3:
         img = img[:, :, :3]
-    file_dpi = dpi_from_attributes(attrs)
+    try:
+        orientation = int(attrs.get("Orientation", 1))
+    except (TypeError, ValueError):
+        orientation = 0
+    if orientation not in ORIENTATIONS:
+        raise BTFFormatError(f"Orientation {attrs.get('Orientation')!r}; expected 1 to 8 (TIFF 6.0)", path,
+                             "Orientation")
+    img = ORIENTATIONS[orientation](img)
+    file_dpi_xy = dpi_xy_from_attributes(attrs)
+    if file_dpi_xy is not None and orientation >= 5:  # the stored rows are shown as columns
+        file_dpi_xy = file_dpi_xy[::-1]
+    file_dpi = None if file_dpi_xy is None else file_dpi_xy[0]
+    info = {"orientation": orientation}
     if dpi is None:
-        if file_dpi is None:
+        if file_dpi_xy is None:
             raise BTFFormatError("no resolution in the file's metadata (XResolution/ResolutionUnit); "
                                  "give the scan's dpi with --dpi", path, "dpi")
-        dpi = file_dpi
+        dx, dy = file_dpi_xy
+        if abs(dx - dy) > SQUARE_PIXELS_TOLERANCE * max(dx, dy):
+            from .resample import to_square_pixels
+            img, dpi = to_square_pixels(img, dx, dy)
+            info["square_pixels_from_dpi"] = [dx, dy]
+        else:
+            dpi = dx
     elif dpi <= 0:
         raise BTFValueError(f"dpi {dpi}: expected a positive resolution")
     if not np.all(np.isfinite(img)):
@@ -97,4 +128,4 @@ def load_scan(path, dpi: float | None = None) -> tuple[np.ndarray, float, dict]:
         raise BTFFormatError(f"pixel values from {lo:.4g} to {hi:.4g}: a blank scan (lamp off, empty bed?); expected "
                              "a scan of the material", path, "pixels")
     return np.ascontiguousarray(img, dtype=np.float32), float(dpi), {"format": fmt, "file_dpi": file_dpi,
-                                                                     "channels": nch}
+                                                                     "channels": nch, **info}
