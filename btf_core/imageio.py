@@ -89,7 +89,7 @@ def read_image(path) -> tuple[np.ndarray, dict]:
             # both error queues are read, so that OpenImageIO has no pending message to print at exit
             raise BTFFormatError(f"reading pixels failed ({_one_line(inp.geterror(), oiio.geterror())}); expected "
                                  f"{spec.width} x {spec.height} pixels (a truncated or damaged file?)", path)
-        attrs = {a.name: a.value for a in spec.extra_attribs}
+        attrs = header_attributes(inp)
         attrs["oiio:format"] = str(spec.format)
     finally:
         inp.close()
@@ -97,6 +97,13 @@ def read_image(path) -> tuple[np.ndarray, dict]:
     if a.ndim == 2:
         a = a[:, :, None]
     return a, attrs
+
+
+def header_attributes(inp) -> dict:
+    """An open OpenImageIO ``ImageInput``'s attributes, with its format's name (``oiio:format_name``)."""
+    attrs = {a.name: a.value for a in inp.spec().extra_attribs}
+    attrs["oiio:format_name"] = inp.format_name()
+    return attrs
 
 
 def dpi_from_attributes(attrs: dict) -> float | None:
@@ -108,8 +115,10 @@ def dpi_from_attributes(attrs: dict) -> float | None:
 
 def dpi_xy_from_attributes(attrs: dict) -> tuple[float, float] | None:
     """``(x, y)`` dots per inch from OpenImageIO attributes (``XResolution``, ``YResolution``,
-    ``ResolutionUnit``), or None without a usable ``XResolution``; y is x where the file has none."""
-    unit = str(attrs.get("ResolutionUnit", "")).lower()
+    ``ResolutionUnit``), or None without a usable ``XResolution``; y is x where the file has none.
+    A TIFF without a ResolutionUnit tag is in inches, TIFF 6.0's default (``oiio:format_name``
+    "tiff", as :func:`read_image` and :func:`header_attributes` give it)."""
+    unit = str(attrs.get("ResolutionUnit", "in" if attrs.get("oiio:format_name") == "tiff" else "")).lower()
     if unit in ("in", "inch", "inches", "2"):
         per_inch = 1.0
     elif unit in ("cm", "centimeter", "centimetre", "3"):

@@ -10,6 +10,7 @@ import OpenImageIO as oiio
 import pytest
 
 from btf_core import workflow
+from btf_core.errors import BTFFormatError
 from btf_core.prepare.resample import to_square_pixels
 from btf_core.prepare.scans import load_scan
 from btf_core.synth.generate import SCAN_NAMES
@@ -131,3 +132,20 @@ def test_prepare_takes_scans_with_rectangular_pixels_and_orientation_tags(captur
         x, y = x[4:rows, 4:-4], y[4:rows, 4:-4]
         assert np.corrcoef(x.ravel(), y.ravel())[0, 1] > 0.98
         assert np.abs(x.mean() - y.mean()) < 0.03 * x.mean()  # 1.0 % measured: the colour fit's own
+
+
+def test_a_tiff_without_a_resolution_unit_is_in_inches_and_other_files_need_theirs(tmp_path):
+    # TIFF 6.0: ResolutionUnit defaults to 2 (inch); OpenImageIO writes no unit tag unless given one
+    pixels = np.round(_pattern(8, 10, 300.0, 300.0) * 65535).astype(np.uint16)
+    for name in ("bare.tif", "bare.png"):
+        spec = oiio.ImageSpec(10, 8, 3, oiio.UINT16)
+        spec.attribute("XResolution", 300.0)
+        out = oiio.ImageOutput.create(str(tmp_path / name))
+        assert out.open(str(tmp_path / name), spec) and out.write_image(pixels) and out.close()
+    attrs = {a.name: a.value for a in oiio.ImageInput.open(str(tmp_path / "bare.tif")).spec().extra_attribs}
+    assert "ResolutionUnit" not in attrs and attrs["XResolution"] == 300.0
+    assert load_scan(tmp_path / "bare.tif")[1] == 300.0
+    from btf_core.capture.acquire import read_scan_header
+    assert read_scan_header(tmp_path / "bare.tif")["dpi"] == 300.0
+    with pytest.raises(BTFFormatError, match=r"bare.png.*no resolution in the file's metadata.*--dpi"):
+        load_scan(tmp_path / "bare.png")

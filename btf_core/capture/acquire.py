@@ -733,13 +733,13 @@ def read_scan_header(path) -> dict:
     """Width, height, channels, pixel format and dpi of a scan file, from its header only."""
     import OpenImageIO as oiio
 
-    from ..imageio import dpi_from_attributes
+    from ..imageio import dpi_from_attributes, header_attributes
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise OSError(f"{path}: OpenImageIO cannot read it ({oiio.geterror()})")
     try:
         spec = inp.spec()
-        attrs = {a.name: a.value for a in spec.extra_attribs}
+        attrs = header_attributes(inp)
         return {"width": spec.width, "height": spec.height, "channels": spec.nchannels, "format": str(spec.format),
                 "dpi": dpi_from_attributes(attrs)}
     finally:
