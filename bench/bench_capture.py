@@ -21,7 +21,7 @@ Run:
 
     .venv/bin/python bench/bench_capture.py
     .venv/bin/python bench/bench_capture.py --sigint 60 --seed 0 [--window 0.8,1.9] [--dpi 1200 --mm 60]
-    .venv/bin/python bench/bench_capture.py --hangs 10 [--scans 20000]
+    .venv/bin/python bench/bench_capture.py --hangs 10 [--scans 20000] [--frame 100,20,10]
 """
 
 from __future__ import annotations
@@ -188,25 +188,30 @@ def sigint(tries: int, seed: int, window: tuple[float, float], dpi: float, mm: f
     print(f"  longest wait from SIGINT to exit: {counts['_latency']:.2f} s")
 
 
-def _scan_loop(guard: bool, scans: int):
-    """One process of the hang bench: ``scans`` scans of a 78 x 39 colour frame (100 dpi, 20 x 10 mm)."""
+def _scan_loop(guard: bool, scans: int, frame: tuple[float, float, float]):
+    """One process of the hang bench: ``scans`` colour scans of ``frame`` (dpi, width mm, height mm)."""
     if not guard:
         acquire._wait_for_exit = lambda *a, **k: None
+    dpi, w_mm, h_mm = frame
     with acquire.Scanner("test:0") as sc:
-        sc.configure(acquire.ScanSettings(dpi=100, area_mm=(0, 0, 20, 10)))
+        sc.configure(acquire.ScanSettings(dpi=dpi, area_mm=(0, 0, w_mm, h_mm)))
         t0 = time.perf_counter()
         for _ in range(scans):
             sc.acquire()
     print(f"{(time.perf_counter() - t0) / scans * 1e3:.3f}")
 
 
-def hangs(procs: int, scans: int):
-    print(f"{procs} processes x {scans} scans of 78 x 39 px, 16-bit colour; a process hung if not done in 120 s")
+def hangs(procs: int, scans: int, frame: tuple[float, float, float]):
+    dpi, w_mm, h_mm = frame
+    w, h = int(w_mm / 25.4 * dpi), int(h_mm / 25.4 * dpi)
+    print(f"{procs} processes x {scans} scans of {w} x {h} px ({w * 6} bytes a line), 16-bit colour; a process "
+          "hung if not done in 120 s")
     print(f"{'reader wait':>12} {'hung':>5} {'processes':>10} {'scans':>9} {'ms/scan':>8} {'time':>6}")
     for guard in (False, True):
         hung, ms, t_start = 0, [], time.perf_counter()
         for _ in range(procs):
-            cmd = [sys.executable, __file__, "--_loop", "on" if guard else "off", "--scans", str(scans)]
+            cmd = [sys.executable, __file__, "--_loop", "on" if guard else "off", "--scans", str(scans),
+                   "--frame", ",".join(f"{v:g}" for v in frame)]
             try:
                 r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
                                    env=dict(os.environ, BTF_BENCH_SANE_CONFIG=str(cfg)))
@@ -216,6 +221,11 @@ def hangs(procs: int, scans: int):
         print(f"{'yes' if guard else 'no':>12} {hung:>5} {procs:>10} {procs * scans:>9} "
               f"{(sum(ms) / len(ms) if ms else float('nan')):>8.3f} {time.perf_counter() - t_start:>5.0f}s",
               flush=True)
+
+
+def _frame(text: str) -> tuple[float, float, float]:
+    dpi, w, h = (float(v) for v in text.split(","))
+    return dpi, w, h
 
 
 def _window(text: str) -> tuple[float, float]:
@@ -237,13 +247,15 @@ def main(argv=None):
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per try")
     ap.add_argument("--hangs", type=int, default=0, metavar="N", help="run the hang bench with N processes")
     ap.add_argument("--scans", type=int, default=20000, help="scans per process of the hang bench")
+    ap.add_argument("--frame", type=_frame, default=(100.0, 20.0, 10.0), metavar="DPI,W,H",
+                    help="the hang bench's frame: dpi, width and height in mm (default 100,20,10: 78 x 39 px)")
     ap.add_argument("--_loop", choices=("on", "off"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     try:
         if args._loop:
-            _scan_loop(args._loop == "on", args.scans)
+            _scan_loop(args._loop == "on", args.scans, args.frame)
         elif args.hangs:
-            hangs(args.hangs, args.scans)
+            hangs(args.hangs, args.scans, args.frame)
         elif args.sigint:
             sigint(args.sigint, args.seed, args.window, args.dpi, args.mm, args.read_delay, args.verbose)
         else:

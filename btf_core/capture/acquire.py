@@ -535,8 +535,12 @@ _CANCEL_GRACE_S = 0.5
 #: writing them, is freeing its buffer: cancelled holding the allocator's lock, it deadlocks on that
 #: lock as it exits, and python-sane joins it holding the GIL, in sane_test_read -> sanei_thread_waitpid
 #: (bench_capture.py --hangs: 5 of 20 processes of 20,000 small scans hung without this wait, none with
-#: it). Once the rest fits in the pipe (64 KiB on Linux) the reader can write it all without blocking
-#: and end before it is read.
+#: it). Once the rest fits in the pipe the reader can write it all without blocking and end before it
+#: is read. Half of Linux's default 64 KiB: at 64 KiB the reader of a 472-line frame was still there
+#: after the wait's whole second (a pipe holds its data in pages, and one partly read still takes one). A
+#: frame whose last line alone is longer (16-bit colour wider than 5,461 pixels: 116 mm at 1200 dpi)
+#: gets no such moment and is not guarded; in a pipe the kernel made smaller the wait ends at its
+#: timeout.
 _READER_DRAIN_BYTES = 32 << 10
 #: The longest wait for the reader; a backend whose reader stays (it waits to be stopped) costs this.
 _READER_EXIT_WAIT_S = 1.0
@@ -547,7 +551,7 @@ def frame_problem(params) -> str | None:
     ``params`` (``get_parameters()`` after ``sane_start``), or None when it reads it right.
 
     ``snap`` takes lines of ``pixels_per_line`` samples and ignores ``bytes_per_line``: a backend
-    that pads its lines gives a sheared image (and one line short). Separate red, green and blue
+    that pads its lines gives a sheared image, taller than the frame. Separate red, green and blue
     frames (three-pass scanners) it reads as if each line held all three: two thirds of each
     channel's lines are dropped and the rest of the buffer is left uninitialised.
 
