@@ -13,10 +13,11 @@ runs whose stderr is not exactly one line, runs that left a temporary file (a na
 dot) behind, and resumes that did not complete or left one behind. What ``btf capture`` promises:
 exit 130, one line, no temporary, and a resume that completes.
 
-Hangs (``--hangs N``). N processes each scan the same small frame ``--scans`` times in a row through
-``Scanner.acquire``, once as it is and once without its wait for the backend's reader thread
-(``_wait_for_exit``, the guard against SANE's test backend cancelling its reader inside ``free``);
-a process that has not finished in 120 s hung and is killed. Counts hung processes and scans for both.
+Hangs (``--hangs N``). N processes each scan one frame (``--frame``, small by default) ``--scans``
+times in a row through ``Scanner.acquire``, once as it is and once without its wait for the
+backend's reader thread (``_wait_for_exit``, the guard against SANE's test backend cancelling its
+reader inside ``free``); a process that has not finished in 120 s hung and is killed. Counts hung
+processes and scans for both.
 Run:
 
     .venv/bin/python bench/bench_capture.py
