@@ -251,8 +251,8 @@ def main(argv=None):
     ap.add_argument("--frame", type=_frame, default=(100.0, 20.0, 10.0), metavar="DPI,W,H",
                     help="the hang bench's frame: dpi, width and height in mm (default 100,20,10: 78 x 39 px)")
     ap.add_argument("--_loop", choices=("on", "off"), help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
     try:
+        args = ap.parse_args(argv)  # inside: --help and a bad option exit here, and cfg is still removed
         if args._loop:
             _scan_loop(args._loop == "on", args.scans, args.frame)
         elif args.hangs:
