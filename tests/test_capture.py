@@ -194,11 +194,15 @@ def test_scanner_option_discovery_and_settings():
             sc.set_option("test-picture", "Plaid")
 
 
+#: the reader wait needs the process's list of threads (Linux's /proc)
+needs_thread_list = pytest.mark.skipif(acquire._thread_ids() is None,
+                                       reason="no /proc/self/task on this system: acquire waits a fixed 50 ms instead")
+
+
+@needs_thread_list
 def test_waiting_for_the_backends_reader_thread():
     # What Scanner.acquire does before the frame's last bytes: wait until the threads sane_start
     # started have ended (a real thread here), and never longer than the timeout for one that stays.
-    if acquire._thread_ids() is None:
-        pytest.skip("no /proc/self/task on this system: acquire waits a fixed 50 ms instead")
     go, stay = threading.Event(), threading.Event()
     ending = threading.Thread(target=go.wait)
     staying = threading.Thread(target=stay.wait)
@@ -219,12 +223,11 @@ def test_waiting_for_the_backends_reader_thread():
         staying.join()
 
 
+@needs_thread_list
 def test_a_scan_waits_for_the_test_backends_reader_before_its_last_bytes(monkeypatch):
     # The guard against SANE's test backend cancelling its reader inside free() (acquire's
     # _READER_DRAIN_BYTES): the wait runs once per frame, on the reader sane_start started, and only
     # once what is left of the frame fits in the pipe.
-    if acquire._thread_ids() is None:
-        pytest.skip("no /proc/self/task on this system: acquire waits a fixed 50 ms instead")
     calls = []
     real = acquire._wait_for_exit
 
