@@ -9,12 +9,13 @@ self-check is honest when the residual is at least half the true worst error, an
 never accepted with a true error above one output texel.
 
     python bench/bench_registration.py [--families leather,wallpaper,wood,cloth,fibre] [--dpis 300[,600,...]]
-                                       [--size 256] [--relief 40] [--seeds 0[,1,...]] [--skew DEG] [--work DIR]
-                                       [--json FILE]
+                                       [--size 256] [--relief 40] [--seeds 0[,1,...]] [--gloss 1[,0,...]]
+                                       [--skew DEG] [--work DIR] [--json FILE]
 
 More than one resolution (``--dpis 300,508,600,1200``: 508 is 2 pixels per texel, the others no
 whole multiple) repeats every case at each, and more than one seed (another piece of each material,
-other misregistrations and noise) at each seed.
+other misregistrations and noise) at each seed, and more than one gloss (``--gloss 1,0``: each
+family's own specular weight and none, ``btf synth --gloss``) at each gloss.
 
 Prints one row per case and scan, then a summary; exits 1 when a case breaks either rule.
 """
@@ -57,12 +58,14 @@ def true_error(truth: dict, rec: dict, k: int, n: int = 40) -> tuple[float, floa
 
 
 def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, dpi: float, seed: int,
-             a) -> dict:
+             a, gloss: float = 1.0) -> dict:
     tag = f"{family}-{'relief' if relief else 'flat'}-{'fill' if fill else 'lid'}-{'carrier' if carrier else 'none'}"
     if dpi != 300.0:
         tag += f"-{dpi:g}dpi"
     if seed:
         tag += f"-seed{seed}"
+    if gloss != 1.0:
+        tag += f"-gloss{gloss:g}"
     if a.skew:
         tag += f"-skew{a.skew:g}"
     d = work / tag
@@ -70,7 +73,7 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
         cmd = [PY, "-m", "btf_core", "synth", family, "-o", d, "--size", f"{a.size}x{a.size}", "--sample-size",
                f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", "8", "--dpi", dpi,
                "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", seed,
-               "--axis-skew", a.skew]
+               "--axis-skew", a.skew, "--gloss", gloss]
         cmd += ["--fill"] if fill else []
         cmd += ["--fiducial"] if carrier else []
         r = subprocess.run(list(map(str, cmd)), capture_output=True, text=True)
@@ -92,6 +95,7 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
             rec = json.loads((d / "prep_unchecked" / "scanset.json").read_text())
             texel = rec["quality"]["source_px_per_texel"]
             row["refused_true_max_texel"] = [true_error(truth, rec, k)[1] / texel for k in (1, 2, 3)]
+            row["trial_texel"] = trial_errors(rec)
         return row
     rec = json.loads((d / "prep" / "scanset.json").read_text())
     texel = rec["quality"]["source_px_per_texel"]
@@ -102,7 +106,17 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
         row["scans"].append({"k": k, "method": r["method"], "true_rms_texel": rms / texel, "true_max_texel": mx / texel,
                              "residual_texel": r["residual_px"] / texel, "correlation": r["correlation"]})
     row["kept_fraction"] = rec["crop_px"]["coverage"]["kept_fraction"]
+    row["trial_texel"] = trial_errors(rec)
     return row
+
+
+def trial_errors(rec: dict):
+    """The error (texels) of the registration tried on the sample's own images, per scan 1..3, where
+    prepare ran it (no lid: btf_core.prepare.sample_trial); None where it did not."""
+    t = rec["quality"].get("sample_trial") or {}
+    if not t.get("run") or "scans" not in t:
+        return None
+    return [t["scans"][str(k)]["error_texels"] for k in (1, 2, 3)]
 
 
 def main(argv=None) -> int:
@@ -112,6 +126,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=256, help="side of the whole sample, texels of 0.1 mm")
     ap.add_argument("--relief", type=float, default=40.0, help="slope of the relief cases, degrees")
     ap.add_argument("--seeds", default="0", help="synthesis seeds, comma-separated")
+    ap.add_argument("--gloss", default="1", help="specular weights (btf synth --gloss), comma-separated")
     ap.add_argument("--skew", type=float, default=0.0,
                     help="the scanner's carriage this many degrees off square (btf synth --axis-skew)")
     ap.add_argument("--work", default="build/bench_registration")
@@ -122,12 +137,12 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     rows, bad = [], []
     print(f"{'case':<32} {'scan':>4} {'method':<14} {'true max':>9} {'true rms':>9} {'residual':>9}  (output texels)")
-    cases = [(f, r, fill, c, float(d), int(sd)) for sd in a.seeds.split(",") for d in a.dpis.split(",")
-             for f in a.families.split(",")
+    cases = [(f, r, fill, c, float(d), int(sd), float(g)) for sd in a.seeds.split(",") for d in a.dpis.split(",")
+             for g in a.gloss.split(",") for f in a.families.split(",")
              for r in (0.0, a.relief) for fill in (False, True) for c in (False, True)
              if not (fill and c)]  # a scan inside the sample cannot show the carrier around it
-    for family, relief, fill, carrier, dpi, seed in cases:
-        row = run_case(work, family, relief, fill, carrier, dpi, seed, a)
+    for family, relief, fill, carrier, dpi, seed, gloss in cases:
+        row = run_case(work, family, relief, fill, carrier, dpi, seed, a, gloss)
         rows.append(row)
         if not row["accepted"]:
             was = row.get("refused_true_max_texel")
@@ -160,13 +175,15 @@ def main(argv=None) -> int:
 def markdown_table(rows) -> str:
     """The docs' table: per scan, true worst error / reported residual (texels); a refused case with
     the true error of the same registration accepted anyway."""
-    out = ["| case | 90° scan | 180° scan | 270° scan |", "|---|---|---|---|"]
+    out = ["| case | 90° scan | 180° scan | 270° scan | the sample's own images |", "|---|---|---|---|---|"]
     for row in rows:
         if row["accepted"]:
             cells = [f"{s['true_max_texel']:.2f} / {s['residual_texel']:.2f}" for s in row["scans"]]
         else:
             was = row.get("refused_true_max_texel") or []
             cells = [f"refused ({v:.2f})" for v in was] or ["refused", "", ""]
+        trial = row.get("trial_texel")
+        cells.append("" if trial is None else " / ".join("-" if v is None else f"{v:.2f}" for v in trial))
         out.append(f"| {row['case']} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 

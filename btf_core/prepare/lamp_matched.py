@@ -31,7 +31,9 @@ non-rigid flow (:func:`~btf_core.prepare.register.refine_flows` models the lamp 
   measure it against: on a glossy leather the side scans were 0.9-2.2 texels off with corner boxes
   of 0.5 texel, and the two estimates 0.6-0.9 texel apart, which refuses the capture. The
   displacement itself cannot be told from a shift of the sample by the scans alone: only a lid, a
-  carrier or the BTF sample can anchor it.
+  carrier or the BTF sample can anchor it. Where the two estimates agree all the same (a matte
+  leather's shadows move like its texture), the sample's own images tell (``trial``,
+  :mod:`.sample_trial`).
 
 Used also (:func:`accept`) on a printed carrier and with a non-rigid flow, for the correlation only:
 a relief on a carrier scored 0.05 and 0.43 against scan 0 and 0.93-0.99 against its prediction.
@@ -155,7 +157,8 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
 
 
 def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN_CORRELATION,
-           max_residual_px=None, lamp_matched_residual: bool = True, carrier=None, precision_floor: bool = True):
+           max_residual_px=None, lamp_matched_residual: bool = True, carrier=None, precision_floor: bool = True,
+           trial_floors_px=None):
     """Figures and checks of scans 1..3 once all four are in the reference frame: returns the
     registrations with ``correlation`` (and, with ``lamp_matched_residual``, ``residual_px``)
     replaced by the figures that count, or raises BTFValueError naming them.
@@ -169,6 +172,9 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     With ``precision_floor`` (an affine, not a non-rigid flow) the residual is never below the
     precision the data allow the affine (:mod:`precision`): against the prediction, or on a carrier
     against scan 0 on its print, the part of the scan the lamp does not change.
+
+    ``trial_floors_px``: scan index -> the error (reference pixels) of the same registration on the
+    sample's own images where it read less (:mod:`.sample_trial`); the residual is never below it.
     """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
     on_carrier = carrier is not None and not lamp_matched_residual
@@ -197,12 +203,16 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                 prec = f["precision_px"]
             if np.isfinite(prec) and np.isfinite(residual):
                 residual = max(residual, prec)
+        trial = (trial_floors_px or {}).get(k)
+        if trial is not None and np.isfinite(residual):
+            residual = max(residual, trial)
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
                    f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), "
                    + (f"lamp-matched residual {residual:.3f} px (max {limit:g}; corner boxes {f['residual_px']:.3f} px "
                       f"of {f['residual_boxes']}" + (f", two estimates {gap:.3f} px apart" if gap is not None else "")
-                      + (f", precision {prec:.3f} px" if np.isfinite(prec) else "") + ")"
+                      + (f", precision {prec:.3f} px" if np.isfinite(prec) else "")
+                      + (f", the sample's own images {trial:.3f} px off" if trial is not None else "") + ")"
                       if lamp_matched_residual else f"residual {residual:.3f} px"
                       + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else ""))
                    + f", method {r.method}")
@@ -222,7 +232,8 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                                 f"filling the scan leaves nothing the lamp does not move), register on the sample "
                                 f"alone (--region X,Y,W,H), or accept a known imperfect capture with --max-residual PX")
         details = {**r.details, "pairwise_residual_px": r.residual_px, "pairwise_correlation": r.correlation,
-                   "lamp_matched": f, "precision_px": prec, "figures": figures}
+                   "lamp_matched": f, "precision_px": prec, "figures": figures,
+                   **({"sample_trial_floor_px": trial} if trial is not None else {})}
         out.append(dataclasses.replace(r, residual_px=float(residual), correlation=float(corr), details=details))
     return out
 
@@ -287,7 +298,7 @@ def _unchecked(reference, image, errors: dict, key, **kw):
 
 def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: float = 90.0, allow_mirror=False,
                     cancel=None, min_correlation=reg_mod.MIN_CORRELATION, max_residual_px=None, threads=None,
-                    px_per_texel: float | None = None, **kw):
+                    px_per_texel: float | None = None, trial=None, **kw):
     """Register scans 1..3 onto scan 0 (the lamp-matched series; module notes).
 
     ``outline``: (H, W) bool band around the sample's outline against the lid in scan 0: the side
@@ -296,6 +307,9 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     ``lamp_azimuth_deg``: scan 0's lamp azimuth (x right, y up).
     ``px_per_texel``: reference pixels per output texel; given, the three affines are replaced by their
     rigid form where it fits (:func:`~btf_core.prepare.rigid.apply_rigid`) before they are judged.
+    ``trial``: where no outline anchors the fit, ``trial(registrations)`` gives scan index -> the
+    least residual (reference pixels) each may report (:mod:`.sample_trial`: the same registration
+    tried on the sample BTF's own images); None: no such floor.
 
     Returns ``(registrations, warped, valid)``: four entries each (None, scan 0, all-true first).
     Raises BTFValueError naming the scan and the figures when a registration cannot be trusted.
@@ -365,8 +379,11 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     gaps[opposite] = float(np.nanmax(list(gaps.values()))) if any(np.isfinite(list(gaps.values()))) else float("nan")
     for i, g in gaps.items():
         regs[i] = dataclasses.replace(regs[i], details={**regs[i].details, "estimates_disagreement_px": g})
+    # With an outline the lamp's displacement is measured and removed; without one, the sample's own
+    # images tell whether this material's shading fools the registration (sample_trial).
+    floors = trial(regs) if trial is not None and outline is None else None
     regs = accept(regs, warped, valid, names, mask=mask, min_correlation=min_correlation,
-                  max_residual_px=max_residual_px)
+                  max_residual_px=max_residual_px, trial_floors_px=floors)
     return regs, warped, valid
 
 

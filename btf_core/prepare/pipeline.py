@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import BTFCancelled, BTFError, BTFFormatError, BTFValueError
 from ..util import map_threads, one_blas_thread
-from . import checks, colour_fit, register, resample, rigid
+from . import checks, colour_fit, register, resample, rigid, sample_trial
 from . import lamp_matched as lamp_matched_mod
 # the scan-area geometry, here for the callers that import it from the pipeline
 from .masks import (LID_BORDER_FRACTION, lamp_azimuth_in_reference, largest_rectangle,  # noqa: F401
@@ -209,14 +209,32 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         finished.append(index)
         step(len(finished), total, None)
 
+    trial_rec = {"run": False, "why_not": "a printed carrier or a non-rigid flow" if not lamp_matched else
+                 "the lid around the sample anchors the fit" if lid_seen else "no sample BTF given"}
+
+    def trial(found):
+        # Without a lid nothing in the scans ties their texture to the sample's place: the sample's
+        # own images show whether this material's shading fools the registration (sample_trial).
+        if log is not None:
+            log("registering the sample's own images under the scans' lamps (no lid to anchor the scans)")
+        rec = sample_trial.trial_on_sample(sample, found, lamp_azimuth_deg=lamp_azimuth_deg,
+                                           lamp_angle_deg=lamp_angle_deg, cancel=cancel)
+        trial_rec.clear()
+        trial_rec.update(run=True, **rec)
+        return sample_trial.floors_px(rec, px_per_texel)
+
     # Three threads even on two cores: the tasks are alike, and the third would otherwise run alone
     # (11.4 s against 13 s on two); fewer where free memory is short.
     if lamp_matched:
+        usable = sample is not None and getattr(sample, "n_channels", 3) == 3
+        if sample is not None and not usable:
+            trial_rec["why_not"] = "the sample BTF does not have three colour channels"
         regs, warped, valid = lamp_matched_mod.register_series(
             lin, names, mask=reg_mask, outline=outline_band(ref, dpis[0]) if lid_seen else None,
             lamp_azimuth_deg=lamp_azimuth_deg,
             allow_mirror=allow_mirror, cancel=cancel, max_residual_px=max_residual_px,
-            threads=register.scan_threads(3, ref.shape), px_per_texel=px_per_texel)
+            threads=register.scan_threads(3, ref.shape), px_per_texel=px_per_texel,
+            trial=trial if usable else None)
         step(3, total, None)
     else:
         regs = [None] + map_threads(register_one, range(1, 4), threads=register.scan_threads(3, ref.shape),
@@ -328,6 +346,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                     "max_residual_px": max_residual_px,  # given by the user (None: the method's default)
                     "registration_region": None if registration_region is None else list(registration_region),
                     "lamp_matched": lamp_matched,
+                    "sample_trial": trial_rec,
                     # The output is read at the BTF's pitch: a residual matters as a share of a texel.
                     "source_px_per_texel": texel_px,
                     "worst_residual_texels": max(r.residual_px for r in regs[1:]) / texel_px,

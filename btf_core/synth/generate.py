@@ -82,6 +82,8 @@ class SynthOptions:
                                     help="low-frequency wrinkles whose steepest slope is DEG degrees (about 40 "
                                          "for a hide lying unevenly), on top of the material's mesostructure; "
                                          "0: flat")
+    gloss: float = param(1.0, key="gloss", label="Gloss", minimum=0.0, maximum=4.0, metavar="FACTOR",
+                         help="the material's specular weight times FACTOR (0: matte, 1: the family's own)")
     axis_scale: float = param(0.003, key="axis_scale", label="Axis scale", minimum=-0.1, maximum=0.1,
                               metavar="FRACTION",
                               help="the scanner's carriage axis samples 1 + FRACTION times as many pixels per "
@@ -108,6 +110,8 @@ class SynthOptions:
         # Before any file is written, in the option's words; the material checks it too, by its name.
         if not 0.0 <= self.relief_slope_deg <= mat.RELIEF_MAX_DEG:
             raise BTFValueError(f"relief {self.relief_slope_deg:g} degrees; expected 0 (flat) to {mat.RELIEF_MAX_DEG:g}")
+        if not (np.isfinite(self.gloss) and 0.0 <= self.gloss <= 4.0):
+            raise BTFValueError(f"gloss {self.gloss}; expected a factor from 0 (matte) to 4 (1: the family's own)")
         if not -0.1 <= self.axis_scale <= 0.1:
             raise BTFValueError(f"axis scale {self.axis_scale}; expected a fraction in [-0.1, 0.1] (0.003: 0.3 %)")
         if not -5.0 <= self.axis_skew_deg <= 5.0:
@@ -167,14 +171,21 @@ def synthesize(family: str, out_dir, options: SynthOptions | None = None, *, pre
         return _synthesize(family, tmp, o, preview=preview, progress=progress, log=log)
 
 
+def _material_overrides(family: str, o: SynthOptions) -> dict:
+    """The material's parameters that the options set; those given in ``material_overrides`` win."""
+    overrides = dict(o.material_overrides)
+    if o.relief_slope_deg:
+        overrides.setdefault("relief_slope_deg", o.relief_slope_deg)
+    if o.gloss != 1.0:
+        overrides.setdefault("ks", mat.family_defaults(family)["ks"] * o.gloss)
+    return overrides
+
+
 def _synthesize(family: str, out: Path, o: SynthOptions, *, preview: bool, progress, log) -> dict:
     t_start = time.perf_counter()
     w, h = o.size
     size_mm = (w * o.pitch_mm, h * o.pitch_mm)
-    overrides = dict(o.material_overrides)
-    if o.relief_slope_deg:
-        overrides.setdefault("relief_slope_deg", o.relief_slope_deg)
-    material = mat.make_material(family, seed=o.seed, size_mm=size_mm, **overrides)
+    material = mat.make_material(family, seed=o.seed, size_mm=size_mm, **_material_overrides(family, o))
     s = sampling_by_name(o.sampling)
     x0, y0 = o.sample_origin()
     sw, sh = o.sample_size

@@ -1,0 +1,126 @@
+"""The registration tried on the sample's own images: a material whose shading fools it is not
+accepted with a residual that hides the error (issue 20)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from btf_core.errors import BTFValueError
+from btf_core.prepare import sample_trial
+from btf_core.synth.generate import SynthOptions
+
+PY = sys.executable
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from bench_registration import true_error  # noqa: E402
+
+SMALL = ["--size", "160x160", "--sample-size", "48x48", "--sampling", "small2", "--k", "8", "--dpi", "300",
+         "--supersample", "1", "--lamp-samples", "4"]
+
+
+@pytest.mark.parametrize("turns", [0, 1, 2, 3])
+def test_turned_points_land_where_numpy_turns_the_pixels(turns):
+    a = np.arange(5 * 3).reshape(3, 5)  # 5 wide, 3 high: the sides swap on odd turns
+    b = np.rot90(a, turns)
+    ys, xs = np.mgrid[0:3, 0:5]
+    tx, ty = sample_trial._turn_points(xs.ravel(), ys.ravel(), 5, 3, turns)
+    assert np.array_equal(b[ty, tx], a.ravel())
+
+
+def test_only_a_fooled_trial_sets_a_floor():
+    trial = {"scans": {"1": {"error_texels": 0.7, "residual_texels": 0.3, "fooled": True},
+                       "2": {"error_texels": 0.2, "residual_texels": 0.3, "fooled": False},
+                       "3": {"error_texels": None, "residual_texels": 0.3, "fooled": False}}}
+    assert sample_trial.floors_px(trial, 2.0) == {1: pytest.approx(1.4)}
+    assert sample_trial.floors_px({"skipped": "a mirrored scan"}, 2.0) == {}
+
+
+def capture(tmp_path, *extra):
+    d = tmp_path / "capture"
+    r = subprocess.run([PY, "-m", "btf_core", "synth", "leather", "-o", str(d), *SMALL, *extra],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return d
+
+
+def prepare(d, out, *extra):
+    return subprocess.run([PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf"), "-o",
+                           str(d / out), *extra], capture_output=True, text=True)
+
+
+def test_a_matte_leather_filling_the_scan_is_refused_with_the_samples_figure(tmp_path):
+    """Its grooves' shadows move with the lamp as its texture would: the four scans fit together a
+    texel off as well as in place (every residual of the scans alone read 0.07 texel where the
+    truth was 0.7-1.0 off). The sample's own images, registered the same way, are that far off too."""
+    d = capture(tmp_path, "--fill", "--gloss", "0")
+    r = prepare(d, "p")
+    assert r.returncode == 2, r.stdout
+    assert "the sample's own images" in r.stderr and "lid or a printed carrier" in r.stderr, r.stderr
+    assert not (d / "p").exists()
+    # Accepted anyway, every residual bounds its scan's true error, the floor being the trial's.
+    r = prepare(d, "q", "--max-residual", "1e6")
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((d / "q" / "scanset.json").read_text())
+    truth = json.loads((d / "truth.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    trial = rec["quality"]["sample_trial"]
+    assert trial["run"] is True and trial["px_per_texel"] == sample_trial.TRIAL_PX_PER_TEXEL
+    worst = []
+    for k in (1, 2, 3):
+        reg, t = rec["registration"][k], trial["scans"][str(k)]
+        err = true_error(truth, rec, k)[1]
+        worst.append(err / texel)
+        assert t["fooled"] and t["error_texels"] > t["residual_texels"]
+        assert reg["residual_px"] >= 0.5 * err
+        assert reg["details"]["sample_trial_floor_px"] == pytest.approx(t["error_texels"] * texel)
+    assert max(worst) > 0.5  # what the trial is there for: the scans alone would not show it
+
+
+def test_with_a_lid_the_outline_anchors_the_scans_and_no_trial_runs(tmp_path):
+    d = capture(tmp_path, "--gloss", "0")
+    r = prepare(d, "p")
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((d / "p" / "scanset.json").read_text())
+    truth = json.loads((d / "truth.json").read_text())
+    assert rec["quality"]["sample_trial"] == {"run": False, "why_not": "the lid around the sample anchors the fit"}
+    texel = rec["quality"]["source_px_per_texel"]
+    for k in (1, 2, 3):
+        assert "sample_trial_floor_px" not in rec["registration"][k]["details"]
+        assert true_error(truth, rec, k)[1] / texel <= 0.25
+
+
+def test_a_woven_cloth_filling_the_scan_is_not_made_to_look_worse_than_it_is(tmp_path):
+    """The trial finds no bias the cloth's own residual does not already cover: its figures stay."""
+    d = tmp_path / "cloth"
+    r = subprocess.run([PY, "-m", "btf_core", "synth", "cloth", "-o", str(d), *SMALL, "--fill"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    r = prepare(d, "p")
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((d / "p" / "scanset.json").read_text())
+    truth = json.loads((d / "truth.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    assert rec["quality"]["sample_trial"]["run"] is True
+    for k in (1, 2, 3):
+        assert true_error(truth, rec, k)[1] / texel <= 0.25
+        assert rec["registration"][k]["residual_px"] / texel < 0.5
+
+
+def test_gloss_scales_the_families_specular_weight(tmp_path):
+    from btf_core.synth import materials as mat
+    from btf_core.synth.generate import _material_overrides
+    assert _material_overrides("wood", SynthOptions(gloss=0.0))["ks"] == 0.0
+    assert _material_overrides("wood", SynthOptions(gloss=0.5))["ks"] == 0.5 * mat.family_defaults("wood")["ks"]
+    assert "ks" not in _material_overrides("wood", SynthOptions())
+    # a ks given with the material's own parameters is kept
+    assert _material_overrides("wood", SynthOptions(gloss=0.0, material_overrides={"ks": 0.3}))["ks"] == 0.3
+
+
+@pytest.mark.parametrize("gloss", [-0.1, float("nan"), 5.0])
+def test_a_bad_gloss_is_refused_with_its_range(gloss):
+    with pytest.raises(BTFValueError, match="gloss"):
+        SynthOptions(gloss=gloss).validate()
