@@ -138,6 +138,43 @@ def test_a_scan_repeated_without_turning_is_refused(captures, family):
         checks.check_distinct([scans[0], scans[1], again, scans[3]], SCAN_NAMES)
 
 
+class _Turned:
+    def __init__(self, k, mirrored=False):
+        self.rotation_k, self.mirrored = k, mirrored
+
+
+def test_registrations_in_one_orientation_are_refused_naming_both():
+    names = ["a.tif", "b.tif", "c.tif", "d.tif"]
+    checks.check_turns([None, _Turned(3), _Turned(2), _Turned(1)], names)  # the order of taking
+    checks.check_turns([None, _Turned(1), _Turned(2), _Turned(3)], names)  # turned the other way
+    with pytest.raises(BTFError, match=r"c\.tif was registered in the orientation of a\.tif \(turned 0 degrees"):
+        checks.check_turns([None, _Turned(3), _Turned(0), _Turned(1)], names)
+    with pytest.raises(BTFError, match=r"d\.tif was registered in the orientation of b\.tif \(turned 90 degrees "
+                                       r"clockwise from a\.tif\)"):
+        checks.check_turns([None, _Turned(3), _Turned(2), _Turned(3)], names)
+    checks.check_turns([None, _Turned(3, True), _Turned(2, True), _Turned(3)], names)  # a mirror is another side
+
+
+def test_a_rescan_on_a_carrier_is_refused_once_registered(tmp_path, monkeypatch):
+    """On a printed carrier the registration accepts any turn, so the image test alone stood between a
+    rescan and a set of three lamp directions. With the image test out of the way, the turns that
+    registration found refuse it."""
+    from btf_core.synth import scanner
+    from btf_core.synth.truth import load_truth
+    opts = dict(OPTS, fiducial=True)
+    synthesize("leather", tmp_path / "c", SynthOptions(**opts), log=lambda *a: None)
+    scans, dpi, btf, _ = loaded(tmp_path / "c")
+    model = scanner.ScannerModel(dpi=OPTS["dpi"], lamp_angle_deg=30.0, supersampling=1, lamp_samples=1)
+    again = scanner.scan(load_truth(tmp_path / "c").material, 0, model, seed=100, fiducial=scanner.Fiducial()).image
+    cc, _, _ = load_scan(tmp_path / "c" / "colorchecker.tif", 1.0)
+    monkeypatch.setattr(checks, "SAME_ORIENTATION_REFUSE", np.inf)
+    with pytest.raises(BTFError, match="scan 2 was registered in the orientation of scan 0"):
+        prepare_scans([scans[0], scans[1], again, scans[3]], [dpi] * 4, btf.pitch_mm, colorchecker=cc, sample=btf)
+    # the set as taken registers, on the same carrier
+    ss = prepare_scans(scans, [dpi] * 4, btf.pitch_mm, colorchecker=cc, sample=btf)
+    assert [r["method"] for r in ss.record["registration"][1:]] == ["fiducial"] * 3
+
+
 # ---- the scans against the BTF --------------------------------------------------------------------
 
 @pytest.mark.parametrize("family", FAMILIES)

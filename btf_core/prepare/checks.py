@@ -224,8 +224,11 @@ _COMPARE_ANGLES = (-4.0, -2.0, 0.0, 2.0, 4.0)
 #: ``same - turned``: how much better two scans match as they are than turned by 90, 180 or 270
 #: degrees. Measured on the 50 btf synth captures (see DPI_GAP_REFUSE): -0.77 to -0.07 for their
 #: 300 pairs of turned scans; 0.20 to 0.79 for a scan repeated without turning the sample (50
-#: rescans with their own misregistration, warp and noise).
-SAME_ORIENTATION_REFUSE = 0.1
+#: rescans with their own misregistration, warp and noise). A glossy leather on a carrier (seed 3,
+#: 400 dpi) reached +0.10 with every scan turned, its shading under the fixed lamp matching itself
+#: unturned about as well as turned, and its rescan only 0.13. So between the two limits a warning,
+#: and a rescan that passes here is refused once registration has found its turn (check_turns).
+SAME_ORIENTATION_REFUSE = 0.2
 SAME_ORIENTATION_WARN = 0.0
 
 
@@ -335,6 +338,24 @@ def check_distinct(scans, names) -> tuple[list[str], dict]:
             if g > SAME_ORIENTATION_WARN:
                 warnings.append(what)
     return warnings, {"same_orientation": figures}
+
+
+def check_turns(regs, names) -> None:
+    """Refuse a set in which registration found two scans in one orientation: fewer than four lamp
+    directions on the sample. The image test above (:func:`check_distinct`) decides before any
+    registration where it can; a glossy material's shading, which stays with the lamp, can leave it
+    undecided, and a printed carrier's registration accepts any turn. ``regs``: the registrations
+    (None for scan 0)."""
+    seen = {(0, False): names[0]}
+    for name, r in zip(names[1:], regs[1:]):
+        key = (int(r.rotation_k) % 4, bool(r.mirrored))
+        if key in seen:
+            turn = 90 * ((-key[0]) % 4)
+            raise BTFValueError(f"{name} was registered in the orientation of {seen[key]} (turned {turn} degrees "
+                                f"clockwise from {names[0]}{', mirrored' if key[1] else ''}); expected four "
+                                f"orientations a quarter turn apart: was the sample turned 90 degrees between "
+                                f"the scans?")
+        seen[key] = name
 
 
 # ---- the scans against the BTF --------------------------------------------------------------------

@@ -280,6 +280,8 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         regs = lamp_matched_mod.accept(regs, warped, valid, names, mask=reg_mask, lamp_matched_residual=False,
                                        carrier=fid, precision_floor=not nonrigid, max_residual_px=max_residual_px)
 
+    checks.check_turns(regs, names)
+
     # 3. crop
     step(4, total, "cropping")
     all_valid = np.logical_and.reduce(valid)
