@@ -351,10 +351,10 @@ def check_turns(regs, names) -> None:
         key = (int(r.rotation_k) % 4, bool(r.mirrored))
         if key in seen:
             turn = 90 * ((-key[0]) % 4)
-            raise BTFValueError(f"{name} was registered in the orientation of {seen[key]} (turned {turn} degrees "
-                                f"clockwise from {names[0]}{', mirrored' if key[1] else ''}); expected four "
-                                f"orientations a quarter turn apart: was the sample turned 90 degrees between "
-                                f"the scans?")
+            how = f"turned {turn} degrees clockwise from {names[0]}" if turn else f"not turned from {names[0]}"
+            raise BTFValueError(f"{name} was registered in the orientation of {seen[key]} ({how}"
+                                f"{', mirrored' if key[1] else ''}); expected four orientations a quarter turn "
+                                f"apart: was the sample turned 90 degrees between the scans?")
         seen[key] = name
 
 
