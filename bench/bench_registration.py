@@ -111,12 +111,14 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
 
 
 def trial_errors(rec: dict):
-    """The error (texels) of the registration tried on the sample's own images, per scan 1..3, where
-    prepare ran it (no lid: btf_core.prepare.sample_trial); None where it did not."""
+    """Per scan 1..3, where prepare ran the registration on the sample's own images (no lid:
+    btf_core.prepare.sample_trial): (the lamp's part of its error in texels, whether it was taken as
+    the scan's floor); None where it did not run."""
     t = rec["quality"].get("sample_trial") or {}
     if not t.get("run") or "scans" not in t:
         return None
-    return [t["scans"][str(k)]["error_texels"] for k in (1, 2, 3)]
+    return [(t["scans"][str(k)].get("lamp_part_texels"), bool(t["scans"][str(k)].get("fooled")))
+            for k in (1, 2, 3)]
 
 
 def main(argv=None) -> int:
@@ -174,8 +176,10 @@ def main(argv=None) -> int:
 
 def markdown_table(rows) -> str:
     """The docs' table: per scan, true worst error / reported residual (texels); a refused case with
-    the true error of the same registration accepted anyway."""
-    out = ["| case | 90° scan | 180° scan | 270° scan | the sample's own images |", "|---|---|---|---|---|"]
+    the true error of the same registration accepted anyway; where there is no lid, the lamp's part
+    of the error on the sample's own images (in bold where it is the scan's floor)."""
+    out = ["| case | 90° scan | 180° scan | 270° scan | the sample's own images: the lamp's part |",
+           "|---|---|---|---|---|"]
     for row in rows:
         if row["accepted"]:
             cells = [f"{s['true_max_texel']:.2f} / {s['residual_texel']:.2f}" for s in row["scans"]]
@@ -183,7 +187,8 @@ def markdown_table(rows) -> str:
             was = row.get("refused_true_max_texel") or []
             cells = [f"refused ({v:.2f})" for v in was] or ["refused", "", ""]
         trial = row.get("trial_texel")
-        cells.append("" if trial is None else " / ".join("-" if v is None else f"{v:.2f}" for v in trial))
+        cells.append("" if trial is None else " / ".join(
+            "-" if v is None else f"**{v:.2f}**" if floor else f"{v:.2f}" for v, floor in trial))
         out.append(f"| {row['case']} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 

@@ -31,11 +31,37 @@ def test_turned_points_land_where_numpy_turns_the_pixels(turns):
     assert np.array_equal(b[ty, tx], a.ravel())
 
 
-def test_only_a_fooled_trial_sets_a_floor():
-    trial = {"scans": {"1": {"error_texels": 0.7, "residual_texels": 0.3, "fooled": True},
-                       "2": {"error_texels": 0.2, "residual_texels": 0.3, "fooled": False},
-                       "3": {"error_texels": None, "residual_texels": 0.3, "fooled": False}}}
-    assert sample_trial.floors_px(trial, 2.0) == {1: pytest.approx(1.4)}
+@pytest.mark.parametrize("turns", [{1: 1, 2: 2, 3: 3}, {1: 3, 2: 2, 3: 1}])
+def test_the_lamps_part_is_one_displacement_and_the_rest_is_left_out(turns):
+    D = np.array([0.1, -0.4])
+    rng = np.random.default_rng(0)
+    lamp = {k: (np.eye(2) - sample_trial._turn_matrix(q)) @ D for k, q in turns.items()}
+    # a sample's own imprecision: offsets no single displacement explains
+    noise = {k: rng.normal(0, 0.05, 2) for k in turns}
+    d, misfit, parts = sample_trial.lamp_part(turns, {k: lamp[k] + noise[k] for k in turns})
+    assert np.allclose(d, D, atol=0.06) and misfit < 0.08
+    assert parts[2] == pytest.approx(2 * np.hypot(*D), abs=0.1)  # the half turn errs by twice D
+    assert parts[1] == pytest.approx(np.sqrt(2) * np.hypot(*D), abs=0.1)
+    # the same offset in every scan (a stripe's length left open) is mostly not the lamp's
+    _, misfit, parts = sample_trial.lamp_part(turns, {k: np.array([0.5, 0.0]) for k in turns})
+    assert max(parts.values()) < 0.5 and misfit > 0.2
+
+
+def test_turn_matrix_is_the_linear_part_of_the_turned_points():
+    for q in range(4):
+        x, y = sample_trial._turn_points(np.array([2.0, 3.0, 2.0]), np.array([1.0, 1.0, 2.0]), 7, 5, q)
+        A = np.array([[x[1] - x[0], x[2] - x[0]], [y[1] - y[0], y[2] - y[0]]])
+        assert np.array_equal(A, sample_trial._turn_matrix(q))
+
+
+def test_only_a_fooled_trial_sets_floors_and_then_on_every_scan():
+    scans = {"1": {"error_texels": 0.9, "lamp_part_texels": 0.7, "residual_texels": 0.3, "fooled": True},
+             "2": {"error_texels": 0.5, "lamp_part_texels": 0.2, "residual_texels": 0.3, "fooled": False},
+             "3": {"error_texels": None, "residual_texels": 0.3, "note": "found another quarter turn"}}
+    # one displacement errs every scan: where it shows in one, it is a floor for all it was fitted on
+    assert sample_trial.floors_px({"scans": scans, "lamp_fools": True}, 2.0) == {1: pytest.approx(1.4),
+                                                                                   2: pytest.approx(0.4)}
+    assert sample_trial.floors_px({"scans": scans, "lamp_fools": False}, 2.0) == {}
     assert sample_trial.floors_px({"skipped": "a mirrored scan"}, 2.0) == {}
 
 
@@ -68,15 +94,18 @@ def test_a_matte_leather_filling_the_scan_is_refused_with_the_samples_figure(tmp
     truth = json.loads((d / "truth.json").read_text())
     texel = rec["quality"]["source_px_per_texel"]
     trial = rec["quality"]["sample_trial"]
-    assert trial["run"] is True and trial["px_per_texel"] == sample_trial.TRIAL_PX_PER_TEXEL
+    assert trial["run"] is True and trial["px_per_texel"] == pytest.approx(texel)  # at the scans' resolution
     worst = []
     for k in (1, 2, 3):
         reg, t = rec["registration"][k], trial["scans"][str(k)]
         err = true_error(truth, rec, k)[1]
         worst.append(err / texel)
-        assert t["fooled"] and t["error_texels"] > t["residual_texels"]
+        assert trial["lamp_fools"] and t["lamp_part_texels"] > 0.3
         assert reg["residual_px"] >= 0.5 * err
-        assert reg["details"]["sample_trial_floor_px"] == pytest.approx(t["error_texels"] * texel)
+        assert reg["details"]["sample_trial_floor_px"] == pytest.approx(t["lamp_part_texels"] * texel)
+    # the displacement in the scanner's frame: along the lamp (towards the top of the image, y up)
+    dx, dy = trial["displacement_texels"]
+    assert abs(dy) > 0.3 and abs(dx) < 0.5 * abs(dy)
     assert max(worst) > 0.5  # what the trial is there for: the scans alone would not show it
 
 

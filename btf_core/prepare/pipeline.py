@@ -218,7 +218,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         if log is not None:
             log("registering the sample's own images under the scans' lamps (no lid to anchor the scans)")
         rec = sample_trial.trial_on_sample(sample, found, lamp_azimuth_deg=lamp_azimuth_deg,
-                                           lamp_angle_deg=lamp_angle_deg, cancel=cancel)
+                                           lamp_angle_deg=lamp_angle_deg, cancel=cancel, px_per_texel=px_per_texel)
         trial_rec.clear()
         trial_rec.update(run=True, **rec)
         return sample_trial.floors_px(rec, px_per_texel)

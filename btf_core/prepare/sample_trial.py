@@ -11,17 +11,19 @@ a glossy leather's highlights break the shift's fit, which refuses it.
 The sample BTF holds the same material under every light, with its texels in place by
 construction. So the same registration (:func:`~btf_core.prepare.lamp_matched.register_series`)
 is run on four images of the sample, each lit as one scan is lit and turned as that scan is
-turned, and its error is measured against the turns it should find. Where it is further off there
-than its own residual says, the registration of this material is fooled by the lamp, and the
-scans' residual is made at least as large as that error. On the matte leather the trial was 0.69,
-0.90 and 0.64 texel off with residuals of 0.31-0.34; on a woven cloth, wallpaper and wood filling
-the scan within its residual.
+turned, at the scans' resolution, and its error is measured against the turns it should find. Of
+that error the lamp's part counts (:func:`lamp_part`: one displacement of the texture, the same in
+the scanner's frame for every scan); the rest is the small sample's own imprecision. Where the
+lamp's part stands above the trial's own residual, the lamp fools this registration on this
+material, and each scan's residual is made at least that part. On the matte leather the parts were
+0.79, 1.12 and 0.79 texel, which refuses it; on a woven cloth, a wallpaper and a wood filling the
+scan they lay under the trial's residuals.
 
 It measures how the lamp misleads the registration on this material, not the error of these
-scans: a glossy leather with 40-degree wrinkles (seed 3, 400 dpi) was 1.2 texel off while the
-sample, smaller than one wrinkle, registered within its residual. And it is only as faithful as
-the sample's own images: on the bench's fibre the trial reads 0.2-0.4 texel where the scans
-register within 0.1, so a fibre's residual reads higher than its error.
+scans: a glossy leather with 40-degree wrinkles (seed 3, 400 dpi) was 1.2 texel off while its
+sample, smaller than one wrinkle, showed a lamp part of 0.2. And it is only as faithful as the
+sample's own images: on the bench's fibre the part reads 0.2-0.4 texel where the scans register
+within 0.05, so a fibre's residual reads higher than its error.
 
 Conventions as in :mod:`btf_core.prepare.register`; the sample's frame is scan 0's (as the
 extrapolation requires).
@@ -36,13 +38,16 @@ import numpy as np
 
 from ..errors import BTFCancelled, BTFError
 
-__all__ = ["TRIAL_PX_PER_TEXEL", "TRIAL_MAX_TEXELS", "sample_images", "trial_on_sample", "floors_px"]
+__all__ = ["MIN_PX_PER_TEXEL", "MAX_TEXELS", "MAX_PX", "sample_images", "trial_on_sample", "lamp_part", "floors_px"]
 
-#: The sample's images are registered at two pixels a texel: below that the pipeline's corner boxes
-#: and coarse levels have too little of a 64-texel sample to work on.
-TRIAL_PX_PER_TEXEL = 2.0
-#: At most this many texels of the sample's centre on each side (its cost grows with the area).
-TRIAL_MAX_TEXELS = 128
+#: The sample's images are registered at the scans' own pixels a texel, at least this many: the
+#: lamp's part depends on it (a matte leather's opposite scan 1.12, 0.93 and 0.71 texel at 1.18, 2 and
+#: 4.7 pixels a texel, a fibre's 0.41, 0.27 and 0.15; the leather's scans at 1.18 were 0.98 off).
+MIN_PX_PER_TEXEL = 1.0
+#: At most this many texels of the sample's centre on each side, and at most MAX_PX pixels (its
+#: cost grows with the area: 5 s for 64 texels at 4.7 pixels a texel).
+MAX_TEXELS = 128
+MAX_PX = 512
 
 
 def _lamp_direction(azimuth_deg: float, angle_deg: float) -> np.ndarray:
@@ -59,7 +64,7 @@ def _turn_points(x, y, width: int, height: int, quarter_turns: int):
 
 
 def sample_images(sample, azimuths_deg, angle_deg: float, quarter_turns, *,
-                  px_per_texel: float = TRIAL_PX_PER_TEXEL, max_texels: int = TRIAL_MAX_TEXELS):
+                  px_per_texel: float, max_texels: int = MAX_TEXELS):
     """The sample's top view under each scan's lamp, turned as that scan is turned.
 
     Parameters
@@ -91,13 +96,17 @@ def sample_images(sample, azimuths_deg, angle_deg: float, quarter_turns, *,
 
 
 def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: float, threads=None,
-                    cancel=None, px_per_texel: float = TRIAL_PX_PER_TEXEL) -> dict:
+                    cancel=None, px_per_texel: float) -> dict:
     """Run the lamp-matched registration on the sample's own images and measure its true error.
 
     ``regs``: the scans' registrations (None for scan 0), for the turns and the lamp azimuths they
-    imply. Returns a dict: ``scans`` (per scan 1..3: ``error_texels``, the worst distance from the
+    imply; ``px_per_texel``: the scans' pixels per sample texel, at which the trial runs (at least
+    :data:`MIN_PX_PER_TEXEL`). Returns a dict: ``scans`` (per scan 1..3: ``error_texels``, the worst distance from the
     true mapping over an 8 x 8 grid of the sample; ``residual_texels``, what the registration
-    reported; ``fooled``, error above residual), or ``skipped`` / ``failed`` with the reason.
+    reported; ``lamp_part_texels``, the part of its error that one displacement of the texture by
+    the lamp explains; ``fooled``, that part above the residual), ``lamp_fools`` (some scan fooled),
+    ``displacement_texels`` (that displacement, in the scanner's frame) and its misfit; or
+    ``skipped`` / ``failed`` with the reason.
     """
     from . import lamp_matched
     from .masks import lamp_azimuth_in_reference
@@ -107,7 +116,9 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
         return {"skipped": "a mirrored scan"}
     az = [float(lamp_azimuth_deg)] + [lamp_azimuth_in_reference(lamp_azimuth_deg, r.matrix) for r in regs[1:]]
     turns = [0] + [(-int(r.rotation_k)) % 4 for r in regs[1:]]
-    images, (h, w) = sample_images(sample, az, lamp_angle_deg, turns, px_per_texel=px_per_texel)
+    px_per_texel = max(float(px_per_texel), MIN_PX_PER_TEXEL)
+    images, (h, w) = sample_images(sample, az, lamp_angle_deg, turns, px_per_texel=px_per_texel,
+                                   max_texels=max(16, min(MAX_TEXELS, int(MAX_PX / px_per_texel))))
     names = [f"the sample under scan {i}'s lamp" for i in range(4)]
     try:
         found, _, _ = lamp_matched.register_series(images, names, lamp_azimuth_deg=lamp_azimuth_deg, cancel=cancel,
@@ -120,27 +131,74 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
         return {"failed": str(e).strip().splitlines()[-1][:300]}
     gx, gy = np.meshgrid(np.linspace(0.1, 0.9, 8) * (w - 1), np.linspace(0.1, 0.9, 8) * (h - 1))
     x, y = gx.ravel(), gy.ravel()
-    scans = {}
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    scans, offsets = {}, {}
     for k in (1, 2, 3):
         r = found[k]
-        tx, ty = _turn_points(x, y, w, h, turns[k])
         if r.rotation_k != regs[k].rotation_k:
             # A sample too small or too plain to show its turn says nothing about the scans' shift.
             scans[k] = {"error_texels": None, "residual_texels": float(r.residual_px) / px_per_texel,
-                        "fooled": False, "note": "found another quarter turn"}
+                        "note": "found another quarter turn"}
             continue
+        tx, ty = _turn_points(x, y, w, h, turns[k])
         ox, oy = np.asarray(r.matrix) @ np.vstack([x, y, np.ones_like(x)])
-        err = float(np.hypot(ox - tx, oy - ty).max()) / px_per_texel
-        res = float(r.residual_px) / px_per_texel
-        scans[k] = {"error_texels": err, "residual_texels": res, "fooled": bool(err > res)}
-    return {"px_per_texel": px_per_texel, "sample_px": [w, h], "azimuths_deg": az, "scans": scans}
+        scans[k] = {"error_texels": float(np.hypot(ox - tx, oy - ty).max()) / px_per_texel,
+                    "residual_texels": float(r.residual_px) / px_per_texel}
+        cx, cy = _turn_points(c[0], c[1], w, h, turns[k])
+        offsets[k] = (np.asarray(r.matrix, np.float64) @ [c[0], c[1], 1.0] - [cx, cy]) / px_per_texel
+    out = {"px_per_texel": px_per_texel, "sample_px": [w, h], "azimuths_deg": az, "scans": scans}
+    if len(offsets) >= 2:
+        D, misfit, parts = lamp_part({k: turns[k] for k in offsets}, offsets)
+        out.update(displacement_texels=D.tolist(), displacement_misfit_texels=misfit)
+        for k, part in parts.items():
+            scans[k].update(lamp_part_texels=part, fooled=bool(part > scans[k]["residual_texels"]))
+        # One displacement errs every scan: where it shows above any scan's residual, it is the
+        # lamp's on all of them (a matte leather with relief, seed 3: its opposite scan's part, 0.55
+        # texel, lay under that scan's residual, and the scan was 0.82 off).
+        out["lamp_fools"] = any(scans[k]["fooled"] for k in parts)
+    return out
+
+
+def _turn_matrix(quarter_turns: int) -> np.ndarray:
+    """The linear part of :func:`_turn_points`: ``np.rot90``'s turn of pixel offsets."""
+    return np.linalg.matrix_power(np.array([[0.0, 1.0], [-1.0, 0.0]]), quarter_turns % 4)
+
+
+def lamp_part(turns: dict, offsets: dict):
+    """The part of the registrations' errors that one displacement of the texture by the lamp explains.
+
+    The lamp is fixed in the scanner, so it displaces the texture of every scan by one vector ``D``
+    in the scanner's (each scan's image) frame; a registration that follows the texture errs scan k
+    by ``(I - A_k) D``, ``A_k`` its turn (:func:`lamp_matched.lamp_displacement`'s model with the lamp
+    fixed). What a small sample fixes less well (a rotation, a stripe's length) is left out: that is
+    the sample's imprecision, not the lamp's bias on the scans.
+
+    ``turns``: scan index -> ``np.rot90`` quarter turns; ``offsets``: scan index -> (2,) error at
+    the centre in that scan's frame. Returns ``(D, misfit, parts)``: the fitted displacement, the
+    RMS misfit per component, scan index -> ``|(I - A_k) D|`` (the units of ``offsets``).
+
+    Examples
+    --------
+    >>> D = np.array([0.0, -0.5])
+    >>> offs = {k: (np.eye(2) - _turn_matrix(k)) @ D for k in (1, 2, 3)}
+    >>> d, misfit, parts = lamp_part({1: 1, 2: 2, 3: 3}, offs)
+    >>> np.round(d, 6).tolist(), round(parts[2], 6)
+    ([0.0, -0.5], 1.0)
+    """
+    ks = sorted(offsets)
+    rows = {k: np.eye(2) - _turn_matrix(turns[k]) for k in ks}
+    M = np.vstack([rows[k] for k in ks])
+    y = np.concatenate([np.asarray(offsets[k], np.float64) for k in ks])
+    D, *_ = np.linalg.lstsq(M, y, rcond=None)
+    misfit = float(np.sqrt(np.mean((M @ D - y) ** 2)))
+    return D, misfit, {k: float(np.hypot(*(rows[k] @ D))) for k in ks}
 
 
 def floors_px(trial: dict, scan_px_per_texel: float) -> dict:
-    """Scan index -> the least residual (reference pixels) the scans may report: the trial's error
-    where the trial fooled the registration, else nothing."""
-    out = {}
-    for k, s in (trial.get("scans") or {}).items():
-        if s["fooled"] and s["error_texels"] is not None:
-            out[int(k)] = float(s["error_texels"]) * float(scan_px_per_texel)
-    return out
+    """Scan index -> the least residual (reference pixels) the scans may report: the lamp's part of
+    the trial's error, where in some scan it stands above the trial's own residual (the lamp fooled
+    it); else nothing."""
+    if not trial.get("lamp_fools"):
+        return {}
+    return {int(k): float(s["lamp_part_texels"]) * float(scan_px_per_texel)
+            for k, s in trial["scans"].items() if s.get("lamp_part_texels") is not None}
