@@ -147,7 +147,8 @@ def test_registrations_in_one_orientation_are_refused_naming_both():
     names = ["a.tif", "b.tif", "c.tif", "d.tif"]
     checks.check_turns([None, _Turned(3), _Turned(2), _Turned(1)], names)  # the order of taking
     checks.check_turns([None, _Turned(1), _Turned(2), _Turned(3)], names)  # turned the other way
-    with pytest.raises(BTFError, match=r"c\.tif was registered in the orientation of a\.tif \(not turned from a\.tif\)"):
+    with pytest.raises(BTFError, match=r"c\.tif was registered in the orientation of a\.tif "
+                                       r"\(not turned from a\.tif\)"):
         checks.check_turns([None, _Turned(3), _Turned(0), _Turned(1)], names)
     with pytest.raises(BTFError, match=r"d\.tif was registered in the orientation of b\.tif \(turned 90 degrees "
                                        r"clockwise from a\.tif\)"):

@@ -173,8 +173,9 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     precision the data allow the affine (:mod:`precision`): against the prediction, or on a carrier
     against scan 0 on its print, the part of the scan the lamp does not change.
 
-    ``trial_floors_px``: scan index -> the error (reference pixels) of the same registration on the
-    sample's own images where it read less (:mod:`.sample_trial`); the residual is never below it.
+    ``trial_floors_px``: scan index -> the lamp's part of the error (reference pixels) that the same
+    registration made on the sample's own images (:func:`.sample_trial.floors_px`); the residual is
+    never below it.
     """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
     on_carrier = carrier is not None and not lamp_matched_residual
@@ -212,7 +213,8 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                    + (f"lamp-matched residual {residual:.3f} px (max {limit:g}; corner boxes {f['residual_px']:.3f} px "
                       f"of {f['residual_boxes']}" + (f", two estimates {gap:.3f} px apart" if gap is not None else "")
                       + (f", precision {prec:.3f} px" if np.isfinite(prec) else "")
-                      + (f", the sample's own images {trial:.3f} px off" if trial is not None else "") + ")"
+                      + (f", the lamp's part on the sample's own images {trial:.3f} px" if trial is not None
+                         else "") + ")"
                       if lamp_matched_residual else f"residual {residual:.3f} px"
                       + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else ""))
                    + f", method {r.method}")

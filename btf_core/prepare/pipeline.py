@@ -221,7 +221,12 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
                                            lamp_angle_deg=lamp_angle_deg, cancel=cancel, px_per_texel=px_per_texel)
         trial_rec.clear()
         trial_rec.update(run=True, **rec)
-        return sample_trial.floors_px(rec, px_per_texel)
+        floors = sample_trial.floors_px(rec, px_per_texel)
+        if floors and log is not None:
+            parts = ", ".join(f"{names[k]} {v / px_per_texel:.2f}" for k, v in sorted(floors.items()))
+            log(f"the lamp moves this material's shading as a shift of its texture (on the sample's own images, "
+                f"texels: {parts}): the residuals are at least that")
+        return floors
 
     # Three threads even on two cores: the tasks are alike, and the third would otherwise run alone
     # (11.4 s against 13 s on two); fewer where free memory is short.

@@ -101,10 +101,12 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
 
     ``regs``: the scans' registrations (None for scan 0), for the turns and the lamp azimuths they
     imply; ``px_per_texel``: the scans' pixels per sample texel, at which the trial runs (at least
-    :data:`MIN_PX_PER_TEXEL`). Returns a dict: ``scans`` (per scan 1..3: ``error_texels``, the worst distance from the
-    true mapping over an 8 x 8 grid of the sample; ``residual_texels``, what the registration
-    reported; ``lamp_part_texels``, the part of its error that one displacement of the texture by
-    the lamp explains; ``fooled``, that part above the residual), ``lamp_fools`` (some scan fooled),
+    :data:`MIN_PX_PER_TEXEL`).
+
+    Returns a dict: ``scans`` (per scan 1..3: ``error_texels``, the worst distance from the true
+    mapping over an 8 x 8 grid of the sample; ``residual_texels``, what the registration reported;
+    ``lamp_part_texels``, the part of its error that one displacement of the texture by the lamp
+    explains; ``fooled``, that part above the residual), ``lamp_fools`` (some scan fooled),
     ``displacement_texels`` (that displacement, in the scanner's frame) and its misfit; or
     ``skipped`` / ``failed`` with the reason.
     """
