@@ -27,15 +27,15 @@ def test_turned_points_land_where_numpy_turns_the_pixels(turns):
     a = np.arange(5 * 3).reshape(3, 5)  # 5 wide, 3 high: the sides swap on odd turns
     b = np.rot90(a, turns)
     ys, xs = np.mgrid[0:3, 0:5]
-    tx, ty = sample_trial._turn_points(xs.ravel(), ys.ravel(), 5, 3, turns)
-    assert np.array_equal(b[ty, tx], a.ravel())
+    tx, ty, _ = np.rint(sample_trial._turn(a.shape, turns) @ np.vstack([xs.ravel(), ys.ravel(), np.ones(15)]))
+    assert np.array_equal(b[ty.astype(int), tx.astype(int)], a.ravel())
 
 
 @pytest.mark.parametrize("turns", [{1: 1, 2: 2, 3: 3}, {1: 3, 2: 2, 3: 1}])
 def test_the_lamps_part_is_one_displacement_and_the_rest_is_left_out(turns):
     D = np.array([0.1, -0.4])
     rng = np.random.default_rng(0)
-    lamp = {k: (np.eye(2) - sample_trial._turn_matrix(q)) @ D for k, q in turns.items()}
+    lamp = {k: (np.eye(2) - sample_trial._turn((2, 2), q)[:2, :2]) @ D for k, q in turns.items()}
     # a sample's own imprecision: offsets no single displacement explains
     noise = {k: rng.normal(0, 0.05, 2) for k in turns}
     d, misfit, parts = sample_trial.lamp_part(turns, {k: lamp[k] + noise[k] for k in turns})
@@ -47,11 +47,11 @@ def test_the_lamps_part_is_one_displacement_and_the_rest_is_left_out(turns):
     assert max(parts.values()) < 0.5 and misfit > 0.2
 
 
-def test_turn_matrix_is_the_linear_part_of_the_turned_points():
+def test_the_turns_linear_part_does_not_depend_on_the_image_size():
     for q in range(4):
-        x, y = sample_trial._turn_points(np.array([2.0, 3.0, 2.0]), np.array([1.0, 1.0, 2.0]), 7, 5, q)
+        x, y, _ = sample_trial._turn((5, 7), q) @ np.array([[2.0, 3.0, 2.0], [1.0, 1.0, 2.0], [1, 1, 1]])
         A = np.array([[x[1] - x[0], x[2] - x[0]], [y[1] - y[0], y[2] - y[0]]])
-        assert np.array_equal(A, sample_trial._turn_matrix(q))
+        assert np.allclose(A, sample_trial._turn((2, 2), q)[:2, :2])
 
 
 def test_only_a_fooled_trial_sets_floors_and_then_on_every_scan():

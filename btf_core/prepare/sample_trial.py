@@ -37,6 +37,8 @@ import cv2
 import numpy as np
 
 from ..errors import BTFCancelled, BTFError
+from ..sampling import spherical_to_cartesian
+from .register.rotation import rotation_matrix
 
 __all__ = ["MIN_PX_PER_TEXEL", "MAX_TEXELS", "MAX_PX", "sample_images", "trial_on_sample", "lamp_part", "floors_px"]
 
@@ -50,17 +52,9 @@ MAX_TEXELS = 128
 MAX_PX = 512
 
 
-def _lamp_direction(azimuth_deg: float, angle_deg: float) -> np.ndarray:
-    t, p = math.radians(angle_deg), math.radians(azimuth_deg)
-    return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
-
-
-def _turn_points(x, y, width: int, height: int, quarter_turns: int):
-    """Where reference pixel (x, y) of a ``width`` x ``height`` image lies after ``np.rot90(image, q)``."""
-    for _ in range(quarter_turns % 4):
-        x, y = y, width - 1 - x
-        width, height = height, width
-    return x, y
+def _turn(shape, quarter_turns: int) -> np.ndarray:
+    """3 x 3: pixel of an image of ``shape`` -> the same pixel after ``np.rot90(image, quarter_turns)``."""
+    return np.linalg.inv(rotation_matrix(shape, quarter_turns))
 
 
 def sample_images(sample, azimuths_deg, angle_deg: float, quarter_turns, *,
@@ -84,8 +78,8 @@ def sample_images(sample, azimuths_deg, angle_deg: float, quarter_turns, *,
     out, shape = [], None
     view = np.array([0.0, 0.0, 1.0])
     for az, q in zip(azimuths_deg, quarter_turns):
-        img = np.clip(np.asarray(sample.decode_image_at(_lamp_direction(az, angle_deg), view), np.float32)[..., :3],
-                      0.0, None)
+        light = spherical_to_cartesian(math.radians(angle_deg), math.radians(az))
+        img = np.clip(np.asarray(sample.decode_image_at(light, view), np.float32)[..., :3], 0.0, None)
         h, w = img.shape[:2]
         y0, x0 = max(0, (h - max_texels) // 2), max(0, (w - max_texels) // 2)
         img = img[y0:y0 + max_texels, x0:x0 + max_texels]
@@ -142,12 +136,12 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
             scans[k] = {"error_texels": None, "residual_texels": float(r.residual_px) / px_per_texel,
                         "note": "found another quarter turn"}
             continue
-        tx, ty = _turn_points(x, y, w, h, turns[k])
-        ox, oy = np.asarray(r.matrix) @ np.vstack([x, y, np.ones_like(x)])
-        scans[k] = {"error_texels": float(np.hypot(ox - tx, oy - ty).max()) / px_per_texel,
+        T = _turn((h, w), turns[k])
+        pts = np.vstack([x, y, np.ones_like(x)])
+        err = (np.asarray(r.matrix, np.float64) - T[:2]) @ pts
+        scans[k] = {"error_texels": float(np.hypot(*err).max()) / px_per_texel,
                     "residual_texels": float(r.residual_px) / px_per_texel}
-        cx, cy = _turn_points(c[0], c[1], w, h, turns[k])
-        offsets[k] = (np.asarray(r.matrix, np.float64) @ [c[0], c[1], 1.0] - [cx, cy]) / px_per_texel
+        offsets[k] = (np.asarray(r.matrix, np.float64) - T[:2]) @ [c[0], c[1], 1.0] / px_per_texel
     out = {"px_per_texel": px_per_texel, "sample_px": [w, h], "azimuths_deg": az, "scans": scans}
     if len(offsets) >= 2:
         D, misfit, parts = lamp_part({k: turns[k] for k in offsets}, offsets)
@@ -159,11 +153,6 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
         # texel, lay under that scan's residual, and the scan was 0.82 off).
         out["lamp_fools"] = any(scans[k]["fooled"] for k in parts)
     return out
-
-
-def _turn_matrix(quarter_turns: int) -> np.ndarray:
-    """The linear part of :func:`_turn_points`: ``np.rot90``'s turn of pixel offsets."""
-    return np.linalg.matrix_power(np.array([[0.0, 1.0], [-1.0, 0.0]]), quarter_turns % 4)
 
 
 def lamp_part(turns: dict, offsets: dict):
@@ -182,13 +171,13 @@ def lamp_part(turns: dict, offsets: dict):
     Examples
     --------
     >>> D = np.array([0.0, -0.5])
-    >>> offs = {k: (np.eye(2) - _turn_matrix(k)) @ D for k in (1, 2, 3)}
+    >>> offs = {k: (np.eye(2) - _turn((2, 2), k)[:2, :2]) @ D for k in (1, 2, 3)}
     >>> d, misfit, parts = lamp_part({1: 1, 2: 2, 3: 3}, offs)
     >>> np.round(d, 6).tolist(), round(parts[2], 6)
     ([0.0, -0.5], 1.0)
     """
     ks = sorted(offsets)
-    rows = {k: np.eye(2) - _turn_matrix(turns[k]) for k in ks}
+    rows = {k: np.eye(2) - _turn((2, 2), turns[k])[:2, :2] for k in ks}  # the turn's linear part
     M = np.vstack([rows[k] for k in ks])
     y = np.concatenate([np.asarray(offsets[k], np.float64) for k in ks])
     D, *_ = np.linalg.lstsq(M, y, rcond=None)
