@@ -183,6 +183,33 @@ def test_a_glossy_leather_filling_the_scan_is_refused_rightly(tmp_path):
     assert ("own affine per scan" if not rec["quality"]["rigid"]["applied"] else "one rigid sample") in r.stdout
 
 
+def test_a_glossy_leather_whose_wrinkles_outsize_the_sample_is_not_accepted_with_a_residual_that_hides_it(tmp_path):
+    """Seed 3 at 400 dpi: wrinkles larger than the sample, filling the scan. On gradient magnitude
+    it was accepted 1.23 and 1.16 texels off with residuals of 0.49 and 0.56; on the gradients of
+    the shading-flattened grey values (no lid: ``texture_feature="flat-gradient"``) it is 0.78 off
+    at worst, reported as 0.77, and refused. Accepted or not, each residual bounds its scan's error."""
+    d = tmp_path / "wrinkles"
+    synth = [PY, "-m", "btf_core", "synth", "leather", "-o", str(d), "--size", "256x256", "--sample-size", "64x64",
+             "--sampling", "small2", "--k", "8", "--dpi", "400", "--supersample", "1", "--lamp-samples", "4",
+             "--relief", "40", "--seed", "3", "--fill"]
+    assert subprocess.run(synth, capture_output=True).returncode == 0
+    base = [PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf")]
+    r = subprocess.run(base + ["-o", str(d / "p")], capture_output=True, text=True)
+    assert r.returncode == 2 and "cannot be trusted" in r.stderr, r.stderr
+    r = subprocess.run(base + ["-o", str(d / "q"), "--max-residual", "1e6"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    truth = json.loads((d / "truth.json").read_text())
+    rec = json.loads((d / "q" / "scanset.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    for k in (1, 2, 3):
+        reg = rec["registration"][k]
+        worst = true_error(truth, rec, k)[1]
+        assert reg["residual_px"] >= 0.5 * worst, (k, reg["residual_px"] / texel, worst / texel)
+        assert worst / texel < 1.0, (k, worst / texel)
+        assert reg["details"]["ecc_feature"] in ("flat-gradient", "chroma-gradient")
+    assert any(rec["registration"][k]["details"]["ecc_feature"] == "flat-gradient" for k in (1, 2, 3))
+
+
 def test_a_relief_on_a_printed_carrier_registers_on_the_carrier(tmp_path):
     cap = make_capture(tmp_path / "leather", relief_slope_deg=40.0, fiducial=True)
     truth = json.loads((cap / "truth.json").read_text())

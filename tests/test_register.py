@@ -10,11 +10,13 @@ in MEASURED and printed by the last test (``pytest -s``).
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
 from btf_core.errors import BTFCancelled, BTFValueError
+from btf_core.prepare.register.features import _feature
 from btf_core.prepare.register import (Registration, detect_fiducial, find_rotation, flow_at, refine_flows, register,
                                        rotation_matrix, warp)
 from btf_core.synth.materials import make_material
@@ -525,6 +527,46 @@ def test_bad_inputs_raise(leather):
     reg = Registration(0, False, np.eye(2, 3), np.zeros((4, 4, 2), np.float32), "x", 0.0, 1.0)
     with pytest.raises(BTFValueError, match="flow"):
         warp(img, reg, img.shape)
+
+
+def _reversed_wrinkle_shading(amp):
+    """One random texture under a wrinkle field's shading, lit from either side: the shading
+    reverses between the two images, and the texture does not move."""
+    rng = np.random.default_rng(0)
+    t = cv2.GaussianBlur(rng.random((320, 320)).astype(np.float32), (0, 0), 1.5)
+    t = 0.3 + 2.0 * (t - t.mean())
+    y, x = np.mgrid[0:320, 0:320].astype(np.float32)
+    slope = np.cos(2 * np.pi * x / 90 + 0.7 * np.sin(2 * np.pi * y / 130))
+    return t, (t * (1 + amp * slope))[20:300, 20:300], (t * (1 - amp * slope))[20:300, 20:300]
+
+
+def test_the_flattened_gradient_does_not_see_slow_shading():
+    _, a, b = _reversed_wrinkle_shading(0.3)
+    inner = (slice(24, -24), slice(24, -24))
+    corr = {kind: np.corrcoef(_feature(a, kind)[inner].ravel(), _feature(b, kind)[inner].ravel())[0, 1]
+            for kind in ("gradient", "flat-gradient")}
+    # measured 0.88 flattened, 0.61 plain (wrinkles of 90 px, the local mean over 16)
+    assert corr["flat-gradient"] > 0.85 and corr["gradient"] < corr["flat-gradient"] - 0.15, corr
+
+
+def test_registration_on_the_flattened_gradient_is_less_biased_by_reversed_shading():
+    """The texture is in place in both images: every displacement found is the shading's bias
+    (measured 0.048 px at the worst corner on gradient magnitude, 0.016 flattened; at 0.45 the
+    plain gradient's ECC did not converge)."""
+    _, a, b = _reversed_wrinkle_shading(0.3)
+    corners = np.array([[0, 0, 1], [279, 0, 1], [0, 279, 1], [279, 279, 1]], float).T
+    err = {}
+    for kind in ("gradient", "flat-gradient"):
+        r = register(a, b, fiducial=False, min_correlation=-np.inf, max_residual_px=np.inf, texture_feature=kind)
+        assert r.details["ecc_feature"] == kind and r.rotation_k == 0
+        err[kind] = float(np.abs(np.asarray(r.matrix) @ corners - corners[:2]).max())
+    assert err["flat-gradient"] < 0.03 and err["flat-gradient"] < 0.5 * err["gradient"], err
+    _, a, b = _reversed_wrinkle_shading(0.45)
+    r = register(a, b, fiducial=False, min_correlation=-np.inf, max_residual_px=np.inf,
+                 texture_feature="flat-gradient")
+    assert float(np.abs(np.asarray(r.matrix) @ corners - corners[:2]).max()) < 0.06
+    with pytest.raises(BTFValueError, match="texture_feature = 'grey'; expected 'gradient' or 'flat-gradient'"):
+        register(a, b, texture_feature="grey")
 
 
 def test_zz_report():

@@ -309,6 +309,8 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     ``lamp_azimuth_deg``: scan 0's lamp azimuth (x right, y up).
     ``px_per_texel``: reference pixels per output texel; given, the three affines are replaced by their
     rigid form where it fits (:func:`~btf_core.prepare.rigid.apply_rigid`) before they are judged.
+    Without an outline, ECC matches the scans' shading-flattened gradients (``texture_feature``
+    "flat-gradient" of :func:`~btf_core.prepare.register.register`) unless ``kw`` says otherwise.
     ``trial``: where no outline anchors the fit, ``trial(registrations)`` gives scan index -> the
     least residual (reference pixels) each may report (:mod:`.sample_trial`: the same registration
     tried on the sample BTF's own images); None: no such floor.
@@ -318,6 +320,13 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     """
     ref = lin[0]
     shape = ref.shape[:2]
+    if outline is None:
+        # With nothing the lamp does not move, the texture's edges are all there is, and a relief's
+        # slowly varying shading displaces them with the lamp: a glossy leather with wrinkles
+        # larger than its sample, filling a 400 dpi scan, was accepted 1.23 texels off on gradient
+        # magnitude (residual 0.49); on the grey values divided by their local mean, 0.78 off with a
+        # residual of 0.77, refused. Not with a lid: a matte leather there went from 0.19 to 0.31 off.
+        kw = {"texture_feature": "flat-gradient", **kw}
     errors = {}
     regs = [None] + map_threads(lambda i: _unchecked(ref, lin[i], errors, i, mask=mask, allow_mirror=allow_mirror,
                                                      cancel=cancel, **kw), range(1, 4), threads=threads)

@@ -9,7 +9,9 @@ therefore matches
   every lamp position and does not follow the material's non-rigid warp, so masked ECC on its
   grey values is both unbiased and precise (``method="fiducial"``);
 * otherwise the **gradient magnitude** of the grey image (``method="gradient-ecc"``), which keeps
-  the sample's outline and its albedo edges and is far less sensitive to the light direction.
+  the sample's outline and its albedo edges and is far less sensitive to the light direction;
+  where no lid shows an outline, that of the grey image divided by its local mean
+  (``texture_feature="flat-gradient"``), which a relief's slowly varying shading does not move.
 
 Steps: (1) the quarter turn (and optionally a mirror): every ``np.rot90`` candidate is scored by
 Hann-windowed phase correlation plus NCC of downsampled, locally normalised grey images; (2) the

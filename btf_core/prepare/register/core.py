@@ -33,7 +33,7 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
              max_flow_px: float | None = None,
              max_flow_disagreement_px: float = MAX_FLOW_DISAGREEMENT_PX,
              max_flow_aperture_fraction: float = MAX_FLOW_APERTURE_FRACTION,
-             max_ecc_side: int | None = None) -> Registration:
+             max_ecc_side: int | None = None, texture_feature: str = "gradient") -> Registration:
     """Register a scan onto the reference scan: quarter turn, affine, optional non-rigid residual.
 
     Parameters
@@ -77,6 +77,11 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
         Longest side of the finest ECC level: None runs the gradient path up to full resolution
         and the carrier path up to 1400 px. A 2688 px scan without carrier took about 5 s at full
         resolution (0.06-0.09 px off) and about 2.5 s with ``max_ecc_side=1400`` (0.3 px off).
+    texture_feature : {"gradient", "flat-gradient"}
+        The grey feature that ECC matches without a carrier: gradient magnitude, or that of the
+        grey values divided by their local mean (``register._feature``), which a relief's slowly
+        varying shading under the lamp does not move. The lamp-matched series takes the latter
+        where no lid is visible (:func:`btf_core.prepare.lamp_matched.register_series`).
 
     Returns
     -------
@@ -93,9 +98,9 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
 
     Notes
     -----
-    Without a carrier, ECC runs on gradient magnitude and, for colour scans, once more at full
-    resolution on the gradient magnitude of the chromaticity; the one whose ECC correlation is
-    higher is kept (the more lighting-invariant signal: chromaticity on strongly coloured
+    Without a carrier, ECC runs on gradient magnitude (``texture_feature``) and, for colour scans,
+    once more at full resolution on the gradient magnitude of the chromaticity; the one whose ECC
+    correlation is higher is kept (the more lighting-invariant signal: chromaticity on strongly coloured
     patterns, grey gradients on materials of one colour). Gradient magnitude is robust but not
     immune to the lamp's change and can lock half a period off on periodic weaves
     (docs/sources.md, scanner photometry 2.3); a printed carrier fixed to the sample is the
@@ -116,6 +121,8 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
     t0 = time.perf_counter()
     ref = _check_image("reference", reference, "register")
     img = _check_image("image", image, "register")
+    if texture_feature not in ("gradient", "flat-gradient"):
+        raise BTFValueError(f"register: texture_feature = {texture_feature!r}; expected 'gradient' or 'flat-gradient'")
     if fiducial not in ("auto", True, False):
         raise BTFValueError(f"register: fiducial = {fiducial!r}; expected 'auto', True or False")
     if mask is not None:
@@ -196,8 +203,8 @@ def register(reference, image, *, fiducial="auto", nonrigid: bool = False, allow
         # All but the finest level on grey gradients; then, for colour, the same level once more
         # on chromaticity gradients, and the finest level only on the feature that matched better.
         upper = levels[:-1] if len(levels) > 1 else levels
-        m_ecc, ccs = _ecc_pyramid(ref, cand, m0, kind="gradient", levels=upper, ref_mask=mask, cancel=cancel)
-        kind, method = "gradient", "gradient-ecc"
+        m_ecc, ccs = _ecc_pyramid(ref, cand, m0, kind=texture_feature, levels=upper, ref_mask=mask, cancel=cancel)
+        kind, method = texture_feature, "gradient-ecc"
         if colour:
             _poll(cancel)
             try:
