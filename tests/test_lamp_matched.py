@@ -183,23 +183,30 @@ def test_a_glossy_leather_filling_the_scan_is_refused_rightly(tmp_path):
     assert ("own affine per scan" if not rec["quality"]["rigid"]["applied"] else "one rigid sample") in r.stdout
 
 
+def refused_fill_accepted_anyway(tmp_path, family, size, dpi, *extra, message):
+    """A capture of ``family`` with 40 degree relief filling the scan: prepared as it is it must be
+    refused with ``message``; returns (truth, scanset record) of it accepted with --max-residual."""
+    d = tmp_path / family
+    synth = [PY, "-m", "btf_core", "synth", family, "-o", str(d), "--size", f"{size}x{size}", "--sample-size",
+             f"{size // 4}x{size // 4}", "--sampling", "small2", "--k", "8", "--dpi", dpi, "--supersample", "1",
+             "--lamp-samples", "4", "--relief", "40", "--fill", *extra]
+    assert subprocess.run(synth, capture_output=True).returncode == 0
+    base = [PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf")]
+    r = subprocess.run(base + ["-o", str(d / "p")], capture_output=True, text=True)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert not (d / "p").exists()
+    r = subprocess.run(base + ["-o", str(d / "q"), "--max-residual", "1e6"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return json.loads((d / "truth.json").read_text()), json.loads((d / "q" / "scanset.json").read_text())
+
+
 def test_a_glossy_leather_whose_wrinkles_outsize_the_sample_is_not_accepted_with_a_residual_that_hides_it(tmp_path):
     """Seed 3 at 400 dpi: wrinkles larger than the sample, filling the scan. On gradient magnitude
     it was accepted 1.23 and 1.16 texels off with residuals of 0.49 and 0.56; on the gradients of
     the shading-flattened grey values (no lid: ``texture_feature="flat-gradient"``) it is 0.78 off
     at worst, reported as 0.77, and refused. Accepted or not, each residual bounds its scan's error."""
-    d = tmp_path / "wrinkles"
-    synth = [PY, "-m", "btf_core", "synth", "leather", "-o", str(d), "--size", "256x256", "--sample-size", "64x64",
-             "--sampling", "small2", "--k", "8", "--dpi", "400", "--supersample", "1", "--lamp-samples", "4",
-             "--relief", "40", "--seed", "3", "--fill"]
-    assert subprocess.run(synth, capture_output=True).returncode == 0
-    base = [PY, "-m", "btf_core", "prepare", str(d), "--btf", str(d / "sample.btf")]
-    r = subprocess.run(base + ["-o", str(d / "p")], capture_output=True, text=True)
-    assert r.returncode == 2 and "cannot be trusted" in r.stderr, r.stderr
-    r = subprocess.run(base + ["-o", str(d / "q"), "--max-residual", "1e6"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    truth = json.loads((d / "truth.json").read_text())
-    rec = json.loads((d / "q" / "scanset.json").read_text())
+    truth, rec = refused_fill_accepted_anyway(tmp_path, "leather", 256, "400", "--seed", "3",
+                                              message="cannot be trusted")
     texel = rec["quality"]["source_px_per_texel"]
     for k in (1, 2, 3):
         reg = rec["registration"][k]
@@ -208,6 +215,24 @@ def test_a_glossy_leather_whose_wrinkles_outsize_the_sample_is_not_accepted_with
         assert worst / texel < 1.0, (k, worst / texel)
         assert reg["details"]["ecc_feature"] in ("flat-gradient", "chroma-gradient")
     assert any(rec["registration"][k]["details"]["ecc_feature"] == "flat-gradient" for k in (1, 2, 3))
+
+
+def test_affines_far_from_any_rigid_set_raise_every_residual_to_that_distance(tmp_path):
+    """A 16 mm wood with relief filling the scan: its free affines lie 7.8 texels from any rigid
+    set and its scans were 2.6, 8.3 and 12.2 texels off, read as 5.4, 7.5 and 5.7. One rigid sample
+    cannot be mapped right by affines that far from every rigid set, so each residual is at least
+    that distance, and the refusal says so."""
+    truth, rec = refused_fill_accepted_anyway(tmp_path, "wood", 160, "300", message="px from any rigid set")
+    texel = rec["quality"]["source_px_per_texel"]
+    rigid = rec["quality"]["rigid"]
+    assert rigid["applied"] is False and rigid["misfit_texels"] > 0.5
+    floor = rigid["misfit_texels"] * texel
+    for k in (1, 2, 3):
+        reg = rec["registration"][k]
+        assert reg["details"]["unrigid_floor_px"] == pytest.approx(floor)
+        assert reg["residual_px"] >= floor * (1 - 1e-9)
+        worst = true_error(truth, rec, k)[1]
+        assert reg["residual_px"] >= 0.5 * worst, (k, reg["residual_px"] / texel, worst / texel)
 
 
 def test_a_relief_on_a_printed_carrier_registers_on_the_carrier(tmp_path):

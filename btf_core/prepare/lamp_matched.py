@@ -176,6 +176,10 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     ``trial_floors_px``: scan index -> the lamp's part of the error (reference pixels) that the same
     registration made on the sample's own images (:func:`.sample_trial.floors_px`); the residual is
     never below it.
+
+    Where the three affines were not made one rigid set (``details["rigid"]["applied"]`` False, their
+    misfit recorded), the lamp-matched residual is never below the largest misfit: one rigid sample
+    cannot be mapped right by affines that far from every rigid set.
     """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
     on_carrier = carrier is not None and not lamp_matched_residual
@@ -207,6 +211,13 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
         trial = (trial_floors_px or {}).get(k)
         if trial is not None and np.isfinite(residual):
             residual = max(residual, trial)
+        # One rigid sample: where no rigid set lies within half a texel of the free affines, some
+        # scan is at least that far off, and nothing says which (a glossy leather with relief
+        # filling a 600 dpi scan, 1.30 texels off, read 0.56 with its free affines 0.68 from any
+        # rigid set; a wood at 1200 dpi 1.25, read 0.50, 0.78 from it).
+        unrigid = _unrigid_px(r)
+        if lamp_matched_residual and unrigid is not None and np.isfinite(residual):
+            residual = max(residual, unrigid)
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
                    f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), "
@@ -214,6 +225,8 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                       f"of {f['residual_boxes']}" + (f", two estimates {gap:.3f} px apart" if gap is not None else "")
                       + (f", precision {prec:.3f} px" if np.isfinite(prec) else "")
                       + (f", the lamp's part on the sample's own images {trial:.3f} px" if trial is not None
+                         else "")
+                      + (f", the free affines {unrigid:.3f} px from any rigid set" if unrigid is not None
                          else "") + ")"
                       if lamp_matched_residual else f"residual {residual:.3f} px"
                       + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else ""))
@@ -235,9 +248,20 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                                 f"alone (--region X,Y,W,H), or accept a known imperfect capture with --max-residual PX")
         details = {**r.details, "pairwise_residual_px": r.residual_px, "pairwise_correlation": r.correlation,
                    "lamp_matched": f, "precision_px": prec, "figures": figures,
-                   **({"sample_trial_floor_px": trial} if trial is not None else {})}
+                   **({"sample_trial_floor_px": trial} if trial is not None else {}),
+                   **({"unrigid_floor_px": unrigid} if unrigid is not None and lamp_matched_residual else {})}
         out.append(dataclasses.replace(r, residual_px=float(residual), correlation=float(corr), details=details))
     return out
+
+
+def _unrigid_px(r) -> float | None:
+    """The largest distance (pixels) of the free affines from any rigid set
+    (:func:`~btf_core.prepare.rigid.apply_rigid`) where that set was not taken for it; None where it
+    was, or where none was fitted (a mirrored scan, a flow)."""
+    rec = r.details.get("rigid") or {}
+    if rec.get("applied") is not False or not rec.get("misfit_px"):
+        return None
+    return float(max(rec["misfit_px"].values()))
 
 
 def _rot(deg: float) -> np.ndarray:
