@@ -136,12 +136,12 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
             scans[k] = {"error_texels": None, "residual_texels": float(r.residual_px) / px_per_texel,
                         "note": "found another quarter turn"}
             continue
-        T = _turn((h, w), turns[k])
-        pts = np.vstack([x, y, np.ones_like(x)])
-        err = (np.asarray(r.matrix, np.float64) - T[:2]) @ pts
+        # the found mapping less the true turn: its error at each point, in this scan's pixels
+        E = np.asarray(r.matrix, np.float64) - _turn((h, w), turns[k])[:2]
+        err = E @ np.vstack([x, y, np.ones_like(x)])
         scans[k] = {"error_texels": float(np.hypot(*err).max()) / px_per_texel,
                     "residual_texels": float(r.residual_px) / px_per_texel}
-        offsets[k] = (np.asarray(r.matrix, np.float64) - T[:2]) @ [c[0], c[1], 1.0] / px_per_texel
+        offsets[k] = E @ [c[0], c[1], 1.0] / px_per_texel
     out = {"px_per_texel": px_per_texel, "sample_px": [w, h], "azimuths_deg": az, "scans": scans}
     if len(offsets) >= 2:
         D, misfit, parts = lamp_part({k: turns[k] for k in offsets}, offsets)
