@@ -10,12 +10,16 @@ never accepted with a true error above one output texel.
 
     python bench/bench_registration.py [--families leather,wallpaper,wood,cloth,fibre] [--dpis 300[,600,...]]
                                        [--size 256] [--relief 40] [--seeds 0[,1,...]] [--gloss 1[,0,...]]
-                                       [--skew DEG] [--work DIR] [--json FILE]
+                                       [--skew DEG] [--lamp-angles 30[,20,45]] [--ks "8[;32]"]
+                                       [--framings lid,fill] [--work DIR] [--json FILE]
 
 More than one resolution (``--dpis 300,508,600,1200``: 508 is 2 pixels per texel, the others no
 whole multiple) repeats every case at each, and more than one seed (another piece of each material,
 other misregistrations and noise) at each seed, and more than one gloss (``--gloss 1,0``: each
-family's own specular weight and none, ``btf synth --gloss``) at each gloss.
+family's own specular weight and none, ``btf synth --gloss``) at each gloss; likewise more than one lamp
+angle (``--lamp-angles 20,30,45``: the lamp's displacement of a relief's shading grows with it) and more
+than one sample compression (``--ks "8;32"``: the sample's trial sees the sample's lamp-dependent detail
+only as faithfully as its components keep it). ``--framings fill`` runs the cases without a lid only.
 
 Prints one row per case and scan, then a summary; exits 1 when a case breaks either rule.
 """
@@ -58,7 +62,7 @@ def true_error(truth: dict, rec: dict, k: int, n: int = 40) -> tuple[float, floa
 
 
 def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, dpi: float, seed: int,
-             a, gloss: float = 1.0) -> dict:
+             a, gloss: float = 1.0, lamp_deg: float = 30.0, k: str = "8") -> dict:
     tag = f"{family}-{'relief' if relief else 'flat'}-{'fill' if fill else 'lid'}-{'carrier' if carrier else 'none'}"
     if dpi != 300.0:
         tag += f"-{dpi:g}dpi"
@@ -68,12 +72,16 @@ def run_case(work: Path, family: str, relief: float, fill: bool, carrier: bool, 
         tag += f"-gloss{gloss:g}"
     if a.skew:
         tag += f"-skew{a.skew:g}"
+    if lamp_deg != 30.0:
+        tag += f"-lamp{lamp_deg:g}"
+    if k != "8":
+        tag += f"-k{k.replace(',', '_')}"
     d = work / tag
     if not (d / "truth.json").is_file():
         cmd = [PY, "-m", "btf_core", "synth", family, "-o", d, "--size", f"{a.size}x{a.size}", "--sample-size",
-               f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", "8", "--dpi", dpi,
+               f"{a.size // 4}x{a.size // 4}", "--sampling", "small2", "--k", k, "--dpi", dpi,
                "--supersample", "1", "--lamp-samples", "4", "--relief", relief, "--seed", seed,
-               "--axis-skew", a.skew, "--gloss", gloss]
+               "--axis-skew", a.skew, "--gloss", gloss, "--lamp-angle", lamp_deg]
         cmd += ["--fill"] if fill else []
         cmd += ["--fiducial"] if carrier else []
         r = subprocess.run(list(map(str, cmd)), capture_output=True, text=True)
@@ -131,6 +139,11 @@ def main(argv=None) -> int:
     ap.add_argument("--gloss", default="1", help="specular weights (btf synth --gloss), comma-separated")
     ap.add_argument("--skew", type=float, default=0.0,
                     help="the scanner's carriage this many degrees off square (btf synth --axis-skew)")
+    ap.add_argument("--lamp-angles", default="30",
+                    help="the scanner lamp's angles from the normal (btf synth --lamp-angle), degrees, comma-separated")
+    ap.add_argument("--ks", default="8", help="the sample's SVD components (btf synth --k), ';'-separated")
+    ap.add_argument("--framings", default="lid,fill", help="lid (a lid around the sample), fill (the material "
+                    "fills the scan), or both, comma-separated")
     ap.add_argument("--work", default="build/bench_registration")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None, help="also write the table of docs/registration.md here")
@@ -139,12 +152,14 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     rows, bad = [], []
     print(f"{'case':<32} {'scan':>4} {'method':<14} {'true max':>9} {'true rms':>9} {'residual':>9}  (output texels)")
-    cases = [(f, r, fill, c, float(d), int(sd), float(g)) for sd in a.seeds.split(",") for d in a.dpis.split(",")
-             for g in a.gloss.split(",") for f in a.families.split(",")
-             for r in (0.0, a.relief) for fill in (False, True) for c in (False, True)
+    framings = [{"lid": False, "fill": True}[f] for f in a.framings.split(",")]
+    cases = [(f, r, fill, c, float(d), int(sd), float(g), float(lamp), k)
+             for sd in a.seeds.split(",") for d in a.dpis.split(",") for lamp in a.lamp_angles.split(",")
+             for k in a.ks.split(";") for g in a.gloss.split(",") for f in a.families.split(",")
+             for r in (0.0, a.relief) for fill in framings for c in (False, True)
              if not (fill and c)]  # a scan inside the sample cannot show the carrier around it
-    for family, relief, fill, carrier, dpi, seed, gloss in cases:
-        row = run_case(work, family, relief, fill, carrier, dpi, seed, a, gloss)
+    for family, relief, fill, carrier, dpi, seed, gloss, lamp, k in cases:
+        row = run_case(work, family, relief, fill, carrier, dpi, seed, a, gloss, lamp, k)
         rows.append(row)
         if not row["accepted"]:
             was = row.get("refused_true_max_texel")
