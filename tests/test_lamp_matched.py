@@ -7,9 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from btf_core.errors import BTFValueError
 from btf_core.prepare import checks, lamp_matched
+from btf_core.prepare.register import base
+from btf_core.prepare.register.result import Registration
 
 from conftest import make_capture
 
@@ -302,3 +305,32 @@ def test_turns_found_wrong_are_named_and_without_a_lid_what_to_do(lid):
     msg = str(e.value)
     assert "s90 0 degrees" in msg and "expected one scan each at 90 and 270" in msg, msg
     assert ("this material alone does not show the turn" in msg) != lid, msg
+
+
+def test_on_a_carrier_affines_far_from_any_rigid_set_raise_the_residual_and_refuse():
+    """The carrier's print fixes each scan well, so free affines that no rigid turn of one sample
+    through one scanner fits (``details["rigid"]["applied"]`` False) mean a scan went wrong: its
+    residual is at least their distance from that set, and over the carrier's limit it is refused
+    with that figure and what to do."""
+    rng = np.random.default_rng(3)
+    img = ndimage.gaussian_filter(rng.uniform(0, 1, (96, 96, 3)), (1.5, 1.5, 0)).astype(np.float32)
+    warped, valid = [img] * 4, [np.ones((96, 96), bool)] * 4
+    carrier = np.ones((96, 96), bool)
+    carrier[24:72, 24:72] = False
+    names = [f"scan_{90 * k}.tif" for k in range(4)]
+
+    def regs(misfit_px):
+        rigid = {"applied": False, "misfit_px": {"1": misfit_px, "2": misfit_px / 3, "3": 0.0}}
+        return [None] + [Registration((-k) % 4, False, np.eye(2, 3), None, "fiducial", 0.05, 0.99,
+                                      {"rigid": rigid}) for k in (1, 2, 3)]
+
+    out = lamp_matched.accept(regs(0.2), warped, valid, names, lamp_matched_residual=False, carrier=carrier)
+    for k in (1, 2, 3):
+        assert out[k].residual_px >= 0.2 * (1 - 1e-9), (k, out[k].residual_px)
+        assert out[k].details["unrigid_floor_px"] == pytest.approx(0.2)
+    assert base.MAX_RESIDUAL_PX < 0.9
+    with pytest.raises(BTFValueError, match=r"0\.900 px from any one rigid turn.*--max-residual"):
+        lamp_matched.accept(regs(0.9), warped, valid, names, lamp_matched_residual=False, carrier=carrier)
+    out = lamp_matched.accept(regs(0.9), warped, valid, names, lamp_matched_residual=False, carrier=carrier,
+                              max_residual_px=1e6)
+    assert min(out[k].residual_px for k in (1, 2, 3)) >= 0.9 * (1 - 1e-9)

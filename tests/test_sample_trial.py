@@ -11,6 +11,7 @@ import pytest
 
 from btf_core.errors import BTFValueError
 from btf_core.prepare import sample_trial
+from btf_core.prepare.register import base
 from btf_core.synth.generate import SynthOptions
 
 PY = sys.executable
@@ -58,9 +59,14 @@ def test_only_a_fooled_trial_sets_floors_and_then_on_every_scan():
     scans = {"1": {"error_texels": 0.9, "lamp_part_texels": 0.7, "residual_texels": 0.3, "fooled": True},
              "2": {"error_texels": 0.5, "lamp_part_texels": 0.2, "residual_texels": 0.3, "fooled": False},
              "3": {"error_texels": None, "residual_texels": 0.3, "note": "found another quarter turn"}}
-    # one displacement errs every scan: where it shows in one, it is a floor for all it was fitted on
-    assert sample_trial.floors_px({"scans": scans, "lamp_fools": True}, 2.0) == {1: pytest.approx(1.4),
-                                                                                   2: pytest.approx(0.4)}
+    # one displacement errs every scan: where it shows in one, it is a floor for all it was fitted on,
+    # with a margin for a sample that shows the lamp's displacement weaker than the scans do
+    m = sample_trial.FLOOR_MARGIN
+    assert m > 1.0
+    assert sample_trial.floors_px({"scans": scans, "lamp_fools": True}, 2.0) == {1: pytest.approx(1.4 * m),
+                                                                                   2: pytest.approx(0.4 * m)}
+    assert sample_trial.floors_px({"scans": scans, "lamp_fools": True}, 2.0, margin=1.0) == {
+        1: pytest.approx(1.4), 2: pytest.approx(0.4)}
     assert sample_trial.floors_px({"scans": scans, "lamp_fools": False}, 2.0) == {}
     assert sample_trial.floors_px({"skipped": "a mirrored scan"}, 2.0) == {}
 
@@ -102,7 +108,8 @@ def test_a_matte_leather_filling_the_scan_is_refused_with_the_samples_figure(tmp
         worst.append(err / texel)
         assert trial["lamp_fools"] and t["lamp_part_texels"] > 0.3
         assert reg["residual_px"] >= 0.5 * err
-        assert reg["details"]["sample_trial_floor_px"] == pytest.approx(t["lamp_part_texels"] * texel)
+        assert reg["details"]["sample_trial_floor_px"] == pytest.approx(
+            sample_trial.FLOOR_MARGIN * t["lamp_part_texels"] * texel)
     # the displacement in the scanner's frame: along the lamp (towards the top of the image, y up)
     dx, dy = trial["displacement_texels"]
     assert abs(dy) > 0.3 and abs(dx) < 0.5 * abs(dy)
@@ -153,3 +160,35 @@ def test_gloss_scales_the_families_specular_weight(tmp_path):
 def test_a_bad_gloss_is_refused_with_its_range(gloss):
     with pytest.raises(BTFValueError, match="gloss"):
         SynthOptions(gloss=gloss).validate()
+
+
+@pytest.mark.parametrize("told", [False, True])
+def test_a_lamp_steeper_than_assumed_or_a_trial_that_fails_at_first_hides_no_error(tmp_path, told):
+    """A matte leather with relief filling the scan under a lamp 45 degrees from the normal was
+    accepted 1.03-1.43 texels off. Taken for the default 30 degrees, the sample's images showed the
+    lamp's part at 0.46-0.65 texel; told 45, the trial's registration did not converge at the scans'
+    1.18 pixels a texel and set no floor, and the residuals read 0.26-0.31. With a margin on the
+    part and the trial run again at more pixels a texel, each residual bounds its error, and none
+    is within the default limit."""
+    d = tmp_path / "capture"
+    r = subprocess.run([PY, "-m", "btf_core", "synth", "leather", "-o", str(d), "--size", "256x256", "--sample-size",
+                        "64x64", "--sampling", "small2", "--k", "8", "--dpi", "300", "--supersample", "1",
+                        "--lamp-samples", "4", "--relief", "40", "--fill", "--gloss", "0", "--lamp-angle", "45"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    r = prepare(d, "q", "--max-residual", "1e6", *(["--lamp-angle", "45"] if told else []))
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((d / "q" / "scanset.json").read_text())
+    truth = json.loads((d / "truth.json").read_text())
+    texel = rec["quality"]["source_px_per_texel"]
+    trial = rec["quality"]["sample_trial"]
+    assert trial["run"] is True and "scans" in trial and trial["lamp_fools"], trial
+    if "failed_first" in trial:
+        assert trial["px_per_texel"] > texel
+    residuals = []
+    for k in (1, 2, 3):
+        reg = rec["registration"][k]
+        err = true_error(truth, rec, k)[1]
+        assert reg["residual_px"] >= 0.5 * err, (k, reg["residual_px"] / texel, err / texel)
+        residuals.append(reg["residual_px"])
+    assert max(residuals) > base.MAX_RESIDUAL_GRADIENT_PX  # over the default limit: refused

@@ -30,6 +30,7 @@ import os
 import numpy as np
 
 from ..errors import BTFValueError
+from ..sampling import spherical_to_cartesian
 
 MM_PER_INCH = 25.4
 #: Resolutions a flatbed scan can have: below 50 dpi a 5 cm sample is 100 pixels, and 25600 is four
@@ -392,8 +393,7 @@ CHROMA_REFUSE = 0.7
 def lamp_image(sample, azimuth_deg: float, angle_deg: float) -> tuple[np.ndarray, int, int]:
     """The sample's top view under the sampled light nearest to the scanner's lamp, as reflectance
     (the ABRDF includes cos(theta_light): divided out, times pi). Returns (image, light, view)."""
-    t, p = math.radians(angle_deg), math.radians(azimuth_deg)
-    want = np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
+    want = spherical_to_cartesian(math.radians(angle_deg), math.radians(azimuth_deg))
     L = np.asarray(sample.lights.vectors, np.float64)
     view = int(np.argmax(np.asarray(sample.views.vectors)[:, 2]))
     # Lights within 10 degrees of the normal see the top view's mirror highlight, which no flatbed's

@@ -173,13 +173,13 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     precision the data allow the affine (:mod:`precision`): against the prediction, or on a carrier
     against scan 0 on its print, the part of the scan the lamp does not change.
 
-    ``trial_floors_px``: scan index -> the lamp's part of the error (reference pixels) that the same
-    registration made on the sample's own images (:func:`.sample_trial.floors_px`); the residual is
-    never below it.
+    ``trial_floors_px``: scan index -> a margin times the lamp's part of the error (reference
+    pixels) that the same registration made on the sample's own images
+    (:func:`.sample_trial.floors_px`); the residual is never below it.
 
     Where the three affines were not made one rigid set (``details["rigid"]["applied"]`` False, their
-    misfit recorded), the lamp-matched residual is never below the largest misfit: one rigid sample
-    cannot be mapped right by affines that far from every rigid set.
+    misfit recorded), the residual (lamp-matched or on a carrier) is never below the largest misfit:
+    one rigid sample cannot be mapped right by affines that far from every rigid set.
     """
     limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
     on_carrier = carrier is not None and not lamp_matched_residual
@@ -215,8 +215,9 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
         # scan is at least that far off, and nothing says which (a glossy leather with relief
         # filling a 600 dpi scan, 1.30 texels off, read 0.56 with its free affines 0.68 from any
         # rigid set; a wood at 1200 dpi 1.25, read 0.50, 0.78 from it).
+        # On a carrier as well: its print fixes each scan well, so a misfit there is a scan gone wrong.
         unrigid = _unrigid_px(r)
-        if lamp_matched_residual and unrigid is not None and np.isfinite(residual):
+        if unrigid is not None and np.isfinite(residual):
             residual = max(residual, unrigid)
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
@@ -224,23 +225,29 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                    + (f"lamp-matched residual {residual:.3f} px (max {limit:g}; corner boxes {f['residual_px']:.3f} px "
                       f"of {f['residual_boxes']}" + (f", two estimates {gap:.3f} px apart" if gap is not None else "")
                       + (f", precision {prec:.3f} px" if np.isfinite(prec) else "")
-                      + (f", the lamp's part on the sample's own images {trial:.3f} px" if trial is not None
-                         else "")
+                      + (f", the lamp's part on the sample's own images with its margin {trial:.3f} px"
+                         if trial is not None else "")
                       + (f", the free affines {unrigid:.3f} px from any rigid set" if unrigid is not None
                          else "") + ")"
                       if lamp_matched_residual else f"residual {residual:.3f} px"
-                      + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else ""))
+                      + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else "")
+                      + (f" (the free affines {unrigid:.3f} px from any rigid set)" if unrigid is not None else ""))
                    + f", method {r.method}")
         if not reg_mod.correlation_accepted(corr, null, min_correlation):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the scans do not match well "
                                 f"enough: {figures}; expected scans of one sample (check the files and their order)")
-        if not lamp_matched_residual and np.isfinite(prec):
-            # The carrier registration checked its own residual; the floor can only raise it.
+        if not lamp_matched_residual:
+            # The carrier registration checked its own residual; the floors can only raise it.
             carrier_limit = reg_mod.MAX_RESIDUAL_PX if max_residual_px is None else float(max_residual_px)
-            if prec > carrier_limit:
+            if np.isfinite(prec) and prec > carrier_limit:
                 raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the carrier's print fixes "
                                     f"the alignment only to {prec:.3f} px (max {carrier_limit:g}): {figures}. "
                                     f"Rescan with less noise or a sharper print, or accept it with --max-residual PX")
+            if unrigid is not None and unrigid > carrier_limit:
+                raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the three scans' affines lie "
+                                    f"{unrigid:.3f} px from any one rigid turn of the sample (max {carrier_limit:g}): "
+                                    f"{figures}. Check that the carrier lay flat on the glass, prepare with "
+                                    f"--nonrigid if it bends, or accept it with --max-residual PX")
         if lamp_matched_residual and not (np.isfinite(residual) and residual <= limit):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the alignment cannot be trusted: "
                                 f"{figures}. Scan with some lid or a printed carrier around the sample (a material "
@@ -249,7 +256,7 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
         details = {**r.details, "pairwise_residual_px": r.residual_px, "pairwise_correlation": r.correlation,
                    "lamp_matched": f, "precision_px": prec, "figures": figures,
                    **({"sample_trial_floor_px": trial} if trial is not None else {}),
-                   **({"unrigid_floor_px": unrigid} if unrigid is not None and lamp_matched_residual else {})}
+                   **({"unrigid_floor_px": unrigid} if unrigid is not None else {})}
         out.append(dataclasses.replace(r, residual_px=float(residual), correlation=float(corr), details=details))
     return out
 
@@ -302,12 +309,19 @@ def lamp_displacement(matrices, outline_matrices, azimuths_deg, centre) -> dict:
         offsets[k] = off
         rows.append(y_down @ (_rot(azimuths_deg[k]) - _rot(azimuths_deg[0])))
         rhs.append(off)
-    A, y = np.vstack(rows), np.concatenate(rhs)
-    d, *_ = np.linalg.lstsq(A, y, rcond=None)
-    fit = A @ d
+    d, misfit = fit_displacement(rows, rhs)
     return {"d_px": d.tolist(), "shift_px": {k: (r @ d).tolist() for k, r in zip(matrices, rows)},
             "offsets_px": {k: v.tolist() for k, v in offsets.items()},
-            "scatter_px": float(np.sqrt(np.sum((fit - y) ** 2) / len(matrices)))}
+            "scatter_px": float(np.sqrt(np.sum(misfit ** 2) / len(matrices)))}
+
+
+def fit_displacement(blocks, offsets) -> tuple[np.ndarray, np.ndarray]:
+    """The one displacement ``d`` (2,) that best explains ``offsets[i] = blocks[i] @ d`` (least
+    squares; ``blocks``: (2, 2) each, ``offsets``: (2,) each), and the misfit ``(2 n,)`` it leaves."""
+    A = np.vstack([np.asarray(b, np.float64) for b in blocks])
+    y = np.concatenate([np.asarray(o, np.float64) for o in offsets])
+    d, *_ = np.linalg.lstsq(A, y, rcond=None)
+    return d, A @ d - y
 
 
 def _unchecked(reference, image, errors: dict, key, **kw):

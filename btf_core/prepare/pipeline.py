@@ -223,9 +223,9 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
         trial_rec.update(run=True, **rec)
         floors = sample_trial.floors_px(rec, px_per_texel)
         if floors and log is not None:
-            parts = ", ".join(f"{names[k]} {v / px_per_texel:.2f}" for k, v in sorted(floors.items()))
+            parts = ", ".join(f"{names[k]} {rec['scans'][k]['lamp_part_texels']:.2f}" for k in sorted(floors))
             log(f"the lamp moves this material's shading as a shift of its texture (on the sample's own images, "
-                f"texels: {parts}): the residuals are at least that")
+                f"texels: {parts}): the residuals are at least {sample_trial.FLOOR_MARGIN:g} times that")
         return floors
 
     # Three threads even on two cores: the tasks are alike, and the third would otherwise run alone

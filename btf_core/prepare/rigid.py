@@ -24,8 +24,8 @@ the material (the sample stretched or slipped between scans, or a registration i
 leather and wood filling the scan, whose texture registration the lamp biases, measured 0.26-1.5
 texel), they are kept as they are and the misfit is recorded: the residual check decides then, as it
 does for those made rigid (the glossy ones under half a texel are refused by their residuals), and
-without a carrier no residual is below that misfit (:func:`~btf_core.prepare.lamp_matched.accept`). Mirrored scans
-and non-rigid flows keep their own affines (a flow is relative to its affine).
+no residual is below that misfit (:func:`~btf_core.prepare.lamp_matched.accept`). Mirrored scans and
+non-rigid flows keep their own affines (a flow is relative to its affine).
 """
 
 from __future__ import annotations

@@ -15,15 +15,17 @@ turned, at the scans' resolution, and its error is measured against the turns it
 that error the lamp's part counts (:func:`lamp_part`: one displacement of the texture, the same in
 the scanner's frame for every scan); the rest is the small sample's own imprecision. Where the
 lamp's part stands above the trial's own residual, the lamp fools this registration on this
-material, and each scan's residual is made at least that part. On the matte leather the parts were
-0.79, 1.12 and 0.79 texel, which refuses it; on a woven cloth, a wallpaper and a wood filling the
-scan they lay under the trial's residuals.
+material, and each scan's residual is made at least :data:`FLOOR_MARGIN` times that part. On the
+matte leather the parts were 0.79, 1.12 and 0.79 texel, which refuses it; on a woven cloth, a
+wallpaper and a wood filling the scan they lay under the trial's residuals.
 
 It measures how the lamp misleads the registration on this material, not the error of these
 scans: a glossy leather with 40-degree wrinkles (seed 3, 400 dpi) was 1.2 texel off while its
 sample, smaller than one wrinkle, showed a lamp part of 0.2. And it is only as faithful as the
-sample's own images: on the bench's fibre the part reads 0.2-0.4 texel where the scans register
-within 0.05, so a fibre's residual reads higher than its error.
+sample's own images, its compression and the lamp angle assumed (hence the margin): on the
+bench's fibre the part reads 0.2-0.4 texel where the scans register within 0.05, so a fibre's
+residual reads higher than its error; a matte leather's read 0.43-0.71 of the scans' error with 8
+components (under a 45-degree lamp taken for 30, and under the lamp assumed), 1.03-1.08 with 32.
 
 Conventions as in :mod:`btf_core.prepare.register`; the sample's frame is scan 0's (as the
 extrapolation requires).
@@ -40,7 +42,8 @@ from ..errors import BTFCancelled, BTFError
 from ..sampling import spherical_to_cartesian
 from .register.rotation import rotation_matrix
 
-__all__ = ["MIN_PX_PER_TEXEL", "MAX_TEXELS", "MAX_PX", "sample_images", "trial_on_sample", "lamp_part", "floors_px"]
+__all__ = ["MIN_PX_PER_TEXEL", "MAX_TEXELS", "MAX_PX", "RETRY_FACTORS", "FLOOR_MARGIN", "sample_images",
+           "trial_on_sample", "lamp_part", "floors_px"]
 
 #: The sample's images are registered at the scans' own pixels a texel, at least this many: the
 #: lamp's part depends on it (a matte leather's opposite scan 1.12, 0.93 and 0.71 texel at 1.18, 2 and
@@ -50,6 +53,17 @@ MIN_PX_PER_TEXEL = 1.0
 #: cost grows with the area: 5 s for 64 texels at 4.7 pixels a texel).
 MAX_TEXELS = 128
 MAX_PX = 512
+#: Where the trial's registration fails (ECC did not converge on a 64-texel matte leather under a
+#: 45-degree lamp at 1.18 pixels a texel), it is run again at these multiples of the pixels a texel:
+#: a failed trial sets no floor, and that capture was then accepted 1.4 texels off.
+RETRY_FACTORS = (1.5, 2.0)
+#: Where the lamp fools the registration, each scan's residual is at least this many times the
+#: lamp's part. The part is the sample's view of the lamp's displacement, as faithful as the
+#: sample's compression and the lamp angle assumed: where it fooled the registration and the
+#: scans were more than a quarter texel off, it read 0.43-1.95 times their error (lamps of 20-45
+#: degrees, 8 and 32 components; 0.43 a matte leather under a 45-degree lamp taken for 30, 0.59
+#: and 0.71 a matte leather with relief under the assumed lamp).
+FLOOR_MARGIN = 1.5
 
 
 def _turn(shape, quarter_turns: int) -> np.ndarray:
@@ -95,7 +109,8 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
 
     ``regs``: the scans' registrations (None for scan 0), for the turns and the lamp azimuths they
     imply; ``px_per_texel``: the scans' pixels per sample texel, at which the trial runs (at least
-    :data:`MIN_PX_PER_TEXEL`).
+    :data:`MIN_PX_PER_TEXEL`; where its registration fails, again at :data:`RETRY_FACTORS` times
+    that, with why in ``failed_first``).
 
     Returns a dict: ``scans`` (per scan 1..3: ``error_texels``, the worst distance from the true
     mapping over an 8 x 8 grid of the sample; ``residual_texels``, what the registration reported;
@@ -112,19 +127,25 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
         return {"skipped": "a mirrored scan"}
     az = [float(lamp_azimuth_deg)] + [lamp_azimuth_in_reference(lamp_azimuth_deg, r.matrix) for r in regs[1:]]
     turns = [0] + [(-int(r.rotation_k)) % 4 for r in regs[1:]]
-    px_per_texel = max(float(px_per_texel), MIN_PX_PER_TEXEL)
-    images, (h, w) = sample_images(sample, az, lamp_angle_deg, turns, px_per_texel=px_per_texel,
-                                   max_texels=max(16, min(MAX_TEXELS, int(MAX_PX / px_per_texel))))
+    base = max(float(px_per_texel), MIN_PX_PER_TEXEL)
     names = [f"the sample under scan {i}'s lamp" for i in range(4)]
-    try:
-        found, _, _ = lamp_matched.register_series(images, names, lamp_azimuth_deg=lamp_azimuth_deg, cancel=cancel,
-                                                   min_correlation=-np.inf, max_residual_px=np.inf,
-                                                   threads=threads, px_per_texel=px_per_texel)
-    except BTFCancelled:
-        raise
-    except (BTFError, cv2.error) as e:
+    failures = []
+    for factor in (1.0,) + tuple(RETRY_FACTORS):
+        px_per_texel = base * factor
+        images, (h, w) = sample_images(sample, az, lamp_angle_deg, turns, px_per_texel=px_per_texel,
+                                       max_texels=max(16, min(MAX_TEXELS, int(MAX_PX / px_per_texel))))
+        try:
+            found, _, _ = lamp_matched.register_series(images, names, lamp_azimuth_deg=lamp_azimuth_deg,
+                                                       cancel=cancel, min_correlation=-np.inf, max_residual_px=np.inf,
+                                                       threads=threads, px_per_texel=px_per_texel)
+            break
+        except BTFCancelled:
+            raise
+        except (BTFError, cv2.error) as e:
+            failures.append(f"at {px_per_texel:.2f} pixels a texel: " + str(e).strip().splitlines()[-1][:300])
+    else:
         # A sample too small or too plain to register says nothing either way: no floor, and why.
-        return {"failed": str(e).strip().splitlines()[-1][:300]}
+        return {"failed": "; ".join(failures)}
     gx, gy = np.meshgrid(np.linspace(0.1, 0.9, 8) * (w - 1), np.linspace(0.1, 0.9, 8) * (h - 1))
     x, y = gx.ravel(), gy.ravel()
     c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
@@ -142,7 +163,8 @@ def trial_on_sample(sample, regs, *, lamp_azimuth_deg: float, lamp_angle_deg: fl
         scans[k] = {"error_texels": float(np.hypot(*err).max()) / px_per_texel,
                     "residual_texels": float(r.residual_px) / px_per_texel}
         offsets[k] = E @ [c[0], c[1], 1.0] / px_per_texel
-    out = {"px_per_texel": px_per_texel, "sample_px": [w, h], "azimuths_deg": az, "scans": scans}
+    out = {"px_per_texel": px_per_texel, "sample_px": [w, h], "azimuths_deg": az, "scans": scans,
+           **({"failed_first": failures} if failures else {})}
     if len(offsets) >= 2:
         D, misfit, parts = lamp_part({k: turns[k] for k in offsets}, offsets)
         out.update(displacement_texels=D.tolist(), displacement_misfit_texels=misfit)
@@ -178,18 +200,16 @@ def lamp_part(turns: dict, offsets: dict):
     """
     ks = sorted(offsets)
     rows = {k: np.eye(2) - _turn((2, 2), turns[k])[:2, :2] for k in ks}  # the turn's linear part
-    M = np.vstack([rows[k] for k in ks])
-    y = np.concatenate([np.asarray(offsets[k], np.float64) for k in ks])
-    D, *_ = np.linalg.lstsq(M, y, rcond=None)
-    misfit = float(np.sqrt(np.mean((M @ D - y) ** 2)))
-    return D, misfit, {k: float(np.hypot(*(rows[k] @ D))) for k in ks}
+    from .lamp_matched import fit_displacement  # lamp_matched runs this module's trial
+    D, misfit = fit_displacement([rows[k] for k in ks], [offsets[k] for k in ks])
+    return D, float(np.sqrt(np.mean(misfit ** 2))), {k: float(np.hypot(*(rows[k] @ D))) for k in ks}
 
 
-def floors_px(trial: dict, scan_px_per_texel: float) -> dict:
-    """Scan index -> the least residual (reference pixels) the scans may report: the lamp's part of
-    the trial's error, where in some scan it stands above the trial's own residual (the lamp fooled
-    it); else nothing."""
+def floors_px(trial: dict, scan_px_per_texel: float, margin: float = FLOOR_MARGIN) -> dict:
+    """Scan index -> the least residual (reference pixels) the scans may report: ``margin`` times
+    the lamp's part of the trial's error, where in some scan that part stands above the trial's
+    own residual (the lamp fooled it); else nothing."""
     if not trial.get("lamp_fools"):
         return {}
-    return {int(k): float(s["lamp_part_texels"]) * float(scan_px_per_texel)
+    return {int(k): float(margin) * float(s["lamp_part_texels"]) * float(scan_px_per_texel)
             for k, s in trial["scans"].items() if s.get("lamp_part_texels") is not None}
