@@ -489,7 +489,8 @@ class PrepareOptions:
                                           minimum=0.01, soft_maximum=10.0, ui_default=0.0,
                                           help="accept registration residuals up to PX scan pixels (a "
                                                "known-imperfect capture; recorded in scanset.json); default "
-                                               "(0 in the panel): 1 px, 0.3 px on a printed carrier")
+                                               "(0 in the panel): 1 px or half an output texel, whichever "
+                                               "is more, 0.3 px on a printed carrier")
     region: str | None = param(None, key="region", label="Region", metavar="X,Y,W,H",
                                help="register on this rectangle of scan 0 only (the sample, when it lies on a "
                                     "printed board or a lid reflects): pixels, or millimetres when it ends in mm "

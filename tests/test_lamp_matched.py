@@ -334,3 +334,27 @@ def test_on_a_carrier_affines_far_from_any_rigid_set_raise_the_residual_and_refu
     out = lamp_matched.accept(regs(0.9), warped, valid, names, lamp_matched_residual=False, carrier=carrier,
                               max_residual_px=1e6)
     assert min(out[k].residual_px for k in (1, 2, 3)) >= 0.9 * (1 - 1e-9)
+
+
+def test_without_a_carrier_the_limit_is_a_pixel_or_half_an_output_texel_whichever_is_more():
+    """With residuals at least half the true error, half a texel accepts nothing more than a texel
+    off at any resolution; one pixel alone is 0.21 texel at 1200 dpi and 0.1 mm, and refused fibres
+    filling the scan 0.01-0.02 texel off. The same residual of 1.5 px is refused at 1.18 pixels a
+    texel (300 dpi) and accepted at 4.72 (1200 dpi)."""
+    assert base.residual_limit_px(1.18) == base.MAX_RESIDUAL_GRADIENT_PX
+    assert base.residual_limit_px(4.72) == pytest.approx(2.36)
+    rng = np.random.default_rng(4)
+    img = ndimage.gaussian_filter(rng.uniform(0, 1, (96, 96, 3)), (1.5, 1.5, 0)).astype(np.float32)
+    warped, valid = [img] * 4, [np.ones((96, 96), bool)] * 4
+    names = [f"scan_{90 * k}.tif" for k in range(4)]
+    regs = [None] + [Registration((-k) % 4, False, np.eye(2, 3), None, "gradient-ecc", 0.05, 0.99, {})
+                     for k in (1, 2, 3)]
+    floors = {k: 1.5 for k in (1, 2, 3)}  # as the sample's trial sets them
+    with pytest.raises(BTFValueError, match=r"lamp-matched residual 1\.500 px \(max 1;"):
+        lamp_matched.accept(regs, warped, valid, names, trial_floors_px=floors, px_per_texel=1.18)
+    out = lamp_matched.accept(regs, warped, valid, names, trial_floors_px=floors, px_per_texel=4.72)
+    assert [out[k].residual_px for k in (1, 2, 3)] == pytest.approx([1.5] * 3)
+    # a limit the user gives is the limit
+    with pytest.raises(BTFValueError, match=r"max 1\.2;"):
+        lamp_matched.accept(regs, warped, valid, names, trial_floors_px=floors, px_per_texel=4.72,
+                            max_residual_px=1.2)

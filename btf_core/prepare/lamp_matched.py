@@ -158,7 +158,7 @@ def lamp_matched_figures(warped, valid, k: int, *, mask=None, carrier=None, leve
 
 def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN_CORRELATION,
            max_residual_px=None, lamp_matched_residual: bool = True, carrier=None, precision_floor: bool = True,
-           trial_floors_px=None):
+           trial_floors_px=None, px_per_texel: float | None = None):
     """Figures and checks of scans 1..3 once all four are in the reference frame: returns the
     registrations with ``correlation`` (and, with ``lamp_matched_residual``, ``residual_px``)
     replaced by the figures that count, or raises BTFValueError naming them.
@@ -173,6 +173,9 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     precision the data allow the affine (:mod:`precision`): against the prediction, or on a carrier
     against scan 0 on its print, the part of the scan the lamp does not change.
 
+    The lamp-matched residual's limit is ``max_residual_px``, else one pixel or half an output texel
+    (``px_per_texel`` scan pixels a texel) where that is more (:func:`.register.residual_limit_px`).
+
     ``trial_floors_px``: scan index -> a margin times the lamp's part of the error (reference
     pixels) that the same registration made on the sample's own images
     (:func:`.sample_trial.floors_px`); the residual is never below it.
@@ -181,7 +184,7 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
     misfit recorded), the residual (lamp-matched or on a carrier) is never below the largest misfit:
     one rigid sample cannot be mapped right by affines that far from every rigid set.
     """
-    limit = reg_mod.MAX_RESIDUAL_GRADIENT_PX if max_residual_px is None else float(max_residual_px)
+    limit = reg_mod.residual_limit_px(px_per_texel) if max_residual_px is None else float(max_residual_px)
     on_carrier = carrier is not None and not lamp_matched_residual
     out = [None]
     for k in range(1, 4):
@@ -432,7 +435,7 @@ def register_series(lin, names, *, mask=None, outline=None, lamp_azimuth_deg: fl
     # images tell whether this material's shading fools the registration (sample_trial).
     floors = trial(regs) if trial is not None and outline is None else None
     regs = accept(regs, warped, valid, names, mask=mask, min_correlation=min_correlation,
-                  max_residual_px=max_residual_px, trial_floors_px=floors)
+                  max_residual_px=max_residual_px, trial_floors_px=floors, px_per_texel=px_per_texel)
     return regs, warped, valid
 
 

@@ -248,7 +248,7 @@ def prepare_scans(scans, dpis, pitch_mm: float, *, colorchecker=None, colorcheck
     # length on the sample (tens of micrometres), and a warped sample keeps about that much after
     # the flow: the limit is half a texel of the output where that is more than the fixed one
     # (1200 dpi leather at 0.1 mm: flows 1.2-1.8 px off, residuals 0.6-1.1 px, limit 2.4 px).
-    nonrigid_limit = max(register.MAX_RESIDUAL_GRADIENT_PX, 0.5 * pitch_mm * dpis[0] / 25.4)
+    nonrigid_limit = register.residual_limit_px(px_per_texel)
     any_fid = any(r.method.startswith("fiducial") for r in regs[1:])
     if nonrigid:
         for i in range(1, 4):

@@ -61,7 +61,7 @@ clockwise, content counter-clockwise) ``rotation_k == (-k) % 4``.
 # (non-rigid residual), lamp (refine_flows), warping (warp), core (register).
 from .base import (BYTES_PER_PIXEL, LAMP_MODEL_RATIO, MAX_FLOW_APERTURE_FRACTION, MAX_FLOW_DISAGREEMENT_PX,
                    MAX_RESIDUAL_GRADIENT_PX, MAX_RESIDUAL_PX, MIN_CORRELATION, _FIDUCIAL_MIN_AXIALITY, _FLOW_BASIN_PX,
-                   _NULL_FLOOR, _NULL_MARGIN, _grey, scan_threads)
+                   _NULL_FLOOR, _NULL_MARGIN, _grey, residual_limit_px, scan_threads)
 from .result import Registration, flow_at
 from .rotation import find_rotation, rotation_matrix
 from .fiducial import detect_fiducial
@@ -74,7 +74,7 @@ from .core import register
 
 __all__ = ["Registration", "find_rotation", "register", "refine_flows", "warp", "detect_fiducial",
            "rotation_matrix", "flow_at", "MIN_CORRELATION", "MAX_RESIDUAL_PX", "MAX_RESIDUAL_GRADIENT_PX",
-           "LAMP_MODEL_RATIO", "MAX_FLOW_DISAGREEMENT_PX", "MAX_FLOW_APERTURE_FRACTION"]
+           "LAMP_MODEL_RATIO", "MAX_FLOW_DISAGREEMENT_PX", "MAX_FLOW_APERTURE_FRACTION", "residual_limit_px"]
 
 # Names outside __all__ that other modules (btf_core.prepare.pipeline, lamp_matched, precision, checks) and the
 # tests read from this package, public and private.

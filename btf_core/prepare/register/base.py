@@ -29,6 +29,20 @@ _NULL_RADII = (6, 9, 13)
 MAX_RESIDUAL_PX = 0.3
 #: The same without a carrier, where local shifts of gradient magnitude also carry the shading's bias.
 MAX_RESIDUAL_GRADIENT_PX = 1.0
+
+
+def residual_limit_px(px_per_texel: float | None = None) -> float:
+    """The default largest residual without a carrier, scan pixels: :data:`MAX_RESIDUAL_GRADIENT_PX`,
+    or half an output texel (``px_per_texel`` scan pixels a texel) where that is more.
+
+    A residual at least half the true error (what the benches check) and at most half a texel
+    accepts nothing more than a texel off. One pixel alone is 0.21 texel at 1200 dpi and 0.1 mm,
+    which refused fibres filling the scan 0.01-0.02 texel off; at 300 dpi it is 0.85 texel.
+
+    >>> residual_limit_px(), residual_limit_px(1.18), residual_limit_px(4.72)
+    (1.0, 1.0, 2.36)
+    """
+    return max(MAX_RESIDUAL_GRADIENT_PX, 0.5 * float(px_per_texel)) if px_per_texel else MAX_RESIDUAL_GRADIENT_PX
 #: Peak memory of one :func:`register` (and of one scan's refit in :func:`refine_flows`) per pixel of
 #: the reference, bytes: what decides how many scans are registered at once (measured at 1200 dpi).
 BYTES_PER_PIXEL = 110
