@@ -43,6 +43,8 @@ def residual_limit_px(px_per_texel: float | None = None) -> float:
     (1.0, 1.0, 2.36)
     """
     return max(MAX_RESIDUAL_GRADIENT_PX, 0.5 * float(px_per_texel)) if px_per_texel else MAX_RESIDUAL_GRADIENT_PX
+
+
 #: Peak memory of one :func:`register` (and of one scan's refit in :func:`refine_flows`) per pixel of
 #: the reference, bytes: what decides how many scans are registered at once (measured at 1200 dpi).
 BYTES_PER_PIXEL = 110
