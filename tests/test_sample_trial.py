@@ -191,4 +191,4 @@ def test_a_lamp_steeper_than_assumed_or_a_trial_that_fails_at_first_hides_no_err
         err = true_error(truth, rec, k)[1]
         assert reg["residual_px"] >= 0.5 * err, (k, reg["residual_px"] / texel, err / texel)
         residuals.append(reg["residual_px"])
-    assert max(residuals) > base.MAX_RESIDUAL_GRADIENT_PX  # over the default limit: refused
+    assert max(residuals) > base.residual_limit_px(texel)  # over the default limit: refused
