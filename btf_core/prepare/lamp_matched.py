@@ -222,6 +222,7 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
         unrigid = _unrigid_px(r)
         if unrigid is not None and np.isfinite(residual):
             residual = max(residual, unrigid)
+        unrigid_said = f"the free affines {unrigid:.3f} px from any rigid set" if unrigid is not None else None
         figures = (f"correlation {corr:.3f} (against {'scan 0' if corr == pair[0] else 'its lamp-matched prediction'}; "
                    f"min {min_correlation:g}, or {reg_mod._NULL_FLOOR * min_correlation:g} and "
                    f"{reg_mod._NULL_MARGIN:g} above {null:.3f} at wrong positions), "
@@ -230,11 +231,10 @@ def accept(regs, warped, valid, names, *, mask=None, min_correlation=reg_mod.MIN
                       + (f", precision {prec:.3f} px" if np.isfinite(prec) else "")
                       + (f", the lamp's part on the sample's own images with its margin {trial:.3f} px"
                          if trial is not None else "")
-                      + (f", the free affines {unrigid:.3f} px from any rigid set" if unrigid is not None
-                         else "") + ")"
+                      + (f", {unrigid_said}" if unrigid_said else "") + ")"
                       if lamp_matched_residual else f"residual {residual:.3f} px"
                       + (f" (precision on the carrier {prec:.3f} px)" if np.isfinite(prec) else "")
-                      + (f" (the free affines {unrigid:.3f} px from any rigid set)" if unrigid is not None else ""))
+                      + (f" ({unrigid_said})" if unrigid_said else ""))
                    + f", method {r.method}")
         if not reg_mod.correlation_accepted(corr, null, min_correlation):
             raise BTFValueError(f"{names[k]}: registration onto {names[0]} failed: the scans do not match well "
